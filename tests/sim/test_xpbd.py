@@ -1,0 +1,188 @@
+"""Physics, transformation and gradient tests of the XPBD solver (CI sizes)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vhr_jax.sim import cloth as cloth_lib
+from vhr_jax.sim import validation as val
+from vhr_jax.sim import xpbd
+from vhr_jax.sim.colliders import GeomType
+
+
+def _to64(tree):
+    return jax.tree.map(lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
+def test_rest_on_box_contact_force_equals_weight(method):
+    r = val.rest_on_box(n=12, seconds=1.0, config=xpbd.SolverConfig(method=method))
+    assert abs(r.figure - 1.0) <= val.REST_FORCE_TOL, r.row()
+    assert abs(r.details["z_over_mg"] - 1.0) <= val.REST_FORCE_TOL
+
+
+def test_hanging_anchor_force_equals_weight_and_strain_is_small():
+    force, strain = val.hanging(n=15, seconds=2.0)
+    assert abs(force.figure - 1.0) <= val.HANG_FORCE_TOL, force.row()
+    assert strain.figure < val.HANG_STRAIN_MAX, strain.row()
+
+
+def test_sphere_drape_friction_holds_the_weight_without_penetration():
+    force, depth = val.sphere_drape(n=13, seconds=2.0)
+    assert abs(force.figure - 1.0) <= val.DRAPE_FORCE_TOL, force.row()
+    assert depth.figure < val.DRAPE_PENETRATION_M, depth.row()
+
+
+def test_free_fall_matches_half_g_t_squared():
+    r = val.free_fall(seconds=0.5)
+    assert r.passed, r.row()
+    assert r.details["euler_relative_error"] < val.FLOAT32_DRIFT
+
+
+def test_frictionless_sphere_does_not_hold_the_cloth():
+    """Without friction a cloth centred on a sphere slides off: friction is what holds it."""
+    config = xpbd.SolverConfig(damping=0.5)
+    colliders = val.colliders_of([(GeomType.SPHERE, (0.0, 0.0, 0.3), (0.15, 0, 0))], friction=0.0)
+    model = val.flat_cloth(11, 0.5, 0.46)
+    # Off-centre so symmetry cannot balance it.
+    x0 = model.rest_positions + jnp.array([0.05, 0.0, 0.0])
+    state = xpbd.init_state(model, jnp.zeros(3), x=x0)
+    final, out = jax.jit(lambda s: xpbd.rollout(model, colliders, s, jnp.zeros((90, 3)), config=config))(state)
+    assert float(jnp.mean(final.x[:, 0])) > 0.1  # slid off sideways
+    assert float(jnp.max(jnp.linalg.norm(out.contacts.friction, axis=-1))) == 0.0
+
+
+def test_fuzz_random_scenes_stay_finite_bounded_and_outside_geoms():
+    results = val.fuzz(count=50, frames=600, n=6, config=xpbd.SolverConfig(substeps=20))
+    for r in results:
+        assert r.passed, r.row()
+
+
+def test_vmap_over_scenes_equals_a_loop_and_same_key_same_bits():
+    # float64: contact dynamics amplify the float32 rounding differences between batched and
+    # single-scene kernels, which would hide a real batching bug behind a loose tolerance.
+    with jax.enable_x64(True):
+        model = _to64(val.fuzz_cloth(5))
+        config = xpbd.SolverConfig(substeps=8)
+        frames = 30
+        keys = jax.random.split(jax.random.PRNGKey(1), 16)
+
+        def one(key):
+            colliders, x0, path = val.random_scene(key, model, frames, config.frame_dt)
+            state = xpbd.init_state(model, path[0], x=x0)
+            return xpbd.rollout(model, colliders, state, path, config=config)
+
+        batched = jax.jit(jax.vmap(one))
+        final_b, out_b = batched(keys)
+        assert out_b.x.dtype == jnp.float64 and bool(jnp.any(out_b.contacts.touching))
+        single = jax.jit(one)
+        for i in range(16):
+            final_i, out_i = single(keys[i])
+            np.testing.assert_allclose(out_b.x[i], out_i.x, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(out_b.contacts.force[i], out_i.contacts.force, rtol=1e-7, atol=1e-9)
+        again_final, again = batched(keys)
+        assert jnp.array_equal(again.x, out_b.x)
+        assert jnp.array_equal(again.contacts.force, out_b.contacts.force)
+
+
+def test_a_blown_up_scene_is_frozen_and_the_others_are_untouched():
+    model = val.flat_cloth(6, 0.2, 0.5)
+    colliders = val.colliders_of([(GeomType.PLANE, (0, 0, 0), (1, 1, 1))])
+    config = xpbd.SolverConfig(substeps=8)
+    frames = 20
+    heights = jnp.array([0.0, 0.05, 0.1, 0.15])
+    x0 = model.rest_positions[None] + heights[:, None, None] * jnp.array([0, 0, 1.0])
+    bad_v = jnp.zeros((4,) + model.rest_positions.shape).at[2, 3].set(jnp.nan)
+
+    def one(x, v):
+        state = xpbd.init_state(model, jnp.zeros(3), x=x).replace(v=v)
+        return xpbd.rollout(model, colliders, state, jnp.zeros((frames, 3)), config=config)
+
+    run = jax.jit(jax.vmap(one))
+    clean_final, clean = run(x0, jnp.zeros_like(bad_v))
+    final, out = run(x0, bad_v)
+    assert bool(final.blown_up[2]) and int(final.blowup_frame[2]) == 0
+    assert not bool(jnp.any(final.blown_up[jnp.array([0, 1, 3])]))
+    assert not bool(jnp.any(out.contacts.valid[2]))
+    assert bool(jnp.all(jnp.isfinite(out.x[2])))  # frozen at its last good state
+    assert bool(jnp.all(out.contacts.force[2] == 0))
+    for i in (0, 1, 3):
+        assert jnp.array_equal(out.x[i], clean.x[i])
+        assert jnp.array_equal(out.contacts.force[i], clean.contacts.force[i])
+
+
+def test_empty_cloth_is_a_no_op():
+    model = cloth_lib.empty_cloth(16)
+    colliders = val.colliders_of([(GeomType.PLANE, (0, 0, 0), (1, 1, 1))])
+    state = xpbd.init_state(model, jnp.zeros(3))
+    final, out = xpbd.rollout(model, colliders, state, jnp.zeros((3, 3)), config=xpbd.SolverConfig(substeps=4))
+    assert jnp.array_equal(final.x, state.x)
+    assert not bool(jnp.any(out.contacts.touching)) and bool(jnp.all(out.contacts.valid))
+
+
+def test_coincident_particles_give_finite_values_and_gradients():
+    """All particles at one point: zero-length edges and degenerate triangles (safe math)."""
+    model = val.flat_cloth(3, 0.1, 0.0)
+    config = xpbd.SolverConfig(substeps=4)
+
+    def loss(offset):
+        x = jnp.zeros_like(model.rest_positions) + offset
+        state = xpbd.init_state(model, jnp.zeros(3), x=x)
+        final, _ = xpbd.step(model, None, state, jnp.zeros(3), config=config)
+        return jnp.sum(final.x**2)
+
+    value, grad = jax.value_and_grad(loss)(jnp.array([0.1, 0.2, 0.3]))
+    assert np.isfinite(float(value)) and bool(jnp.all(jnp.isfinite(grad)))
+
+
+def test_gradients_of_a_smooth_rollout_match_central_differences():
+    with jax.enable_x64(True):
+        model, grip = val.hanging_cloth(4, 0.1, 0.5, stretch_modulus_n_m=20.0)
+        model = _to64(model)
+        config = xpbd.SolverConfig(substeps=6, damping=0.0)
+        frames = 5
+        base_path = jnp.tile(jnp.asarray(grip, jnp.float64), (frames, 1))
+        weights = jax.random.normal(jax.random.PRNGKey(0), model.rest_positions.shape, jnp.float64)
+
+        def loss(path_delta, compliance_scale):
+            m = model.replace(stretch=model.stretch.replace(compliance=model.stretch.compliance * compliance_scale))
+            state = xpbd.init_state(m, base_path[0], x=m.rest_positions)
+            final, _ = xpbd.rollout(m, None, state, base_path + path_delta, config=config)
+            return jnp.sum(weights * final.x)
+
+        delta = 0.01 * jax.random.normal(jax.random.PRNGKey(1), base_path.shape, jnp.float64)
+        scale = jnp.float64(1.0)
+        g_path, g_scale = jax.jit(jax.grad(loss, argnums=(0, 1)))(delta, scale)
+        eps = 1e-6
+        f = jax.jit(loss)
+        for i, j in [(0, 0), (2, 2), (4, 1), (4, 2)]:
+            e = jnp.zeros_like(delta).at[i, j].set(eps)
+            fd = (f(delta + e, scale) - f(delta - e, scale)) / (2 * eps)
+            assert abs(float(g_path[i, j]) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-9
+        fd_scale = (f(delta, scale + eps) - f(delta, scale - eps)) / (2 * eps)
+        assert abs(float(g_scale) - float(fd_scale)) <= 1e-3 * abs(float(fd_scale))
+        assert abs(float(fd_scale)) > 1e-6  # the compliance really matters here
+
+
+def test_gradients_through_contact_are_finite():
+    model = val.flat_cloth(6, 0.3, 0.47)
+    config = xpbd.SolverConfig(substeps=8, remat_frames=True)
+
+    def loss(centre, radius):
+        colliders = val.colliders_of([(GeomType.SPHERE, (0, 0, 0), (0.15, 0, 0))])
+        colliders = colliders.replace(pos=centre[None], size=jnp.array([[radius, 0.0, 0.0]]))
+        state = xpbd.init_state(model, jnp.zeros(3))
+        _, out = xpbd.rollout(model, colliders, state, jnp.zeros((20, 3)), config=config)
+        return jnp.sum(out.contacts.force) + jnp.sum(out.x[-1] ** 2)
+
+    g = jax.grad(loss, argnums=(0, 1))(jnp.array([0.0, 0.0, 0.3]), jnp.float32(0.15))
+    assert all(bool(jnp.all(jnp.isfinite(a))) for a in g)
+    assert float(jnp.abs(g[1])) > 0  # the radius does reach the loss
+
+
+def test_config_validation_names_every_bad_field():
+    with pytest.raises(ValueError) as err:
+        xpbd.SolverConfig(frame_dt=-1.0, substeps=0, method="newton")
+    text = str(err.value)
+    assert "frame_dt" in text and "substeps" in text and "method" in text

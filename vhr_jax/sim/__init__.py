@@ -1,0 +1,1 @@
+"""Differentiable XPBD cloth simulation against an MJX rigid world."""

@@ -1,0 +1,293 @@
+"""Fixed-capacity particle neighbour lists (cell grid + spatial hash) for cloth self-collision.
+
+Shape glossary: P particles (padded; ``mask`` marks the real ones), K neighbour ``capacity``,
+C ``cell_capacity`` (particles read per hash bucket), T ``table_size`` (hash buckets).
+
+In the style of jax-md's neighbour lists: every shape is fixed by the static arguments, and
+nothing is truncated silently; ``NeighborList.overflow`` says when a list or a bucket was cut,
+and ``count`` / ``max_cell_count`` say by how much, so the caller can grow the capacities
+(recompiling) and rebuild. :func:`check_overflow` is the host-side check.
+
+A list is meant to be built once per frame and reused over that frame's substeps, so build it
+with ``radius`` = contact distance + a skin margin that covers the motion within a frame.
+
+Construction (:func:`neighbor_list`):
+  1. Cells of edge ``radius * (1 + CELL_PAD)`` (so that any pair closer than ``radius`` lies in
+     adjacent cells even after float rounding); integer cell coordinates, taken relative to the
+     smallest valid corner so that they stay small.
+  2. Each cell is hashed into one of T buckets; masked particles go to an extra bucket T that
+     is never read. A collision only puts more particles into a bucket (extra candidates that
+     the distance test rejects), never loses any.
+  3. Particles are sorted by bucket and bucket starts found with ``searchsorted``.
+  4. A per-particle kernel (lifted with ``vmap``) reads the first C particles of each of its 27
+     neighbour cells' buckets, dropping repeated buckets (27 cells may hash to one bucket),
+     keeps those within ``radius`` (and not excluded at rest), and compacts the K smallest
+     indices, in increasing order, padded with the sentinel P.
+
+Cost per particle: 27 * C candidate reads and a sort of those 27 * C keys; memory
+O(P * 27 * C) int32 at peak (vmap materialises the candidates of all particles at once), so
+the time grows linearly in C: keep C near the real occupancy (``max_cell_count``). Measured on
+one H100 (jit + vmap, K = 32, C = 8, T = 2 P, a wavy noisy sheet): 256 scenes x 2500 particles
+in 7.3 ms, 64 x 5000 in 3.7 ms (C = 16 doubles both); the brute-force path took 93 ms / 144 ms.
+
+Distances are compared squared (``d^2 < radius^2``): no square root, hence no norm to guard.
+The outputs are integers; positions go through ``stop_gradient``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+#: Relative enlargement of the cell edge over ``radius`` [-]. It absorbs the rounding of
+#: ``x / cell`` (relative error ~1e-7 per cell coordinate, with coordinates taken from the
+#: cloud's corner), so a pair with ``|x_i - x_j| < radius`` never lands two cells apart.
+CELL_PAD = 1e-3
+
+#: The 27 integer cell offsets {-1, 0, 1}^3, (27, 3).
+_OFFSETS = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), -1).reshape(-1, 3)
+
+#: Large primes of the classic spatial hash (Teschner et al. 2003), as uint32.
+_PRIMES = np.array([73856093, 19349663, 83492791], dtype=np.uint32)
+
+
+@struct.dataclass
+class NeighborList:
+    """Neighbours of every particle, at most K each.
+
+    Under ``vmap`` over scenes every field gains a leading batch axis.
+
+    Attributes:
+      idx: (P, K) int32 neighbour indices, in increasing order, padded with the sentinel P
+        (so ``x_padded = concat([x, far_point])`` can be gathered without a mask). When a
+        particle has more than K neighbours, the K kept are those of smallest index.
+      count: (P,) int32 true number of neighbours within ``radius`` (may exceed K); 0 for
+        masked particles. Exact unless ``cell_overflow`` (then a lower bound).
+      overflow: () bool, some particle had more than K neighbours or some bucket more than C
+        particles: the list is incomplete, rebuild with larger capacities.
+      cell_overflow: () bool, some hash bucket held more than C particles (C too small, or
+        ``table_size`` too small so that many cells collide).
+      max_cell_count: () int32 largest bucket occupancy (0 for the brute-force path).
+    """
+
+    idx: jax.Array
+    count: jax.Array
+    overflow: jax.Array
+    cell_overflow: jax.Array
+    max_cell_count: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.idx.shape[-1]
+
+    @property
+    def neighbor_mask(self) -> jax.Array:
+        """(P, K) bool, which slots of ``idx`` hold a real neighbour."""
+        return self.idx < self.idx.shape[-2]
+
+
+def _first_k(key: jax.Array, k: int, sentinel: int) -> jax.Array:
+    """The k smallest entries of an int32 vector, ascending; unused slots hold ``sentinel``.
+
+    A plain sort of the row: on an H100 it timed the same as ``lax.top_k`` and as a
+    threshold-search + compaction (the candidate gathers dominate), and on CPU it beat
+    ``lax.top_k`` by up to 4x.
+    """
+    n = key.shape[-1]
+    if k > n:
+        key = jnp.concatenate([key, jnp.full((k - n,), sentinel, key.dtype)])
+    return jnp.sort(key)[:k]
+
+
+def _excluded(rest_i, rest_j, exclusion_radius):
+    """Whether candidate pairs are mesh neighbours at rest (closer than ``exclusion_radius``)."""
+    d = rest_j - rest_i
+    return jnp.sum(d * d, axis=-1) < exclusion_radius * exclusion_radius
+
+
+def _cell_hash(cell: jax.Array, table_size: int) -> jax.Array:
+    """Bucket in [0, table_size) of integer cell coordinates (..., 3), int32."""
+    c = cell.astype(jnp.uint32) * _PRIMES
+    h = c[..., 0] ^ c[..., 1] ^ c[..., 2]
+    return (h % np.uint32(table_size)).astype(jnp.int32)
+
+
+def _check_args(x, mask, capacity, rest_positions):
+    if x.ndim != 2 or x.shape[-1] != 3:
+        raise ValueError(f"x must be (P, 3), got {x.shape}")
+    if mask.shape != x.shape[:1]:
+        raise ValueError(f"mask must be ({x.shape[0]},), got {mask.shape}")
+    if capacity < 1:
+        raise ValueError(f"capacity must be >= 1, got {capacity}")
+    if rest_positions is not None and rest_positions.shape != x.shape:
+        raise ValueError(f"rest_positions must be {x.shape}, got {rest_positions.shape}")
+
+
+@functools.partial(jax.jit, static_argnames=("capacity", "cell_capacity", "table_size"))
+def neighbor_list(
+    x: jax.Array,
+    mask: jax.Array,
+    *,
+    radius,
+    capacity: int,
+    cell_capacity: int,
+    table_size: int,
+    rest_positions: jax.Array | None = None,
+    exclusion_radius=0.0,
+) -> NeighborList:
+    """Neighbour lists of all particles from a hashed cell grid.
+
+    Pairs (i, j), i != j, both valid, with ``|x_i - x_j| < radius`` and (when ``rest_positions``
+    is given) ``|rest_i - rest_j| >= exclusion_radius``; listed in both directions.
+
+    Static (changing them recompiles): ``capacity``, ``cell_capacity``, ``table_size``, the
+    shapes, and whether ``rest_positions`` is given. Dynamic (may be traced, batched under
+    vmap): ``x``, ``mask``, ``radius`` (the cell edge follows it, so the grid is rebuilt from
+    it each call), ``rest_positions``, ``exclusion_radius``.
+
+    Args:
+      x: (P, 3) positions [m].
+      mask: (P,) bool, valid particles; the others never appear as query or neighbour and
+        their positions are ignored (may be anything, NaN included).
+      radius: neighbour distance [m], > 0.
+      capacity: K, neighbours stored per particle.
+      cell_capacity: C, particles read per hash bucket; a bucket with more sets the overflow.
+        A flat sheet of spacing h has about (radius / h)^2 particles per cell per layer.
+      table_size: T, number of hash buckets; about 2 P (a power of two or not) keeps
+        collisions rare. Collisions never lose neighbours but fill buckets (C).
+      rest_positions: optional (P, 3) rest positions [m] for the exclusion test.
+      exclusion_radius: pairs closer than this at rest are dropped [m]; ignored without
+        ``rest_positions``.
+
+    Returns:
+      the :class:`NeighborList`.
+    """
+    _check_args(x, mask, capacity, rest_positions)
+    if cell_capacity < 1 or table_size < 1:
+        raise ValueError(
+            f"cell_capacity and table_size must be >= 1, got {cell_capacity}, {table_size}"
+        )
+    n = x.shape[0]
+    mask = mask.astype(bool)
+    x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0)
+    radius = jnp.asarray(radius, x.dtype)
+    r2 = radius * radius
+
+    # Integer cells relative to the cloud's smallest valid corner (keeps x / cell small).
+    corner = jnp.min(jnp.where(mask[:, None], x, jnp.inf), axis=0)
+    corner = jnp.where(jnp.isfinite(corner), corner, 0.0)
+    inv_cell = 1.0 / (radius * (1.0 + CELL_PAD))
+    cell = jnp.floor((x - corner) * inv_cell).astype(jnp.int32)  # (P, 3)
+    bucket = jnp.where(mask, _cell_hash(cell, table_size), table_size)  # masked -> bucket T
+
+    # Sort by bucket (stable, for reproducible slots; the final per-particle sort alone fixes
+    # the output order).
+    sorted_bucket, order = jax.lax.sort(
+        (bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True
+    )
+    start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
+    start = start.astype(jnp.int32)
+    occupancy = start[1:] - start[:-1]  # (T,) particles per bucket (masked bucket excluded)
+    x_sorted = x[order]
+    if rest_positions is not None:
+        rest_positions = jax.lax.stop_gradient(rest_positions)
+    rest_sorted = None if rest_positions is None else rest_positions[order]
+
+    offsets = jnp.asarray(_OFFSETS, jnp.int32)
+    slot = jnp.arange(cell_capacity, dtype=jnp.int32)
+    earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)  # earlier[o, p]: p < o
+
+    def kernel(i, xi, cell_i, valid_i, rest_i):
+        """Neighbours of one particle: (K,) indices and the true count."""
+        b = _cell_hash(cell_i + offsets, table_size)  # (27,)
+        repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # bucket seen before
+        s = start[b][:, None] + slot  # (27, C) sorted slots
+        read = (slot < occupancy[b][:, None]) & ~repeated[:, None]
+        s = jnp.minimum(s, max(n - 1, 0)).reshape(-1)
+        j = order[s]
+        d = x_sorted[s] - xi
+        hit = read.reshape(-1) & (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i
+        if rest_sorted is not None:
+            hit = hit & ~_excluded(rest_i, rest_sorted[s], exclusion_radius)
+        count = jnp.sum(hit, dtype=jnp.int32)
+        return _first_k(jnp.where(hit, j, n), capacity, n), count
+
+    rest_q = jnp.zeros_like(x) if rest_positions is None else rest_positions
+    idx, count = jax.vmap(kernel)(jnp.arange(n, dtype=jnp.int32), x, cell, mask, rest_q)
+    max_cell_count = jnp.max(occupancy)
+    cell_overflow = max_cell_count > cell_capacity
+    overflow = jnp.any(count > capacity) | cell_overflow
+    return NeighborList(
+        idx=idx,
+        count=count,
+        overflow=overflow,
+        cell_overflow=cell_overflow,
+        max_cell_count=max_cell_count.astype(jnp.int32),
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("capacity",))
+def neighbor_list_brute_force(
+    x: jax.Array,
+    mask: jax.Array,
+    radius,
+    capacity: int,
+    rest_positions: jax.Array | None = None,
+    exclusion_radius=0.0,
+) -> NeighborList:
+    """Same result as :func:`neighbor_list` by testing all P^2 pairs; for small P (a few hundred).
+
+    Static: ``capacity``, shapes, whether ``rest_positions`` is given. Memory O(P^2).
+    ``cell_overflow`` is always False and ``max_cell_count`` 0.
+    """
+    _check_args(x, mask, capacity, rest_positions)
+    n = x.shape[0]
+    mask = mask.astype(bool)
+    x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0)
+    radius = jnp.asarray(radius, x.dtype)
+    r2 = radius * radius
+    j = jnp.arange(n, dtype=jnp.int32)
+
+    def kernel(i, xi, valid_i, rest_i):
+        d = x - xi
+        hit = (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i & mask
+        if rest_positions is not None:
+            hit = hit & ~_excluded(rest_i, rest_positions, exclusion_radius)
+        return _first_k(jnp.where(hit, j, n), capacity, n), jnp.sum(hit, dtype=jnp.int32)
+
+    rest_q = jnp.zeros_like(x) if rest_positions is None else rest_positions
+    idx, count = jax.vmap(kernel)(j, x, mask, rest_q)
+    return NeighborList(
+        idx=idx,
+        count=count,
+        overflow=jnp.any(count > capacity),
+        cell_overflow=jnp.zeros((), bool),
+        max_cell_count=jnp.zeros((), jnp.int32),
+    )
+
+
+def check_overflow(nl: NeighborList, capacity: int) -> None:
+    """Host check: raise ``ValueError`` if the list (or any list of a batch) was truncated.
+
+    The message names the largest neighbour count against ``capacity`` and, when a bucket
+    overflowed, the largest bucket occupancy. Forces a device-to-host transfer; call it
+    outside jit (e.g. once per frame or per rollout).
+    """
+    overflow = bool(np.any(np.asarray(nl.overflow)))
+    if not overflow:
+        return
+    max_count = int(np.max(np.asarray(nl.count))) if np.size(nl.count) else 0
+    msg = f"neighbour list overflow: largest neighbour count {max_count} > capacity {capacity}"
+    if max_count <= capacity:
+        msg = f"neighbour list overflow: largest neighbour count {max_count} (capacity {capacity})"
+    if bool(np.any(np.asarray(nl.cell_overflow))):
+        max_cell = int(np.max(np.asarray(nl.max_cell_count)))
+        msg += (
+            f"; a hash bucket held {max_cell} particles > cell_capacity (raise cell_capacity "
+            "or table_size; counts may then be underestimated)"
+        )
+    raise ValueError(msg)

@@ -1,0 +1,513 @@
+"""XPBD cloth solver: substepped projection of cloth, grasp and contact constraints, with forces.
+
+Shape glossary: B scenes, T frames, P particles, C constraints, A anchors, G geoms.
+
+The scheme is extended position-based dynamics (Macklin, Mueller, Chentanez 2016) with many
+substeps and few iterations (Macklin et al. 2019, "Small steps in physics simulation"). Each
+substep of length h:
+
+1. v += h g;  dx = h v                                   (explicit prediction)
+2. per iteration: cloth constraints (stretch, shear, bend), self-collision, grasp anchors,
+   contacts with the rigid world (normal, then position-based Coulomb friction)
+3. v = dx / h, then linear damping;  x += dx.
+
+The solver works on the substep displacement dx rather than on positions (see ``_project``):
+in float32, x_new - x_old on metre-sized coordinates loses a few percent of a micrometre-sized
+substep motion, and with it a few percent of every force.
+
+The Lagrange multiplier of every constraint is reset each substep and accumulated over its
+iterations, so lambda / h^2 is the constraint force. A frame reports each particle's contact
+normal force as the average of lambda_n / h^2 over its substeps, which is what the paper takes
+as the ground-truth label (their FleX solver is PBD; ours is XPBD so the force is well defined).
+
+Parallel projection of the cloth constraints, a static choice:
+- ``"gauss_seidel"``: constraints are coloured so that no two of one colour share a particle;
+  colours are solved one after another, each colour in parallel (converges like Gauss-Seidel).
+- ``"jacobi"``: every constraint is projected from the same positions and the corrections are
+  summed. Each constraint's step is scaled by relaxation / (largest constraint count of its
+  particles). This is FleX's constraint averaging (Macklin et al. 2014) moved from particles to
+  constraints, which keeps it stable and, unlike per-particle averaging, conserves momentum,
+  so the contact and grasp forces still balance gravity at rest.
+
+Contacts: each particle collides with its closest geom, c(x) = phi(x) - d >= 0 with separation
+d (5 mm in the paper), as an accumulated inequality multiplier lambda_n >= 0 (zero compliance).
+Friction is position based: the tangential slip of the substep is cancelled while the
+accumulated tangential multiplier stays within mu_s lambda_n (sticking), else clamped to
+mu_k lambda_n (sliding). The rigid world is static, as in the paper.
+
+Static (recompiles) vs dynamic: everything in ``SolverConfig`` is static; cloth, colliders,
+state and gripper paths are arrays (batched with vmap, differentiable with grad).
+
+Limitations: rigid geoms do not move during a rollout and receive no reaction; self-collision
+has no friction; one geom (the closest) per particle per substep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from vhr_jax import safe
+from vhr_jax.sim import colliders as colliders_lib
+from vhr_jax.sim import neighbors as neighbors_lib
+from vhr_jax.sim.cloth import ClothModel, ConstraintSet, dihedral_angle
+
+#: Standard gravity [m/s^2].
+STANDARD_GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """Static solver settings (hashable: a change recompiles).
+
+    Attributes:
+      frame_dt: frame length [s]; one frame is one observation / label.
+      substeps: substeps per frame.
+      iterations: constraint iterations per substep.
+      method: 'gauss_seidel' (coloured) or 'jacobi' (constraint-scaled).
+      relaxation: over-relaxation factor of the Jacobi step [-].
+      gravity: (3,) gravitational acceleration [m/s^2].
+      damping: linear velocity damping rate [1/s].
+      contact_distance: separation d kept between a particle and a geom surface [m].
+      kinetic_friction_ratio: mu_k / mu_s; mu_s is the geom's friction coefficient.
+      self_collision: particle-particle repulsion within the cloth.
+      self_collision_distance: smallest distance between two cloth particles [m].
+      self_collision_exclusion: pairs closer than this at rest never collide [m].
+      self_collision_margin: the neighbour list is built once per frame with radius
+        distance + margin, so a pair may close in by up to the margin within a frame [m].
+      neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
+      blowup_speed: a particle faster than this marks the scene as blown up [m/s].
+      remat_frames: recompute each frame in the backward pass (memory ~ T, not T x substeps).
+    """
+
+    frame_dt: float = 1.0 / 60.0
+    substeps: int = 40
+    iterations: int = 1
+    method: Literal["gauss_seidel", "jacobi"] = "gauss_seidel"
+    relaxation: float = 1.0
+    gravity: tuple[float, float, float] = (0.0, 0.0, -STANDARD_GRAVITY)
+    damping: float = 0.5
+    contact_distance: float = 0.005
+    kinetic_friction_ratio: float = 0.8
+    self_collision: bool = False
+    self_collision_distance: float = 0.0125
+    self_collision_exclusion: float = 0.03
+    self_collision_margin: float = 0.01
+    neighbor_capacity: int = 16
+    cell_capacity: int = 16
+    hash_table_size: int = 4096
+    blowup_speed: float = 50.0
+    remat_frames: bool = False
+
+    def __post_init__(self):
+        errors = []
+        if not self.frame_dt > 0:
+            errors.append(f"frame_dt must be > 0 s, got {self.frame_dt}")
+        if self.frame_dt > 0.1:
+            errors.append(f"frame_dt = {self.frame_dt} s is implausibly long (unit mistake?)")
+        if self.substeps < 1 or self.iterations < 1:
+            errors.append(f"substeps and iterations must be >= 1, got {self.substeps}, {self.iterations}")
+        if self.method not in ("gauss_seidel", "jacobi"):
+            errors.append(f"method must be 'gauss_seidel' or 'jacobi', got {self.method!r}")
+        if not 0 < self.relaxation < 2:
+            errors.append(f"relaxation must be in (0, 2), got {self.relaxation}")
+        if self.damping < 0:
+            errors.append(f"damping must be >= 0 1/s, got {self.damping}")
+        if not 0 <= self.contact_distance < 0.1:
+            errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
+        if not 0 <= self.kinetic_friction_ratio <= 1:
+            errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
+        if len(self.gravity) != 3:
+            errors.append(f"gravity must have 3 components, got {self.gravity}")
+        if errors:
+            raise ValueError("invalid SolverConfig: " + "; ".join(errors))
+
+    @property
+    def h(self) -> float:
+        """Substep length [s]."""
+        return self.frame_dt / self.substeps
+
+
+@struct.dataclass
+class ClothState:
+    """Changing state of one cloth.
+
+    Attributes:
+      x: (P, 3) positions [m]; v: (P, 3) velocities [m/s].
+      gripper: (3,) gripper point at the end of the last frame [m].
+      frame: () int32 frames simulated.
+      blown_up: () bool, the scene failed its health check and is frozen since.
+      blowup_frame: () int32 frame of the failure, -1 if none.
+    """
+
+    x: jax.Array
+    v: jax.Array
+    gripper: jax.Array
+    frame: jax.Array
+    blown_up: jax.Array
+    blowup_frame: jax.Array
+
+
+@struct.dataclass
+class Contacts:
+    """What one frame reports (forces are averages over the frame's substeps).
+
+    Attributes:
+      touching: (P,) bool, the particle pressed on a geom in some substep.
+      point: (P, 3) contact point on the geom surface [m] (last substep in contact).
+      normal: (P, 3) outward surface normal at that point.
+      force: (P,) normal force magnitude on the particle, mean lambda_n / h^2 [N].
+      friction: (P, 3) friction force on the particle [N].
+      geom: (P,) int32 index of the geom touched (-1 if none).
+      anchor_force: (3,) total force of the grasp anchors on the cloth [N] (the gripper feels
+        minus this).
+      valid: () bool, False when the scene is blown up (its labels must not be used).
+    """
+
+    touching: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    force: jax.Array
+    friction: jax.Array
+    geom: jax.Array
+    anchor_force: jax.Array
+    valid: jax.Array
+
+
+def init_state(model: ClothModel, gripper: jax.Array, x: jax.Array | None = None) -> ClothState:
+    """Cloth at rest at `x` (default: the rest shape) with the gripper at `gripper` [m]."""
+    x = model.rest_positions if x is None else x
+    return ClothState(
+        x=jnp.asarray(x, jnp.float32) if x.dtype != jnp.float64 else x,
+        v=jnp.zeros_like(x),
+        gripper=jnp.asarray(gripper, x.dtype),
+        frame=jnp.zeros((), jnp.int32),
+        blown_up=jnp.zeros((), bool),
+        blowup_frame=jnp.full((), -1, jnp.int32),
+    )
+
+
+# --- constraint functions: one constraint, its particles' positions -> scalar -----------------
+
+
+def _stretch_c(xs, rest, aux):
+    del aux
+    return safe.safe_norm(xs[1] - xs[0]) - rest
+
+
+def _shear_c(xs, rest, aux):
+    deformed = jnp.stack([xs[1] - xs[0], xs[2] - xs[0]], axis=1)  # (3, 2)
+    f = deformed @ aux  # deformation gradient (3, 2), columns f1, f2
+    f1, f2 = f[:, 0], f[:, 1]
+    return safe.safe_div(jnp.dot(f1, f2), safe.safe_norm(f1) * safe.safe_norm(f2)) - rest
+
+
+def _bend_c(xs, rest, aux):
+    del aux
+    d = dihedral_angle(xs[0], xs[1], xs[2], xs[3]) - rest
+    # Wrap into (-pi, pi] so a fold through +-pi does not read as a full turn.
+    return safe.safe_atan2(jnp.sin(d), jnp.cos(d))
+
+
+_CONSTRAINT_FNS = {"stretch": _stretch_c, "shear": _shear_c, "bend": _bend_c}
+
+
+def _project(c_fn, cs: ConstraintSet, rows, x0, dx, w, lam, alpha_scale, step_scale):
+    """XPBD step of constraint rows `rows` at positions x0 + dx.
+
+    Constraints are translation invariant, so each is evaluated in coordinates relative to its
+    first particle: (x0_i - x0_first) + (dx_i - dx_first). Differences of nearby float32 values
+    are exact, which keeps corrections of a few micrometres accurate on coordinates of metres.
+
+    Returns the per-particle corrections (R, arity, 3), the particle indices (R, arity) and the
+    multiplier increments (R,). alpha_scale = 1 / h^2 turns compliance into alpha_tilde.
+    """
+    idx = cs.idx[rows]
+    xs = (x0[idx] - x0[idx[:, :1]]) + (dx[idx] - dx[idx[:, :1]])
+    ws = w[idx]
+    c, grad_c = jax.vmap(jax.value_and_grad(c_fn))(xs, cs.rest[rows], cs.aux[rows])
+    alpha_tilde = cs.compliance[rows] * alpha_scale
+    denom = jnp.sum(ws * jnp.sum(grad_c * grad_c, axis=-1), axis=-1) + alpha_tilde
+    dlam = safe.safe_div(-c - alpha_tilde * lam[rows], denom)
+    dlam = jnp.where(cs.mask[rows], dlam, 0.0) * step_scale
+    corr = ws[..., None] * grad_c * dlam[:, None, None]
+    return corr, idx, dlam
+
+
+def _sets(model: ClothModel):
+    return (("stretch", model.stretch), ("shear", model.shear), ("bend", model.bend))
+
+
+def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale):
+    new_lams = {}
+    for name, cs in _sets(model):
+        c_fn = _CONSTRAINT_FNS[name]
+        count = cs.count
+
+        def color_step(carry, rows, c_fn=c_fn, cs=cs, count=count):
+            dx, lam = carry
+            valid = rows < count
+            rows_c = jnp.where(valid, rows, 0)
+            corr, idx, dlam = _project(
+                c_fn, cs, rows_c, x0, dx, w, lam, alpha_scale, valid.astype(dx.dtype)
+            )
+            # Rows of one colour share no particle: the scatter has no conflicts.
+            dx = dx.at[idx].add(corr)
+            lam = lam.at[rows].add(dlam, mode="drop")
+            return (dx, lam), None
+
+        (dx, lam), _ = jax.lax.scan(color_step, (dx, lams[name]), cs.colors)
+        new_lams[name] = lam
+    return dx, new_lams
+
+
+def _constraint_counts(model: ClothModel) -> jax.Array:
+    counts = jnp.zeros(model.particle_count, jnp.float32)
+    for _, cs in _sets(model):
+        ones = jnp.broadcast_to(cs.mask[:, None], cs.idx.shape).astype(jnp.float32)
+        counts = counts.at[cs.idx].add(ones)
+    return counts
+
+
+def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
+    total = jnp.zeros_like(dx)
+    new_lams = {}
+    for name, cs in _sets(model):
+        rows = jnp.arange(cs.count)
+        scale = relaxation / jnp.maximum(jnp.max(counts[cs.idx], axis=1), 1.0)
+        corr, idx, dlam = _project(
+            _CONSTRAINT_FNS[name], cs, rows, x0, dx, w, lams[name], alpha_scale, scale
+        )
+        total = total.at[idx].add(corr)
+        new_lams[name] = lams[name] + dlam
+    return dx + total, new_lams
+
+
+def _solve_self_collision(x0, dx, w, nl, distance):
+    """Push apart particle pairs closer than `distance` (Jacobi, pair-scaled, momentum conserving)."""
+    p = x0.shape[0]
+    j = nl.idx
+    valid = j < p
+    jc = jnp.where(valid, j, 0)
+    d = (x0[:, None, :] - x0[jc]) + (dx[:, None, :] - dx[jc])  # (P, K, 3)
+    dist = safe.safe_norm(d)
+    c = dist - distance
+    active = valid & (c < 0)
+    n_active = jnp.sum(active, axis=1).astype(x.dtype)
+    scale = 1.0 / jnp.maximum(jnp.maximum(n_active[:, None], n_active[jc]), 1.0)
+    wi = w[:, None]
+    wj = w[jc]
+    wsum = wi + wj
+    # Particle i moves by its share w_i / (w_i + w_j) of the gap; pair (j, i) moves j.
+    step = jnp.where(active, safe.safe_div(-c * wi, wsum) * scale, 0.0)
+    n = safe.safe_normalize(d)
+    return dx + jnp.sum(step[..., None] * n, axis=1)
+
+
+def _contact_geometry(colliders, x0, dx):
+    """Closest geom of each particle at x0 + dx, phi corrected for the rounding of x0 + dx."""
+    p = x0 + dx
+    phi, normal, geom = jax.vmap(lambda q: colliders_lib.closest_geom(colliders, q))(p)
+    # (x0 - p) + dx is what float32 lost in forming p; exact for nearby values.
+    phi = phi + jnp.sum(normal * ((x0 - p) + dx), axis=-1)
+    return phi, normal, geom.astype(jnp.int32)
+
+
+def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState, gripper_target):
+    """One frame: `config.substeps` substeps moving the gripper linearly to `gripper_target`."""
+    h = config.h
+    alpha_scale = 1.0 / (h * h)
+    w = model.inv_mass
+    mask = model.mask
+    dtype = state.x.dtype
+    gravity = jnp.asarray(config.gravity, dtype)
+    damp = jnp.exp(-config.damping * h).astype(dtype)
+    has_geoms = colliders is not None and colliders.geom_count > 0
+    if has_geoms:
+        mu_s_geom = colliders.friction
+        mu_k_geom = colliders.friction * config.kinetic_friction_ratio
+    counts = _constraint_counts(model) if config.method == "jacobi" else None
+    nl = None
+    if config.self_collision:
+        nl = neighbors_lib.neighbor_list(
+            state.x,
+            mask,
+            radius=config.self_collision_distance + config.self_collision_margin,
+            capacity=config.neighbor_capacity,
+            cell_capacity=config.cell_capacity,
+            table_size=config.hash_table_size,
+            rest_positions=model.rest_positions,
+            exclusion_radius=config.self_collision_exclusion,
+        )
+    grasp = model.grasp
+    grip0 = state.gripper
+    p = model.particle_count
+    zeros_p = jnp.zeros(p, dtype)
+
+    def substep(carry, s):
+        # Positions stay at the substep start x; the substep works on the displacement dx, small
+        # numbers that float32 holds to far below the micrometre corrections forces come from.
+        x, v, acc = carry
+        with jax.named_scope("predict"):
+            v = v + jnp.where(mask[:, None], h * gravity, 0.0)
+            dx = h * v
+        grip = grip0 + (s + 1.0) / config.substeps * (gripper_target - grip0)
+        lams = {name: jnp.zeros(cs.count, dtype) for name, cs in _sets(model)}
+        lam_a = jnp.zeros(grasp.offset.shape, dtype)
+        lam_n = zeros_p
+        lam_t = jnp.zeros_like(x)
+        phi = normal = geom = surface = None
+        for _ in range(config.iterations):
+            with jax.named_scope("cloth_constraints"):
+                if config.method == "gauss_seidel":
+                    dx, lams = _solve_gauss_seidel(model, x, dx, w, lams, alpha_scale)
+                else:
+                    dx, lams = _solve_jacobi(
+                        model, x, dx, w, lams, alpha_scale, config.relaxation, counts
+                    )
+            if nl is not None:
+                with jax.named_scope("self_collision"):
+                    dx = _solve_self_collision(x, dx, w, nl, config.self_collision_distance)
+            with jax.named_scope("grasp"):
+                # Rigid anchor: C = x_p - target (vector), zero compliance.
+                wp = w[grasp.particle][:, None]
+                c = (x[grasp.particle] - (grip[None] + grasp.offset)) + dx[grasp.particle]
+                dlam = jnp.where(grasp.mask[:, None] & (wp > 0), safe.safe_div(-c, wp), 0.0)
+                lam_a = lam_a + dlam
+                dx = dx.at[grasp.particle].add(wp * dlam)
+            if has_geoms:
+                with jax.named_scope("contacts"):
+                    phi, normal, geom = _contact_geometry(colliders, x, dx)
+                    surface = (x + dx) - phi[:, None] * normal
+                    c = phi - config.contact_distance
+                    can = mask & (w > 0)
+                    lam_new = jnp.where(can, jnp.maximum(lam_n + safe.safe_div(-c, w), 0.0), 0.0)
+                    dlam_n = lam_new - lam_n
+                    lam_n = lam_new
+                    dx = dx + (w * dlam_n)[:, None] * normal
+                    # Friction on the slip of this substep (the world is static).
+                    slip_t = dx - jnp.sum(dx * normal, -1, keepdims=True) * normal
+                    cand = lam_t - safe.safe_div(slip_t, w[:, None])
+                    cand_norm = safe.safe_norm(cand)
+                    # Strict: with mu_s = 0 nothing sticks, not even a rounding-sized slip.
+                    stick = cand_norm < mu_s_geom[geom] * lam_n
+                    slide = cand * safe.safe_div(mu_k_geom[geom] * lam_n, cand_norm)[:, None]
+                    lam_t_new = jnp.where(
+                        (lam_n > 0)[:, None], jnp.where(stick[:, None], cand, slide), 0.0
+                    )
+                    dx = dx + w[:, None] * (lam_t_new - lam_t)
+                    lam_t = lam_t_new
+        v = dx / h * damp
+        x = x + dx
+        force, friction, anchor, touching, point, nrm, gidx = acc
+        if has_geoms:
+            in_contact = lam_n > 0
+            touching = touching | in_contact
+            point = jnp.where(in_contact[:, None], surface, point)
+            nrm = jnp.where(in_contact[:, None], normal, nrm)
+            gidx = jnp.where(in_contact, geom, gidx)
+        acc = (
+            force + lam_n * alpha_scale,
+            friction + lam_t * alpha_scale,
+            anchor + jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0) * alpha_scale,
+            touching,
+            point,
+            nrm,
+            gidx,
+        )
+        return (x, v, acc), None
+
+    acc0 = (
+        zeros_p,
+        jnp.zeros_like(state.x),
+        jnp.zeros(3, dtype),
+        jnp.zeros(p, bool),
+        jnp.zeros_like(state.x),
+        jnp.zeros_like(state.x),
+        jnp.full(p, -1, jnp.int32),
+    )
+    steps = jnp.arange(config.substeps, dtype=dtype)
+    (x, v, acc), _ = jax.lax.scan(substep, (state.x, state.v, acc0), steps)
+    force, friction, anchor, touching, point, nrm, gidx = acc
+    inv_s = 1.0 / config.substeps
+
+    # Health check: freeze a scene whose particles went non-finite or faster than blowup_speed.
+    speed = jnp.max(jnp.where(mask, safe.safe_norm(v), 0.0))
+    healthy = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(v)) & (speed < config.blowup_speed)
+    ok = healthy & ~state.blown_up
+    new_state = ClothState(
+        x=jnp.where(ok, x, state.x),
+        v=jnp.where(ok, v, state.v),
+        gripper=jnp.where(ok, gripper_target, state.gripper),
+        frame=state.frame + 1,
+        blown_up=~ok,
+        blowup_frame=jnp.where(~ok & ~state.blown_up, state.frame, state.blowup_frame),
+    )
+    contacts = Contacts(
+        touching=touching & ok,
+        point=jnp.where(ok, point, 0.0),
+        normal=jnp.where(ok, nrm, 0.0),
+        force=jnp.where(ok, force * inv_s, 0.0),
+        friction=jnp.where(ok, friction * inv_s, 0.0),
+        geom=jnp.where(ok, gidx, -1),
+        anchor_force=jnp.where(ok, anchor * inv_s, 0.0),
+        valid=ok,
+    )
+    return new_state, contacts
+
+
+def step(model: ClothModel, colliders, state: ClothState, gripper_target: jax.Array, *, config: SolverConfig):
+    """Advance one frame, moving the gripper from ``state.gripper`` to `gripper_target` [m].
+
+    Args:
+      model: the cloth.
+      colliders: the rigid world (``colliders.Colliders``) or None for none.
+      state: the cloth state at the frame start.
+      gripper_target: (3,) gripper point at the frame end [m].
+      config: static solver settings.
+
+    Returns:
+      (new state, Contacts of the frame).
+    """
+    return _frame(model, colliders, config, state, gripper_target)
+
+
+@struct.dataclass
+class Rollout:
+    """Per-frame outputs of a rollout.
+
+    Attributes:
+      x: (T, P, 3) positions at each frame end [m].
+      max_speed: (T,) fastest valid particle at each frame end [m/s].
+      contacts: Contacts with a leading T axis.
+    """
+
+    x: jax.Array
+    max_speed: jax.Array
+    contacts: Contacts
+
+
+def rollout(model: ClothModel, colliders, state: ClothState, gripper_path: jax.Array, *, config: SolverConfig):
+    """Simulate len(gripper_path) frames (``lax.scan``); vmappable over scenes, differentiable.
+
+    Args:
+      gripper_path: (T, 3) gripper point at the end of each frame [m].
+
+    Returns:
+      (final state, Rollout).
+    """
+    frame = functools.partial(_frame, model, colliders, config)
+    if config.remat_frames:
+        frame = jax.checkpoint(frame)
+
+    def body(st, target):
+        st, contacts = frame(st, target)
+        speed = jnp.max(jnp.where(model.mask, safe.safe_norm(st.v), 0.0))
+        return st, Rollout(x=st.x, max_speed=speed, contacts=contacts)
+
+    return jax.lax.scan(body, state, gripper_path)
