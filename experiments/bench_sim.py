@@ -54,7 +54,7 @@ DENSITY_KG_M2 = CLOTH_MASS_KG / CLOTH_SIZE_M**2
 #: H100 SXM (HBM3) peak memory bandwidth [GB/s], the default floor on a GPU.
 H100_SXM_GBS = 3350.0
 #: Default particle x batch budget per combination on CPU (0 = no limit, the GPU default).
-CPU_MAX_PARTICLES = 70_000
+CPU_MAX_PARTICLES = 50_000
 
 
 def log(*args):
@@ -180,7 +180,7 @@ def throughput_row(n, batch, method, args, info):
     }
     row.update(substep_bytes(model, one_col, config, batch, args.model_per_scene))
     bw = args.bandwidth_gbs
-    if bw is None and info["backend"] == "gpu":
+    if bw is None and info["backend"] in ("gpu", "cuda"):
         bw = H100_SXM_GBS
     if bw:
         floor = row["bytes_per_substep"] / (bw * 1e9)
@@ -215,7 +215,7 @@ def run_throughput(args, info):
                 log(f"{n:>4} {row['particles']:>6} {batch:>5} {method:>12} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
-                    f"{'-' if frac is None else f'{frac:.4f}':>10}")
+                    f"{'-' if frac is None else f'{frac:.3g}':>10}")
     if skipped:
         emit({"kind": "skipped", "max_particles": budget,
               "reason": "particles x batch above --max-particles", "combos": skipped, **info})
@@ -337,11 +337,11 @@ def main(argv=None):
                     help="cloth sizes N (N x N particles); default 25,50,100 (accuracy: 32,64)")
     ap.add_argument("--batches", type=_ints, default=[1, 64, 1024], help="scenes per vmap")
     ap.add_argument("--methods", type=_strs, default=["gauss_seidel", "jacobi"])
-    ap.add_argument("--frames", type=int, default=2, help="frames per timed rollout")
+    ap.add_argument("--frames", type=int, default=1, help="frames per timed rollout")
     ap.add_argument("--substeps", type=_ints, default=[40],
                     help="substeps per frame (accuracy mode: a comma list is swept)")
     ap.add_argument("--iterations", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=5, help="timed calls after the warm-up")
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--max-particles", type=int, default=None,
                     help=f"skip combos with N*N*batch above this (default {CPU_MAX_PARTICLES} on CPU, "
                          "no limit on GPU; 0 = no limit)")

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize
 import trimesh
 from scipy.spatial.transform import Rotation
-
-import jax
-import jax.numpy as jnp
 
 from vhr_jax.sim import colliders as C
 from vhr_jax.sim.colliders import GeomType
@@ -26,6 +25,8 @@ SIZES = {
 PRIMITIVES = list(SIZES)
 #: Random points are drawn in this multiple of each primitive's bounding box (in and outside).
 SAMPLE_BOX_SCALE = 1.6
+#: Half extent of the box around the origin sampled for the (infinite) plane [m].
+PLANE_SAMPLE_HALF_EXTENT = 0.1
 POINT_COUNT = 300
 #: Float64 tolerances against the closed-form references [m] / [-].
 CLOSED_FORM_ATOL = 1e-10
@@ -34,7 +35,7 @@ ELLIPSOID_PHI_ATOL = 1e-9
 ELLIPSOID_NORMAL_ATOL = 1e-6
 #: Float32 ellipsoid against float64 [m] (~1e-5 of the 0.1 m scale).
 FLOAT32_ATOL = 1e-6
-#: Dense surface samples and local-refinement starts of the ellipsoid reference.
+#: Dense surface samples of the ellipsoid reference (its local refinement starts).
 REFERENCE_SAMPLES = 20000
 #: Unit-sphere distance beyond which a second start counts as another basin.
 SECOND_START_SEPARATION = 0.5
@@ -42,6 +43,13 @@ SECOND_START_SEPARATION = 0.5
 REFERENCE_TOL = 1e-15
 #: Coordinates below this are "on a symmetry plane", where the closest point may be mirrored.
 ON_PLANE = 1e-6
+#: Offsets from the smallest axis' plane: tiny (near-degenerate root) in float64, and within
+#: float32 noise of the plane in float32 [m].
+NEAR_PLANE_OFFSET = 1e-9
+FLOAT32_NEAR_PLANE_OFFSET = 1e-7
+#: Spread of random world points and of random geom positions around the origin [m].
+WORLD_POINT_SCALE = 0.15
+POSE_SCALE = 0.1
 #: Float32 central differences of size / position derivatives: the step [m], the tolerance
 #: (rounding ~2e-5 plus O(step^2) curvature terms) and, to skip kinks inside the step, the
 #: largest gap between the mean of the analytic derivative at both ends and its centre value;
@@ -50,12 +58,16 @@ FD_STEP = 1e-3
 FD_ATOL = 1e-3
 FD_SMOOTH = 1e-3
 FD_SMOOTH_FRACTION = 0.8
+#: Float64 central differences of the normal's Jacobian (curvature) [m], [1/m].
+NORMAL_FD_STEP = 1e-6
+NORMAL_FD_ATOL = 1e-4
+NORMAL_FD_SMOOTH = 1e-2
 
 
 def _bounding_half_extent(geom_type, size):
     size = np.asarray(size)
     if geom_type == GeomType.PLANE:
-        return np.array([0.1, 0.1, 0.1])
+        return np.full(3, PLANE_SAMPLE_HALF_EXTENT)
     if geom_type == GeomType.SPHERE:
         return np.full(3, size[0])
     if geom_type == GeomType.CAPSULE:
@@ -178,20 +190,22 @@ REFERENCES = {
 }
 
 
-def _batched(kernel, arg_count):
-    """Jitted (phi, normal, d phi / dx) of a local kernel, vmapped over points only."""
+def _batched(kernel, arg_count, normal_jacobian):
+    """Jitted (phi, normal, d phi / dx[, d normal / dx]) of a local kernel, vmapped over points."""
     value_and_grad = jax.value_and_grad(kernel, has_aux=True)
 
     def run(point, *args):
-        phi_and_normal, grad = value_and_grad(point, *args)
-        return phi_and_normal[0], phi_and_normal[1], grad
+        (phi, normal), grad = value_and_grad(point, *args)
+        if not normal_jacobian:
+            return phi, normal, grad
+        return phi, normal, grad, jax.jacfwd(lambda p: kernel(p, *args)[1])(point)
 
     return jax.jit(jax.vmap(run, (0,) + (None,) * arg_count))
 
 
 # Shared jitted programs: every test with the same shapes reuses one compilation.
-_KERNEL_PROGRAMS = {t: _batched(k, 1) for t, k in C.PRIMITIVE_KERNELS.items()}
-_MESH_PROGRAM = _batched(C.mesh_sdf, 3)
+_KERNEL_PROGRAMS = {t: _batched(k, 1, True) for t, k in C.PRIMITIVE_KERNELS.items()}
+_MESH_PROGRAM = _batched(C.mesh_sdf, 3, False)
 _SCENE_PROGRAM = jax.jit(
     jax.vmap(lambda c, x: (C.signed_distance(c, x), C.closest_geom(c, x)), (None, 0))
 )
@@ -203,7 +217,8 @@ def _kernel_on_points(geom_type, x, size):
 
 
 def _mesh_on_points(x, origin, spacing, values):
-    out = _MESH_PROGRAM(jnp.asarray(x), jnp.asarray(origin), jnp.asarray(spacing), jnp.asarray(values))
+    args = (jnp.asarray(x), jnp.asarray(origin), jnp.asarray(spacing), jnp.asarray(values))
+    out = _MESH_PROGRAM(*args)
     return tuple(np.asarray(a) for a in out)
 
 
@@ -238,9 +253,20 @@ def test_primitive_matches_numpy_reference(geom_type):
         x[30:35, [0, 2]] = 0.0
         x[35:40, :2] = 0.0
         x[40] = 0.0
-        x[41:50, 2] = 1e-9
+        x[41:50, 2] = NEAR_PLANE_OFFSET
     with jax.enable_x64(True):
-        phi, normal, grad = _kernel_on_points(geom_type, x, size)
+        phi, normal, grad, normal_jac = _kernel_on_points(geom_type, x, size)
+        # d normal / dx by central differences, skipping points with a kink inside the step.
+        shifted = [
+            [_kernel_on_points(geom_type, x + sign * NORMAL_FD_STEP * np.eye(3)[axis], size)
+             for sign in (1.0, -1.0)]
+            for axis in range(3)
+        ]
+    fd_jac = np.stack([(p[1] - m[1]) / (2 * NORMAL_FD_STEP) for p, m in shifted], axis=-1)
+    endpoint_mean = np.stack([0.5 * (p[3] + m[3])[..., a] for a, (p, m) in enumerate(shifted)], -1)
+    smooth = np.all(np.abs(endpoint_mean - normal_jac) < NORMAL_FD_SMOOTH, axis=(1, 2))
+    assert smooth.mean() >= FD_SMOOTH_FRACTION
+    np.testing.assert_allclose(normal_jac[smooth], fd_jac[smooth], rtol=0, atol=NORMAL_FD_ATOL)
     phi_ref, normal_ref = REFERENCES[geom_type](x, size)
     assert np.any(phi_ref < 0) and np.any(phi_ref > 0)
     np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=CLOSED_FORM_ATOL)
@@ -261,14 +287,14 @@ def test_ellipsoid_float32_matches_float64():
     size = np.asarray(SIZES[GeomType.ELLIPSOID])
     x = _sample_points(rng, GeomType.ELLIPSOID, size)
     x[:30, 2] = 0.0
-    x[30:60, 2] = 1e-7  # within float32 noise of the smallest axis' plane
+    x[30:60, 2] = FLOAT32_NEAR_PLANE_OFFSET
     x[60:70, 1:] = 0.0
-    phi32, normal32, grad32 = _kernel_on_points(
+    phi32, normal32, grad32, _ = _kernel_on_points(
         GeomType.ELLIPSOID, x.astype(np.float32), size.astype(np.float32)
     )
     assert phi32.dtype == np.float32
     with jax.enable_x64(True):
-        phi64, _, _ = _kernel_on_points(GeomType.ELLIPSOID, x, size)
+        phi64 = _kernel_on_points(GeomType.ELLIPSOID, x, size)[0]
     np.testing.assert_allclose(phi32, phi64, rtol=0, atol=FLOAT32_ATOL)
     assert np.all(np.isfinite(normal32)) and np.all(np.isfinite(grad32))
     np.testing.assert_allclose(np.linalg.norm(normal32, axis=1), 1.0, atol=FLOAT32_ATOL)
@@ -300,6 +326,8 @@ MESHES = {
 MESH_TOLERANCE_IN_SPACINGS = np.sqrt(3.0) / 2.0
 #: Sub-surface test points lie up to this deep below the surface [grid spacings].
 SUBSURFACE_DEPTH_IN_SPACINGS = 1.5
+#: Radii of the outside-grid test points, in grid half-sides: > sqrt(3) clears the corners.
+OUTSIDE_RADII = (1.8, 3.0)
 #: Gradients shorter than this are a flat (medial) region whose normal is the +z fallback.
 FLAT_GRADIENT = 1e-6
 
@@ -345,8 +373,7 @@ def test_mesh_outside_grid_is_upper_bound_pointing_away(mesh_grids):
     rng = np.random.default_rng(4)
     direction = rng.normal(size=(POINT_COUNT, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    # sqrt(3) * half reaches past the grid box's corners: all points are outside the grid.
-    x = centre + direction * half * rng.uniform(1.8, 3.0, (POINT_COUNT, 1))
+    x = centre + direction * half * rng.uniform(*OUTSIDE_RADII, (POINT_COUNT, 1))
     with jax.enable_x64(True):
         phi, normal, grad = _mesh_on_points(x, origin, spacing, values)
     phi_ref = -trimesh.proximity.signed_distance(mesh, x)
@@ -396,7 +423,7 @@ def _mixed_scene(mesh_grids, rng=None, dtype=np.float64):
         rot, pos = np.tile(np.eye(3), (count, 1, 1)), np.zeros((count, 3))
     else:
         rot = Rotation.random(count, random_state=rng).as_matrix()
-        pos = rng.normal(size=(count, 3)) * 0.1
+        pos = rng.normal(size=(count, 3)) * POSE_SCALE
     mesh_id = np.where(np.array(MIXED_TYPES) == GeomType.MESH, 0, -1)
     origin, spacing, values = mesh_grids["icosphere"][1]
     meshes = C.MeshGrids(
@@ -434,7 +461,7 @@ def test_all_types_at_once_match_per_type_kernels(mesh_grids):
     rng = np.random.default_rng(12)
     with jax.enable_x64(True):
         colliders = _mixed_scene(mesh_grids, rng)
-        x = rng.normal(size=(POINT_COUNT, 3)) * 0.15
+        x = rng.normal(size=(POINT_COUNT, 3)) * WORLD_POINT_SCALE
         (phi, normal), _ = _SCENE_PROGRAM(colliders, jnp.asarray(x))
         pos, rot, size = (np.asarray(a) for a in (colliders.pos, colliders.rot, colliders.size))
         origin, spacing, values = mesh_grids["icosphere"][1]
@@ -443,7 +470,7 @@ def test_all_types_at_once_match_per_type_kernels(mesh_grids):
             if geom_type == GeomType.MESH:
                 phi_ref, normal_ref, _ = _mesh_on_points(x_local, origin, spacing, values)
             else:
-                phi_ref, normal_ref, _ = _kernel_on_points(geom_type, x_local, size[g])
+                phi_ref, normal_ref = _kernel_on_points(geom_type, x_local, size[g])[:2]
             np.testing.assert_allclose(phi[:, g], phi_ref, rtol=0, atol=CLOSED_FORM_ATOL)
             np.testing.assert_allclose(
                 normal[:, g], normal_ref @ rot[g].T, rtol=0, atol=CLOSED_FORM_ATOL
@@ -455,7 +482,7 @@ def test_jit_matches_eager_and_closest_geom(mesh_grids):
     rng = np.random.default_rng(13)
     with jax.enable_x64(True):
         colliders = _mixed_scene(mesh_grids, rng)
-        x = jnp.asarray(rng.normal(size=(POINT_COUNT, 3)) * 0.15)
+        x = jnp.asarray(rng.normal(size=(POINT_COUNT, 3)) * WORLD_POINT_SCALE)
         (phi, normal), (phi_min, normal_min, index) = _SCENE_PROGRAM(colliders, x)
         eager_phi, eager_normal = C.signed_distance(colliders, x[0])  # op by op (slow): 1 point
     np.testing.assert_allclose(eager_phi, phi[0], rtol=0, atol=CLOSED_FORM_ATOL)
@@ -480,7 +507,7 @@ def test_vmap_over_scenes_matches_loop(mesh_grids):
             scene = _mixed_scene(mesh_grids, rng)
             scenes.append(scene.replace(size=scene.size * rng.uniform(*SIZE_SCALE_RANGE, (8, 3))))
         batch = jax.tree.map(lambda *leaves: jnp.stack(leaves), *scenes)
-        x = jnp.asarray(rng.normal(size=(POINT_COUNT, 3)) * 0.15)
+        x = jnp.asarray(rng.normal(size=(POINT_COUNT, 3)) * WORLD_POINT_SCALE)
         (phi, normal), _ = jax.jit(jax.vmap(_SCENE_PROGRAM, (0, None)))(batch, x)
         loop = [_SCENE_PROGRAM(scene, x)[0] for scene in scenes]
     assert phi.shape == (SCENE_COUNT, POINT_COUNT, len(MIXED_TYPES))
@@ -542,7 +569,7 @@ def test_size_and_pos_gradients_match_finite_differences(mesh_grids):
     # Float32, the solver's precision, sharing its compiled program with the special points.
     rng = np.random.default_rng(15)
     colliders = _mixed_scene(mesh_grids, rng, np.float32)
-    x = jnp.asarray(rng.normal(size=(DERIVATIVE_POINTS, 3)) * 0.15, jnp.float32)
+    x = jnp.asarray(rng.normal(size=(DERIVATIVE_POINTS, 3)) * WORLD_POINT_SCALE, jnp.float32)
     _, normal, d_x, d_pos, d_size, _, _ = _DERIVATIVE_PROGRAM(colliders, x)
     derivative = {"pos": np.asarray(d_pos), "size": np.asarray(d_size)}
     compared = total = 0
@@ -586,3 +613,9 @@ def test_gradients_finite_at_special_points(mesh_grids):
     np.testing.assert_allclose(
         np.asarray(d_x)[:, primitive], np.asarray(normal)[:, primitive], atol=FLOAT32_ATOL
     )
+
+
+def test_geom_type_numbering_matches_mujoco():
+    mujoco = pytest.importorskip("mujoco")
+    for geom_type in GeomType:
+        assert geom_type == int(getattr(mujoco.mjtGeom, f"mjGEOM_{geom_type.name}"))

@@ -186,3 +186,16 @@ def test_config_validation_names_every_bad_field():
         xpbd.SolverConfig(frame_dt=-1.0, substeps=0, method="newton")
     text = str(err.value)
     assert "frame_dt" in text and "substeps" in text and "method" in text
+
+
+def test_mesh_collider_holds_cloth_in_a_non_convex_bowl():
+    force, depth = val.bowl_drape(n=9, seconds=1.5)
+    assert abs(force.figure - 1.0) <= val.DRAPE_FORCE_TOL, force.row()
+    assert depth.passed, depth.row()  # outside the wall, and down inside the bowl
+
+
+def test_self_collision_keeps_two_layers_apart_and_without_it_they_pass_through():
+    gap_on, force_on = val.stacked_layers(n=8, seconds=1.5, self_collision=True)
+    gap_off, _ = val.stacked_layers(n=8, seconds=1.5, self_collision=False)
+    assert gap_on.passed and force_on.passed, (gap_on.row(), force_on.row())
+    assert gap_off.figure < 0.5 * gap_on.figure  # the switch is what keeps them apart

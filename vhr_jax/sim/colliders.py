@@ -129,7 +129,7 @@ class Colliders:
 # Constants.
 
 #: Local axis indices.
-_X, _Y, _Z = 0, 1, 2
+_X, _Z = 0, 2
 
 #: Ellipsoid root bracketing steps. Geometric halving (used while the bracket spans more than a
 #: factor ``_GEOMETRIC_BISECTION_RATIO``) shrinks any float32/float64 ratio to < 2 in ~11 steps;
@@ -340,10 +340,14 @@ def _ellipsoid_root(n, rm1):
       () sigma [-].
     """
     smallest = rm1 <= 0
-    # Bracket (Eberly): F(lo) >= 0 because the smallest-axis terms alone sum to 1 there;
-    # F(hi) <= 0 because every term is at most (r_i n_i / |r n|)^2.
-    lo = safe_norm(jnp.where(smallest, n, 0.0))
-    hi = safe_norm((1.0 + rm1) * n)
+    scaled = (1.0 + rm1) * n  # r_i n_i
+    # Bracket (Eberly): F(hi) <= 0 because every term is at most (r_i n_i / |r n|)^2. F >= 0 at
+    # both lower bounds: where the smallest-axis terms alone sum to 1 (Eberly's), and where any
+    # single term equals 1 (tighter when another axis is nearly as small).
+    lo = jnp.maximum(
+        safe_norm(jnp.where(smallest, n, 0.0)), jnp.max(jnp.abs(scaled) - rm1)
+    )
+    hi = safe_norm(scaled)
 
     def bisect(_, bracket):
         lo, hi = bracket

@@ -28,6 +28,8 @@ HANG_FORCE_TOL = 0.01
 DRAPE_FORCE_TOL = 0.02
 DRAPE_PENETRATION_M = 1e-3
 HANG_STRAIN_MAX = 0.05
+#: Self-collision: share of the collision distance two resting layers must keep apart.
+SELF_COLLISION_KEEP = 0.9
 #: Free fall: slack on the O(h) Euler term, and float32 drift allowed against exact Euler.
 EULER_SLACK = 0.01
 FLOAT32_DRIFT = 1e-4
@@ -293,4 +295,77 @@ def fuzz(count: int = 50, frames: int = 600, n: int = 8, seed: int = 0,
                bool(speed.max() < bound), details),
         Result("fuzz_penetration", float(depth.max()), f"max penetration < {FUZZ_PENETRATION_M} m",
                bool(depth.max() < FUZZ_PENETRATION_M), details),
+    ]
+
+
+def bowl_mesh(radius: float = 0.15, depth: float = 0.06, wall: float = 0.01, segments: int = 48) -> trimesh.Trimesh:
+    """A watertight, non-convex bowl: a revolved closed profile with a wall thickness [m]."""
+    t = np.linspace(0.0, np.pi / 2, 12)
+    outer = np.stack([radius * np.sin(t), depth * (1 - np.cos(t))], axis=1)
+    inner = np.stack([(radius - wall) * np.sin(t[::-1]), depth * (1 - np.cos(t[::-1])) + wall], axis=1)
+    profile = np.concatenate([[[0.0, 0.0]], outer[1:], inner[:-1], [[0.0, wall]]])
+    return trimesh.creation.revolve(profile, sections=segments)
+
+
+def bowl_drape(n: int = 13, seconds: float = 2.0, config: xpbd.SolverConfig | None = None) -> list[Result]:
+    """Cloth dropped into a bowl (a mesh collider on a signed-distance grid): it comes to rest
+    on the non-convex inner surface, its weight carried by contact and friction, not inside the
+    wall (checked against trimesh's exact distance to the mesh)."""
+    from vhr_jax.sim.colliders import MeshGrids, build_mesh_grid, make_mesh_grids
+
+    config = config or xpbd.SolverConfig(damping=2.0)
+    mesh = bowl_mesh()
+    grid = build_mesh_grid(mesh, resolution=48)
+    colliders = Colliders(
+        geom_type=(int(GeomType.MESH),), mesh_id=(0,),
+        pos=jnp.zeros((1, 3)), rot=jnp.eye(3)[None], size=jnp.zeros((1, 3)),
+        friction=jnp.full(1, GEOM_FRICTION), meshes=make_mesh_grids([grid]),
+    )
+    model = flat_cloth(n, 0.16, 0.09)
+    final, out = run(model, colliders, np.zeros(3), int(seconds / config.frame_dt), config)
+    total = total_contact_force(out.contacts)[-AVERAGE_FRAMES:].mean(axis=0)
+    ratio = float(total[2] / _weight(model))
+    x = np.asarray(final.x, np.float64)
+    inside = trimesh.proximity.signed_distance(mesh, x)  # trimesh: positive inside
+    depth = float(max(inside.max(), 0.0))
+    lowest = float(x[:, 2].min())
+    return [
+        Result("bowl_drape_force", ratio, f"(normal + friction) z / mg = 1 +- {DRAPE_FORCE_TOL}",
+               abs(ratio - 1) <= DRAPE_FORCE_TOL, {"particles": n * n, "lowest_z_m": lowest}),
+        Result("bowl_drape_penetration", depth, f"penetration (exact mesh distance) < {DRAPE_PENETRATION_M} m",
+               depth < DRAPE_PENETRATION_M and lowest < 0.06, {"particles": n * n, "lowest_z_m": lowest}),
+    ]
+
+
+def stacked_layers(n: int = 8, seconds: float = 1.5, self_collision: bool = True,
+                   config: xpbd.SolverConfig | None = None) -> list[Result]:
+    """Two separate square sheets, one 4 cm above the other, dropped on a box.
+
+    With self-collision the top sheet comes to rest on the bottom one (at least ~the collision
+    distance above it) and the box carries both weights; without, it falls through.
+
+    Known defect: at n = 13 (spacing 1.7 cm) the top sheet still sinks into the bottom one
+    within 1.5 s (median gap 3.5 mm); the particle-particle repulsion is not yet robust.
+    """
+    base = config or xpbd.SolverConfig(damping=2.0)
+    config = dataclasses.replace(base, self_collision=self_collision)
+    top = 0.4
+    colliders = colliders_of([(GeomType.BOX, (0.0, 0.0, top - 0.1), (0.4, 0.4, 0.1))])
+    gap = 0.04
+    lower = cloth_lib.grid_mesh(0.2, 0.2, n, n, z=top + 0.02)
+    upper = cloth_lib.grid_mesh(0.2, 0.2, n, n, z=top + 0.02 + gap)
+    mesh = trimesh.Trimesh(np.concatenate([lower.vertices, upper.vertices]),
+                           np.concatenate([lower.faces, upper.faces + len(lower.vertices)]), process=False)
+    model = cloth_lib.make_cloth(mesh)
+    final, out = run(model, colliders, np.zeros(3), int(seconds / config.frame_dt), config)
+    x = np.asarray(final.x)
+    separation = float(np.median(x[n * n:, 2] - x[: n * n, 2]))
+    total = total_contact_force(out.contacts)[-AVERAGE_FRAMES:].mean(axis=0)
+    ratio = float(total[2] / _weight(model))
+    need = SELF_COLLISION_KEEP * config.self_collision_distance
+    return [
+        Result("self_collision_separation", separation,
+               f"median layer gap >= {need:.4f} m", separation >= need, {"self_collision": self_collision}),
+        Result("self_collision_force", ratio, f"box carries both layers: z / mg = 1 +- {REST_FORCE_TOL}",
+               abs(ratio - 1) <= REST_FORCE_TOL, {"self_collision": self_collision}),
     ]

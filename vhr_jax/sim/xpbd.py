@@ -76,7 +76,9 @@ class SolverConfig:
       contact_distance: separation d kept between a particle and a geom surface [m].
       kinetic_friction_ratio: mu_k / mu_s; mu_s is the geom's friction coefficient.
       self_collision: particle-particle repulsion within the cloth.
-      self_collision_distance: smallest distance between two cloth particles [m].
+      self_collision_distance: smallest distance between two cloth particles [m]; it must
+        exceed the particle spacing / sqrt(2), or a particle slips through the middle of a quad
+        of another layer (collision is particle-particle, not triangle-triangle).
       self_collision_exclusion: pairs closer than this at rest never collide [m].
       self_collision_margin: the neighbour list is built once per frame with radius
         distance + margin, so a pair may close in by up to the margin within a frame [m].
@@ -97,7 +99,7 @@ class SolverConfig:
     self_collision: bool = False
     self_collision_distance: float = 0.0125
     self_collision_exclusion: float = 0.03
-    self_collision_margin: float = 0.01
+    self_collision_margin: float = 0.015
     neighbor_capacity: int = 16
     cell_capacity: int = 16
     hash_table_size: int = 4096
@@ -289,24 +291,36 @@ def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
 
 
 def _solve_self_collision(x0, dx, w, nl, distance):
-    """Push apart particle pairs closer than `distance` (Jacobi, pair-scaled, momentum conserving)."""
+    """Push apart particle pairs closer than `distance` (Jacobi, pair-scaled, momentum conserving).
+
+    The part of an overlap that already existed at the substep start (a pair that came into
+    the neighbour list late, or a cloth that starts interpenetrated) is removed as a pure
+    position shift, not as velocity (pre-stabilisation, Macklin et al. 2014): resolving it
+    through dx would launch the particles at overlap / h.
+
+    Returns:
+      (dx with the velocity-changing part, position shift (P, 3) applied without velocity).
+    """
     p = x0.shape[0]
     j = nl.idx
     valid = j < p
     jc = jnp.where(valid, j, 0)
-    d = (x0[:, None, :] - x0[jc]) + (dx[:, None, :] - dx[jc])  # (P, K, 3)
-    dist = safe.safe_norm(d)
-    c = dist - distance
+    d0 = x0[:, None, :] - x0[jc]
+    d = d0 + (dx[:, None, :] - dx[jc])  # (P, K, 3)
+    c = safe.safe_norm(d) - distance
+    c0 = safe.safe_norm(d0) - distance
     active = valid & (c < 0)
-    n_active = jnp.sum(active, axis=1).astype(x.dtype)
+    n_active = jnp.sum(active, axis=1).astype(dx.dtype)
     scale = 1.0 / jnp.maximum(jnp.maximum(n_active[:, None], n_active[jc]), 1.0)
     wi = w[:, None]
-    wj = w[jc]
-    wsum = wi + wj
+    share = safe.safe_div(wi, wi + w[jc]) * scale
     # Particle i moves by its share w_i / (w_i + w_j) of the gap; pair (j, i) moves j.
-    step = jnp.where(active, safe.safe_div(-c * wi, wsum) * scale, 0.0)
-    n = safe.safe_normalize(d)
-    return dx + jnp.sum(step[..., None] * n, axis=1)
+    push = jnp.where(active, -c, 0.0)
+    stale = jnp.minimum(jnp.maximum(-c0, 0.0), push)
+    n = safe.safe_normalize(d)[..., :]
+    vel = jnp.sum(((push - stale) * share)[..., None] * n, axis=1)
+    shift = jnp.sum((stale * share)[..., None] * n, axis=1)
+    return dx + vel, shift
 
 
 def _contact_geometry(colliders, x0, dx):
@@ -372,7 +386,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     )
             if nl is not None:
                 with jax.named_scope("self_collision"):
-                    dx = _solve_self_collision(x, dx, w, nl, config.self_collision_distance)
+                    dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance)
+                    x = x + shift
             with jax.named_scope("grasp"):
                 # Rigid anchor: C = x_p - target (vector), zero compliance.
                 wp = w[grasp.particle][:, None]
