@@ -1,5 +1,6 @@
 """Cloth construction: masses, constraint sets, compliances, colouring, grasp and units."""
 
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -98,3 +99,47 @@ def test_bad_meshes_are_rejected_with_the_reason():
     nan = np.array([[0, 0, 0], [0.1, 0, 0], [0, np.nan, 0]])
     with pytest.raises(ValueError, match="not finite"):
         cloth_lib.make_cloth(trimesh.Trimesh(nan, [[0, 1, 2]], process=False))
+
+
+def _random_hinges(rng, count):
+    """Flat random hinges (i, j, k, l) in the z = 0 plane: k above the edge i-j, l below."""
+    out = []
+    for _ in range(count):
+        xi = np.zeros(3)
+        xj = np.array([rng.uniform(0.5, 1.5), 0.0, 0.0])
+        xk = np.array([rng.uniform(-0.5, 1.5), rng.uniform(0.3, 1.0), 0.0])
+        xl = np.array([rng.uniform(-0.5, 1.5), -rng.uniform(0.3, 1.0), 0.0])
+        out.append((xi, xj, xk, xl))
+    return [np.stack(c) for c in zip(*out)]
+
+
+def test_isometric_bending_weights_vanish_when_flat_and_measure_the_bend_angle():
+    """sum K = 0 and sum K x = 0 on a flat hinge; |sum K x| = |e| theta for a small bend."""
+    rng = np.random.default_rng(3)
+    xi, xj, xk, xl = _random_hinges(rng, 20)
+    k = cloth_lib.isometric_bending_weights(xi, xj, xk, xl)
+    np.testing.assert_allclose(k.sum(axis=1), 0.0, atol=1e-12)
+    flat = np.einsum("ha,had->hd", k, np.stack([xi, xj, xk, xl], axis=1))
+    np.testing.assert_allclose(flat, 0.0, atol=1e-12)
+    theta = 1e-2
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about the edge (x axis)
+    bent = np.einsum("ha,had->hd", k, np.stack([xi, xj, xk, xl @ rot.T], axis=1))
+    # Independent reference: the geometric dihedral angle of the bent hinge.
+    angle = np.abs(np.asarray(jax.vmap(cloth_lib.dihedral_angle)(xi, xj, xk, xl @ rot.T)))
+    np.testing.assert_allclose(angle, theta, rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(bent, axis=1), np.linalg.norm(xj - xi, axis=1) * theta,
+                               rtol=1e-4)
+
+
+def test_colours_are_balanced():
+    """Rebalanced greedy colouring: no colour much larger than an equal share."""
+    model = cloth_lib.make_cloth(cloth_lib.grid_mesh(0.5, 0.5, 24, 24))
+    for cs in (model.shear, model.bend):
+        colours, width = np.asarray(cs.colors).shape
+        assert width <= 1.1 * cs.count / colours + 1, (cs.count, colours, width)
+
+
+def test_unknown_bending_model_is_rejected():
+    with pytest.raises(ValueError, match="bending must be one of"):
+        cloth_lib.make_cloth(_mesh(), bending="quadratic")

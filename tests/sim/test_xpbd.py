@@ -107,6 +107,9 @@ def test_a_blown_up_scene_is_frozen_and_the_others_are_untouched():
     assert not bool(jnp.any(out.contacts.valid[2]))
     assert bool(jnp.all(jnp.isfinite(out.x[2])))  # frozen at its last good state
     assert bool(jnp.all(out.contacts.force[2] == 0))
+    # The host report names the blown-up scene by its seed and frame, so it can be rerun.
+    report = xpbd.check_rollout(final, out, config, seeds=np.array([10, 11, 12, 13]))
+    assert report["blown_up"] == 1 and report["blown_up_scenes"] == [(12, 0)]
     for i in (0, 1, 3):
         assert jnp.array_equal(out.x[i], clean.x[i])
         assert jnp.array_equal(out.contacts.force[i], clean.contacts.force[i])
@@ -194,8 +197,75 @@ def test_mesh_collider_holds_cloth_in_a_non_convex_bowl():
     assert depth.passed, depth.row()  # outside the wall, and down inside the bowl
 
 
-def test_self_collision_keeps_two_layers_apart_and_without_it_they_pass_through():
-    gap_on, force_on = val.stacked_layers(n=8, seconds=1.5, self_collision=True)
-    gap_off, _ = val.stacked_layers(n=8, seconds=1.5, self_collision=False)
+@pytest.mark.parametrize("n", [8, 13])
+def test_self_collision_keeps_two_layers_apart_and_without_it_they_pass_through(n):
+    """Coarse (2.9 cm) and fine (1.7 cm) spacing: the top sheet rests on the bottom one."""
+    gap_on, force_on = val.stacked_layers(n=n, seconds=1.5, self_collision=True)
     assert gap_on.passed and force_on.passed, (gap_on.row(), force_on.row())
-    assert gap_off.figure < 0.5 * gap_on.figure  # the switch is what keeps them apart
+    if n == 8:
+        gap_off, _ = val.stacked_layers(n=n, seconds=1.5, self_collision=False)
+        assert gap_off.figure < 0.5 * gap_on.figure  # the switch is what keeps them apart
+
+
+def test_without_cloth_friction_a_fine_layer_sinks_into_the_one_below():
+    """The fine stack of the test above, frictionless between the layers: the top sheet slides
+    into the dimples between the bottom sheet's particles (why the friction is there)."""
+    config = xpbd.SolverConfig(damping=2.0, self_collision_friction=0.0)
+    gap, _ = val.stacked_layers(n=13, seconds=1.5, self_collision=True, config=config)
+    assert gap.figure < 0.9 * val.SELF_COLLISION_KEEP * config.self_collision_distance, gap.row()
+
+
+def test_a_truncated_neighbour_list_is_reported_and_check_rollout_raises():
+    crowded_config = xpbd.SolverConfig(damping=2.0, self_collision=True, cell_capacity=2)
+    gap, _ = val.stacked_layers(n=13, seconds=0.1, config=crowded_config)
+    assert gap.details["neighbor_overflow"] and not gap.passed
+    config = xpbd.SolverConfig(self_collision=True)
+    model = val.flat_cloth(6, 0.1, 0.5)
+    state = xpbd.init_state(model, jnp.zeros(3))
+    path = jnp.zeros((2, 3))
+    final, out = jax.jit(lambda s: xpbd.rollout(model, None, s, path, config=config))(state)
+    crowded = out.replace(neighbor_overflow=out.neighbor_overflow.at[1].set(True))
+    assert xpbd.check_rollout(final, out, config) == {"scenes": 1, "blown_up": 0, "blown_up_scenes": []}
+    with pytest.raises(xpbd.SimulationError, match=r"1 frame\(s\).*cell_capacity=2\b"):
+        xpbd.check_rollout(final, crowded, crowded_config)
+
+
+def test_written_out_projections_equal_autodiff_of_the_constraint_functions():
+    """Stretch and shear projections with hand-written gradients vs jax.grad of C (float64)."""
+    with jax.enable_x64(True):
+        model = _to64(cloth_lib.make_cloth(cloth_lib.grid_mesh(0.2, 0.2, 5, 5)))
+        rng = np.random.default_rng(0)
+        x0 = model.rest_positions + jnp.asarray(rng.normal(0.0, 0.01, (25, 3)))
+        dx = jnp.asarray(rng.normal(0.0, 1e-3, (25, 3)))
+        w = jnp.asarray(rng.uniform(0.5, 2.0, 25))
+        for name, project in (("stretch", xpbd._project_stretch), ("shear", xpbd._project_shear)):
+            cs = getattr(model, name)
+            rows = xpbd._all_rows(cs)
+            lam = jnp.asarray(rng.normal(0.0, 1e-6, cs.count))
+            corr, dlam = project(rows, x0, dx, w, lam, 1e6, 0.7)
+            ref_corr, ref_dlam = xpbd._project(xpbd._CONSTRAINT_FNS[name], rows, x0, dx, w, lam, 1e6, 0.7)
+            np.testing.assert_allclose(corr, ref_corr, rtol=1e-10, atol=1e-14)
+            np.testing.assert_allclose(dlam, ref_dlam, rtol=1e-10, atol=1e-20)
+
+
+def test_isometric_and_dihedral_bending_give_the_same_cantilever_sag():
+    """A strip clamped along two rows sags under gravity; both bending models agree.
+
+    The two energies are equal to second order in the bend angle, so at small deflection the
+    equilibria must match (here the tip sags about 10 % of the strip length)."""
+    length, width, nx, ny = 0.2, 0.06, 11, 4
+    mesh = cloth_lib.grid_mesh(length, width, nx, ny, z=0.5)
+    v = np.asarray(mesh.vertices)
+    clamp = np.flatnonzero(v[:, 0] < v[:, 0].min() + 1.5 * length / (nx - 1))
+    grip = np.array([v[:, 0].min(), 0.0, 0.5])
+    tip = v[:, 0] > v[:, 0].max() - 1e-6
+    config = xpbd.SolverConfig(damping=5.0)
+    sags = {}
+    for bending in cloth_lib.BENDING_MODELS:
+        model = cloth_lib.make_cloth(mesh, density_kg_m2=0.2, bend_modulus_n_m=0.02, bending=bending,
+                                     flat_rest_bending=True, grasp_particles=clamp, grasp_point=grip)
+        final, out = val.run(model, None, grip, 120, config)
+        assert float(out.max_speed[-1]) < 0.01  # settled
+        sags[bending] = 0.5 - float(np.mean(np.asarray(final.x)[tip, 2]))
+    assert 0.01 < sags["isometric"] < 0.05, sags
+    assert sags["isometric"] == pytest.approx(sags["dihedral"], rel=0.01), sags

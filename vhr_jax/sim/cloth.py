@@ -11,16 +11,21 @@ finer mesh of the same material behaves the same (up to discretisation error):
 - shear: one constraint per triangle on the normalised in-plane shear strain
   C = f1 . f2 / (|f1| |f2|) of the deformation gradient F = [f1 f2] (Mueller et al. 2014,
   strain based dynamics), stiffness G * A_t with G the 2D shear modulus [N/m];
-- bend: one constraint per interior edge on the dihedral angle of its two triangles, stiffness
-  B * 3 |e|^2 / (A_1 + A_2) with B the bending modulus [N m] (the discrete-shell hinge of
-  Grinspun et al. 2003).
+- bend: one hinge per interior edge, B the bending modulus [N m]. Default ("isometric"): the
+  quadratic bending energy of Bergou et al. 2006, B 3 / (A_1 + A_2) |sum_a K_a x_a|^2 / 2 with
+  cotangent weights K, a vector constraint linear in the positions (flat rest state). The
+  alternative ("dihedral"): the dihedral angle of the two triangles, stiffness
+  B * 3 |e|^2 / (A_1 + A_2) (the discrete-shell hinge of Grinspun et al. 2003), with the
+  mesh's rest angles. The two agree to second order in the bend angle.
 XPBD compliance is the inverse stiffness, alpha = 1 / k.
 
 A triangle whose three edges are stiff cannot shear, so the shear term matters only where the
 stretch compliance is not small; both are kept because cloth from a mesh has no warp and weft.
 
 Limitations: no anisotropy (warp / weft), no strain limiting; the colouring for Gauss-Seidel is
-greedy (not minimal).
+greedy and then balanced (not minimal). With few substeps a stiff bending modulus is not
+reached (XPBD's iteration-count dependence): a clamped strip of B = 0.02 N m sags 3x more at
+40 substeps than at 160.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ DEFAULT_STRETCH_MODULUS_N_M = 1.0e3
 DEFAULT_SHEAR_MODULUS_N_M = 1.0e2
 DEFAULT_BEND_MODULUS_N_M = 1.0e-5
 
+#: Bending models of ``make_cloth``.
+BENDING_MODELS = ("isometric", "dihedral")
 #: Bounds beyond which a cloth mesh is almost certainly not in metres.
 MAX_PLAUSIBLE_EDGE_M = 0.5
 MAX_PLAUSIBLE_EXTENT_M = 10.0
@@ -96,8 +103,12 @@ class ClothModel:
       faces: (F, 3) int32 triangles (for rendering and observation).
       stretch: distance constraint per edge (arity 2).
       shear: in-plane shear per triangle (arity 3, aux = (T, 2, 2) rest-frame inverse).
-      bend: dihedral angle per interior edge (arity 4: edge i, j, opposite k, l).
+      bend: one hinge per interior edge (arity 4: edge i, j, opposite k, l). With
+        ``bending == "isometric"`` (the default) a vector constraint linear in the positions,
+        c = sum_a K_a x_a with the hinge's cotangent weights K in aux (H, 4) (Bergou et al.
+        2006); with ``"dihedral"`` the dihedral angle minus its rest value (aux unused).
       grasp: the anchored particles.
+      bending: static, ``"isometric"`` or ``"dihedral"`` (which constraint `bend` holds).
     """
 
     rest_positions: jax.Array
@@ -109,6 +120,7 @@ class ClothModel:
     shear: ConstraintSet
     bend: ConstraintSet
     grasp: Grasp
+    bending: str = struct.field(pytree_node=False, default="isometric")
 
     @property
     def particle_count(self) -> int:
@@ -122,6 +134,12 @@ class ClothModel:
 def greedy_colors(idx: np.ndarray) -> np.ndarray:
     """Colour constraints so that no two of one colour share a particle (host, greedy).
 
+    A first-fit greedy pass fixes the number of colours K; a second pass moves constraints out
+    of over-full colours into the emptiest colour none of their particles uses, so the colours
+    come out nearly equal in size. The table is padded to the largest colour and every padded
+    slot is wasted work in each substep, so balance matters (for the hinges of a 64 x 64 grid
+    it cuts the table from 19 x 1024 to 19 x 630).
+
     Args:
       idx: (C, arity) particle indices.
 
@@ -131,6 +149,7 @@ def greedy_colors(idx: np.ndarray) -> np.ndarray:
     count = idx.shape[0]
     if count == 0:
         return np.zeros((1, 1), np.int32)
+    idx = np.asarray(idx, np.int64)
     particle_colors: dict[int, set[int]] = {}
     color_of = np.empty(count, np.int64)
     for c, row in enumerate(idx):
@@ -143,7 +162,26 @@ def greedy_colors(idx: np.ndarray) -> np.ndarray:
         color_of[c] = k
         for p in row:
             particle_colors.setdefault(int(p), set()).add(k)
-    colors = color_of.max() + 1
+    colors = int(color_of.max()) + 1
+    # Rebalance: uses[p, k] counts the constraints of colour k touching particle p.
+    uses = np.zeros((int(idx.max()) + 1, colors), np.int32)
+    np.add.at(uses, (idx, np.repeat(color_of[:, None], idx.shape[1], axis=1)), 1)
+    load = np.bincount(color_of, minlength=colors)
+    target = -(-count // colors)
+    for c in np.argsort(-load[color_of], kind="stable"):
+        k = color_of[c]
+        if load[k] <= target:
+            continue
+        row = idx[c]
+        free = ~uses[row].any(axis=0) & (load < target)
+        if free.any():
+            candidates = np.flatnonzero(free)
+            k_new = int(candidates[np.argmin(load[candidates])])
+            uses[row, k] -= 1
+            uses[row, k_new] += 1
+            load[k] -= 1
+            load[k_new] += 1
+            color_of[c] = k_new
     members = [np.flatnonzero(color_of == k) for k in range(colors)]
     width = max(len(m) for m in members)
     table = np.full((colors, width), count, np.int32)
@@ -217,6 +255,7 @@ def make_cloth(
     stretch_modulus_n_m: float = DEFAULT_STRETCH_MODULUS_N_M,
     shear_modulus_n_m: float = DEFAULT_SHEAR_MODULUS_N_M,
     bend_modulus_n_m: float = DEFAULT_BEND_MODULUS_N_M,
+    bending: str = "isometric",
     flat_rest_bending: bool = False,
     units: str = "m",
     grasp_particles: np.ndarray | None = None,
@@ -230,7 +269,14 @@ def make_cloth(
       stretch_modulus_n_m: 2D stretch modulus Y [N/m]; inf makes edges inextensible.
       shear_modulus_n_m: 2D shear modulus G [N/m]; 0 turns shear off.
       bend_modulus_n_m: bending modulus B [N m]; 0 turns bending off.
-      flat_rest_bending: rest dihedral angle 0 (flat) instead of the mesh's own.
+      bending: ``"isometric"``: the quadratic bending energy of Bergou et al. 2006,
+        E = B 3 / (A1 + A2) |sum_a K_a x_a|^2 / 2 per hinge, exact for isometric deformations
+        of a flat rest state (woven fabric is flat; the curvature of a sewn garment is
+        stress, not rest shape). Linear in the positions, so a projection is a few
+        multiply-adds and no trigonometry (about 6x cheaper than the dihedral). Equal to the
+        dihedral model to second order in the bend angle. ``"dihedral"``: the angle between
+        the two triangles, with rest angles from the mesh (or 0, see next).
+      flat_rest_bending: dihedral model only: rest angle 0 (flat) instead of the mesh's own.
       units: 'm' or 'mm' (converted once here).
       grasp_particles: (A,) particles anchored to the gripper, or None for no grasp.
       grasp_point: (3,) gripper point at grasp time [m]; required with `grasp_particles`.
@@ -240,6 +286,8 @@ def make_cloth(
     """
     if units not in ("m", "mm"):
         raise ValueError(f"units must be 'm' or 'mm', got {units!r}")
+    if bending not in BENDING_MODELS:
+        raise ValueError(f"bending must be one of {BENDING_MODELS}, got {bending!r}")
     faces = np.asarray(mesh.faces, np.int64)
     if faces.size == 0:
         raise ValueError("cloth mesh has no faces: a cloth needs at least one triangle")
@@ -280,14 +328,20 @@ def make_cloth(
         e_len = np.linalg.norm(xj - xi, axis=1)
         a1 = 0.5 * np.linalg.norm(np.cross(xj - xi, xk - xi), axis=1)
         a2 = 0.5 * np.linalg.norm(np.cross(xi - xj, xl - xj), axis=1)
-        bend_k = bend_modulus_n_m * 3.0 * e_len**2 / (a1 + a2)
-        if flat_rest_bending:
-            theta0 = np.zeros(len(hinges))
+        if bending == "isometric":
+            # Compliance of the vector constraint: E = |c|^2 / (2 alpha), alpha = (A1+A2) / (3 B).
+            weights = isometric_bending_weights(xi, xj, xk, xl)
+            bend = _make_set(hinges, np.zeros(len(hinges)), (a1 + a2) / (3.0 * bend_modulus_n_m),
+                             weights, 4)
         else:
-            theta0 = np.asarray(jax.vmap(dihedral_angle)(*(jnp.asarray(a) for a in (xi, xj, xk, xl))))
-        bend = _make_set(hinges, theta0, 1.0 / bend_k, np.zeros((len(hinges), 1)), 4)
+            bend_k = bend_modulus_n_m * 3.0 * e_len**2 / (a1 + a2)
+            if flat_rest_bending:
+                theta0 = np.zeros(len(hinges))
+            else:
+                theta0 = np.asarray(jax.vmap(dihedral_angle)(*(jnp.asarray(a) for a in (xi, xj, xk, xl))))
+            bend = _make_set(hinges, theta0, 1.0 / bend_k, np.zeros((len(hinges), 1)), 4)
     else:
-        bend = _make_set(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 1)), 4)
+        bend = _make_set(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 4 if bending == "isometric" else 1)), 4)
 
     grasp = make_grasp(vertices, grasp_particles, grasp_point)
     return ClothModel(
@@ -300,6 +354,28 @@ def make_cloth(
         shear=shear,
         bend=bend,
         grasp=grasp,
+        bending=bending,
+    )
+
+
+def isometric_bending_weights(xi, xj, xk, xl) -> np.ndarray:
+    """(H, 4) hinge weights K of the quadratic bending model (Bergou et al. 2006), host-side.
+
+    For the hinge (i, j, k, l) (edge i-j, triangles (i, j, k) and (j, i, l)) in its rest
+    state, K = (cot_j^A + cot_j^B, cot_i^A + cot_i^B, -cot_i^A - cot_j^A, -cot_i^B - cot_j^B)
+    with cot_v^T the cotangent of the interior angle at v in triangle T. sum_a K_a = 0 and, for
+    the flat rest state, sum_a K_a x_a = 0; bent by a small angle theta about the edge,
+    |sum_a K_a x_a| = |e| theta.
+    """
+
+    def cot(a, b):
+        return np.sum(a * b, axis=-1) / np.linalg.norm(np.cross(a, b), axis=-1)
+
+    e = xj - xi
+    cot_i_a, cot_i_b = cot(e, xk - xi), cot(e, xl - xi)
+    cot_j_a, cot_j_b = cot(-e, xk - xj), cot(-e, xl - xj)
+    return np.stack(
+        [cot_j_a + cot_j_b, cot_i_a + cot_i_b, -cot_i_a - cot_j_a, -cot_i_b - cot_j_b], axis=-1
     )
 
 
@@ -394,6 +470,6 @@ def empty_cloth(particle_capacity: int) -> ClothModel:
         faces=jnp.zeros((1, 3), jnp.int32),
         stretch=empty(2, np.zeros((0, 1))),
         shear=empty(3, np.zeros((0, 2, 2))),
-        bend=empty(4, np.zeros((0, 1))),
+        bend=empty(4, np.zeros((0, 4))),
         grasp=make_grasp(None, None, None),
     )

@@ -342,10 +342,9 @@ def stacked_layers(n: int = 8, seconds: float = 1.5, self_collision: bool = True
     """Two separate square sheets, one 4 cm above the other, dropped on a box.
 
     With self-collision the top sheet comes to rest on the bottom one (at least ~the collision
-    distance above it) and the box carries both weights; without, it falls through.
-
-    Known defect: at n = 13 (spacing 1.7 cm) the top sheet still sinks into the bottom one
-    within 1.5 s (median gap 3.5 mm); the particle-particle repulsion is not yet robust.
+    distance above it) and the box carries both weights; without, it falls through. Cloth-on-
+    cloth friction keeps the top sheet from sliding into the dimples between the bottom
+    sheet's particles; a truncated neighbour list fails the scenario (missed pairs).
     """
     base = config or xpbd.SolverConfig(damping=2.0)
     config = dataclasses.replace(base, self_collision=self_collision)
@@ -359,13 +358,16 @@ def stacked_layers(n: int = 8, seconds: float = 1.5, self_collision: bool = True
     model = cloth_lib.make_cloth(mesh)
     final, out = run(model, colliders, np.zeros(3), int(seconds / config.frame_dt), config)
     x = np.asarray(final.x)
+    overflow = bool(np.any(np.asarray(out.neighbor_overflow)))
     separation = float(np.median(x[n * n:, 2] - x[: n * n, 2]))
     total = total_contact_force(out.contacts)[-AVERAGE_FRAMES:].mean(axis=0)
     ratio = float(total[2] / _weight(model))
     need = SELF_COLLISION_KEEP * config.self_collision_distance
     return [
         Result("self_collision_separation", separation,
-               f"median layer gap >= {need:.4f} m", separation >= need, {"self_collision": self_collision}),
+               f"median layer gap >= {need:.4f} m, no neighbour overflow",
+               separation >= need and not overflow,
+               {"self_collision": self_collision, "neighbor_overflow": overflow, "particles": 2 * n * n}),
         Result("self_collision_force", ratio, f"box carries both layers: z / mg = 1 +- {REST_FORCE_TOL}",
                abs(ratio - 1) <= REST_FORCE_TOL, {"self_collision": self_collision}),
     ]

@@ -38,18 +38,24 @@ mu_k lambda_n (sliding). The rigid world is static, as in the paper.
 Static (recompiles) vs dynamic: everything in ``SolverConfig`` is static; cloth, colliders,
 state and gripper paths are arrays (batched with vmap, differentiable with grad).
 
-Limitations: rigid geoms do not move during a rollout and receive no reaction; self-collision
-has no friction; one geom (the closest) per particle per substep.
+Self-collision is particle-particle (spheres of diameter ``self_collision_distance``), with
+cloth-on-cloth friction; a truncated neighbour list is flagged per frame
+(``Rollout.neighbor_overflow``) and ``check_rollout`` raises on it.
+
+Limitations: rigid geoms do not move during a rollout and receive no reaction; one geom (the
+closest) per particle per substep; self-collision is not continuous (a particle faster than
+the collision distance per substep can tunnel) and not triangle-based.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from vhr_jax import safe
@@ -80,6 +86,9 @@ class SolverConfig:
         exceed the particle spacing / sqrt(2), or a particle slips through the middle of a quad
         of another layer (collision is particle-particle, not triangle-triangle).
       self_collision_exclusion: pairs closer than this at rest never collide [m].
+      self_collision_friction: cloth-on-cloth Coulomb friction coefficient mu_s (mu_k =
+        mu_s * kinetic_friction_ratio). Without it a layer resting on another slides on the
+        bumps of the particle spheres into the dimples between them and sinks.
       self_collision_margin: the neighbour list is built once per frame with radius
         distance + margin, so a pair may close in by up to the margin within a frame [m].
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
@@ -99,6 +108,7 @@ class SolverConfig:
     self_collision: bool = False
     self_collision_distance: float = 0.0125
     self_collision_exclusion: float = 0.03
+    self_collision_friction: float = 0.5
     self_collision_margin: float = 0.015
     neighbor_capacity: int = 16
     cell_capacity: int = 16
@@ -124,6 +134,8 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
+        if self.self_collision_friction < 0:
+            errors.append(f"self_collision_friction must be >= 0, got {self.self_collision_friction}")
         if len(self.gravity) != 3:
             errors.append(f"gravity must have 3 components, got {self.gravity}")
         if errors:
@@ -219,58 +231,150 @@ def _bend_c(xs, rest, aux):
 _CONSTRAINT_FNS = {"stretch": _stretch_c, "shear": _shear_c, "bend": _bend_c}
 
 
-def _project(c_fn, cs: ConstraintSet, rows, x0, dx, w, lam, alpha_scale, step_scale):
-    """XPBD step of constraint rows `rows` at positions x0 + dx.
+class _Rows(NamedTuple):
+    """Constraint rows gathered for one projection: (R, ...) slices of a ConstraintSet."""
+
+    idx: jax.Array
+    rest: jax.Array
+    compliance: jax.Array
+    aux: jax.Array
+    mask: jax.Array
+
+
+def _all_rows(cs: ConstraintSet) -> _Rows:
+    return _Rows(cs.idx, cs.rest, cs.compliance, cs.aux, cs.mask)
+
+
+def _color_blocks(cs: ConstraintSet) -> _Rows:
+    """The rows of each colour as (K, S, ...) blocks; padding rows are masked.
+
+    Gathered once per frame so the colour loop of every substep slices contiguous blocks
+    instead of gathering constraint data again.
+    """
+    valid = cs.colors < cs.count
+    rows = jnp.where(valid, cs.colors, 0)
+    return _Rows(cs.idx[rows], cs.rest[rows], cs.compliance[rows], cs.aux[rows], cs.mask[rows] & valid)
+
+
+def _relative(idx, x0, dx):
+    """(R, arity, 3) positions x0 + dx of each row's particles relative to its first particle.
 
     Constraints are translation invariant, so each is evaluated in coordinates relative to its
     first particle: (x0_i - x0_first) + (dx_i - dx_first). Differences of nearby float32 values
     are exact, which keeps corrections of a few micrometres accurate on coordinates of metres.
-
-    Returns the per-particle corrections (R, arity, 3), the particle indices (R, arity) and the
-    multiplier increments (R,). alpha_scale = 1 / h^2 turns compliance into alpha_tilde.
     """
-    idx = cs.idx[rows]
-    xs = (x0[idx] - x0[idx[:, :1]]) + (dx[idx] - dx[idx[:, :1]])
-    ws = w[idx]
-    c, grad_c = jax.vmap(jax.value_and_grad(c_fn))(xs, cs.rest[rows], cs.aux[rows])
-    alpha_tilde = cs.compliance[rows] * alpha_scale
+    return (x0[idx] - x0[idx[:, :1]]) + (dx[idx] - dx[idx[:, :1]])
+
+
+def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+    """XPBD step of scalar constraint rows at positions x0 + dx (Macklin et al. 2016).
+
+    Args:
+      lam: (R,) the rows' accumulated multipliers. step_scale: (R,) or scalar factor on dlam.
+
+    Returns the per-particle corrections (R, arity, 3) and the multiplier increments (R,).
+    alpha_scale = 1 / h^2 turns compliance into alpha_tilde.
+    """
+    xs = _relative(rows.idx, x0, dx)
+    ws = w[rows.idx]
+    c, grad_c = jax.vmap(jax.value_and_grad(c_fn))(xs, rows.rest, rows.aux)
+    alpha_tilde = rows.compliance * alpha_scale
     denom = jnp.sum(ws * jnp.sum(grad_c * grad_c, axis=-1), axis=-1) + alpha_tilde
-    dlam = safe.safe_div(-c - alpha_tilde * lam[rows], denom)
-    dlam = jnp.where(cs.mask[rows], dlam, 0.0) * step_scale
+    dlam = safe.safe_div(-c - alpha_tilde * lam, denom)
+    dlam = jnp.where(rows.mask, dlam, 0.0) * step_scale
     corr = ws[..., None] * grad_c * dlam[:, None, None]
-    return corr, idx, dlam
+    return corr, dlam
+
+
+def _project_stretch(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+    """XPBD distance constraint C = |x_1 - x_0| - rest with its gradient written out."""
+    d = _relative(rows.idx, x0, dx)[:, 1]
+    length = safe.safe_norm(d)
+    n = safe.safe_div(d, length[:, None])
+    ws = w[rows.idx]
+    alpha_tilde = rows.compliance * alpha_scale
+    dlam = safe.safe_div(-(length - rows.rest) - alpha_tilde * lam, ws[:, 0] + ws[:, 1] + alpha_tilde)
+    dlam = jnp.where(rows.mask, dlam, 0.0) * step_scale
+    step = n * dlam[:, None]
+    corr = jnp.stack([-ws[:, :1] * step, ws[:, 1:] * step], axis=1)
+    return corr, dlam
+
+
+def _project_shear(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+    """XPBD in-plane shear C = cos(angle(f1, f2)) - rest, f = [x1 - x0, x2 - x0] @ aux.
+
+    The same constraint as `_shear_c` with the gradient written out (autodiff of the cosine
+    costs about twice as much): dC/df1 = f2 / (|f1||f2|) - C f1 / |f1|^2, likewise for f2, and
+    dC/dx_{m+1} = sum_j dC/df_j aux[m, j], dC/dx_0 = -(dC/dx_1 + dC/dx_2).
+    """
+    xs = _relative(rows.idx, x0, dx)
+    edges = xs[:, 1:]  # (R, 2, 3): x1 - x0, x2 - x0
+    f = jnp.einsum("rmd,rmj->rjd", edges, rows.aux)  # (R, 2, 3): f1, f2
+    f1, f2 = f[:, 0], f[:, 1]
+    n1, n2 = safe.safe_norm(f1), safe.safe_norm(f2)
+    inv12 = safe.safe_div(1.0, n1 * n2)
+    cos = jnp.sum(f1 * f2, axis=-1) * inv12
+    g1 = f2 * inv12[:, None] - f1 * safe.safe_div(cos, n1 * n1)[:, None]
+    g2 = f1 * inv12[:, None] - f2 * safe.safe_div(cos, n2 * n2)[:, None]
+    g_edges = jnp.einsum("rmj,rjd->rmd", rows.aux, jnp.stack([g1, g2], axis=1))  # (R, 2, 3)
+    grad_c = jnp.concatenate([-jnp.sum(g_edges, axis=1, keepdims=True), g_edges], axis=1)
+    ws = w[rows.idx]
+    alpha_tilde = rows.compliance * alpha_scale
+    denom = jnp.sum(ws * jnp.sum(grad_c * grad_c, axis=-1), axis=-1) + alpha_tilde
+    dlam = safe.safe_div(-(cos - rows.rest) - alpha_tilde * lam, denom)
+    dlam = jnp.where(rows.mask, dlam, 0.0) * step_scale
+    return ws[..., None] * grad_c * dlam[:, None, None], dlam
+
+
+def _project_isometric_bend(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+    """XPBD step of isometric bending hinges: the vector constraint c = sum_a K_a x_a (3,).
+
+    c is linear, so grad_{x_a} c = K_a I and the update is closed-form (Bergou et al. 2006
+    energy, solved as one vector XPBD constraint per hinge). lam is (R, 3).
+    """
+    k = rows.aux  # (R, 4)
+    xs = _relative(rows.idx, x0, dx)
+    ws = w[rows.idx]
+    c = jnp.einsum("ra,rad->rd", k, xs)
+    alpha_tilde = rows.compliance * alpha_scale
+    denom = jnp.sum(ws * k * k, axis=-1) + alpha_tilde
+    dlam = safe.safe_div(-c - alpha_tilde[:, None] * lam, denom[:, None])
+    dlam = jnp.where(rows.mask[:, None], dlam, 0.0) * jnp.expand_dims(step_scale, -1)
+    corr = (ws * k)[..., None] * dlam[:, None, :]
+    return corr, dlam
 
 
 def _sets(model: ClothModel):
-    return (("stretch", model.stretch), ("shear", model.shear), ("bend", model.bend))
+    """(name, constraint set, projection, multiplier shape per row) of each constraint kind."""
+    if model.bending == "isometric":
+        bend, bend_lam = _project_isometric_bend, (3,)
+    else:
+        bend, bend_lam = functools.partial(_project, _bend_c), ()
+    return (
+        ("stretch", model.stretch, _project_stretch, ()),
+        ("shear", model.shear, _project_shear, ()),
+        ("bend", model.bend, bend, bend_lam),
+    )
 
 
-def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale):
+def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks):
+    """One Gauss-Seidel sweep over the colours of each kind; lams are in colour layout (K, S, ...)."""
     new_lams = {}
-    for name, cs in _sets(model):
-        c_fn = _CONSTRAINT_FNS[name]
-        count = cs.count
+    for name, _, project, _ in _sets(model):
 
-        def color_step(carry, rows, c_fn=c_fn, cs=cs, count=count):
-            dx, lam = carry
-            valid = rows < count
-            rows_c = jnp.where(valid, rows, 0)
-            corr, idx, dlam = _project(
-                c_fn, cs, rows_c, x0, dx, w, lam, alpha_scale, valid.astype(dx.dtype)
-            )
+        def color_step(dx, block, project=project):
+            rows, lam = block
+            corr, dlam = project(rows, x0, dx, w, lam, alpha_scale, 1.0)
             # Rows of one colour share no particle: the scatter has no conflicts.
-            dx = dx.at[idx].add(corr)
-            lam = lam.at[rows].add(dlam, mode="drop")
-            return (dx, lam), None
+            return dx.at[rows.idx].add(corr), lam + dlam
 
-        (dx, lam), _ = jax.lax.scan(color_step, (dx, lams[name]), cs.colors)
-        new_lams[name] = lam
+        dx, new_lams[name] = jax.lax.scan(color_step, dx, (blocks[name], lams[name]))
     return dx, new_lams
 
 
 def _constraint_counts(model: ClothModel) -> jax.Array:
     counts = jnp.zeros(model.particle_count, jnp.float32)
-    for _, cs in _sets(model):
+    for _, cs, _, _ in _sets(model):
         ones = jnp.broadcast_to(cs.mask[:, None], cs.idx.shape).astype(jnp.float32)
         counts = counts.at[cs.idx].add(ones)
     return counts
@@ -279,24 +383,25 @@ def _constraint_counts(model: ClothModel) -> jax.Array:
 def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
     total = jnp.zeros_like(dx)
     new_lams = {}
-    for name, cs in _sets(model):
-        rows = jnp.arange(cs.count)
+    for name, cs, project, _ in _sets(model):
         scale = relaxation / jnp.maximum(jnp.max(counts[cs.idx], axis=1), 1.0)
-        corr, idx, dlam = _project(
-            _CONSTRAINT_FNS[name], cs, rows, x0, dx, w, lams[name], alpha_scale, scale
-        )
-        total = total.at[idx].add(corr)
+        corr, dlam = project(_all_rows(cs), x0, dx, w, lams[name], alpha_scale, scale)
+        total = total.at[cs.idx].add(corr)
         new_lams[name] = lams[name] + dlam
     return dx + total, new_lams
 
 
-def _solve_self_collision(x0, dx, w, nl, distance):
+def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     """Push apart particle pairs closer than `distance` (Jacobi, pair-scaled, momentum conserving).
 
     The part of an overlap that already existed at the substep start (a pair that came into
     the neighbour list late, or a cloth that starts interpenetrated) is removed as a pure
     position shift, not as velocity (pre-stabilisation, Macklin et al. 2014): resolving it
     through dx would launch the particles at overlap / h.
+
+    Friction acts on the pair's relative tangential displacement of the substep, bounded by
+    mu times the normal correction (position-based Coulomb friction, Macklin et al. 2014):
+    the slip is cancelled if it is below mu_s times the push, else shortened by mu_k times it.
 
     Returns:
       (dx with the velocity-changing part, position shift (P, 3) applied without velocity).
@@ -306,19 +411,24 @@ def _solve_self_collision(x0, dx, w, nl, distance):
     valid = j < p
     jc = jnp.where(valid, j, 0)
     d0 = x0[:, None, :] - x0[jc]
-    d = d0 + (dx[:, None, :] - dx[jc])  # (P, K, 3)
+    rel = dx[:, None, :] - dx[jc]  # (P, K, 3) relative displacement of this substep
+    d = d0 + rel
     c = safe.safe_norm(d) - distance
     c0 = safe.safe_norm(d0) - distance
     active = valid & (c < 0)
     n_active = jnp.sum(active, axis=1).astype(dx.dtype)
     scale = 1.0 / jnp.maximum(jnp.maximum(n_active[:, None], n_active[jc]), 1.0)
     wi = w[:, None]
-    share = safe.safe_div(wi, wi + w[jc]) * scale
+    share = jnp.where(active, safe.safe_div(wi, wi + w[jc]) * scale, 0.0)
     # Particle i moves by its share w_i / (w_i + w_j) of the gap; pair (j, i) moves j.
     push = jnp.where(active, -c, 0.0)
     stale = jnp.minimum(jnp.maximum(-c0, 0.0), push)
-    n = safe.safe_normalize(d)[..., :]
-    vel = jnp.sum(((push - stale) * share)[..., None] * n, axis=1)
+    n = safe.safe_normalize(d)
+    slip = rel - jnp.sum(rel * n, axis=-1, keepdims=True) * n
+    slip_len = safe.safe_norm(slip)
+    cancel = jnp.where(slip_len < mu_s * push, slip_len, jnp.minimum(mu_k * push, slip_len))
+    friction = -safe.safe_div(cancel, slip_len)[..., None] * slip
+    vel = jnp.sum(share[..., None] * ((push - stale)[..., None] * n + friction), axis=1)
     shift = jnp.sum((stale * share)[..., None] * n, axis=1)
     return dx + vel, shift
 
@@ -345,7 +455,13 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     if has_geoms:
         mu_s_geom = colliders.friction
         mu_k_geom = colliders.friction * config.kinetic_friction_ratio
-    counts = _constraint_counts(model) if config.method == "jacobi" else None
+    counts = blocks = None
+    if config.method == "jacobi":
+        counts = _constraint_counts(model)
+        lam_shapes = {name: (cs.count,) + shape for name, cs, _, shape in _sets(model)}
+    else:
+        blocks = {name: _color_blocks(cs) for name, cs, _, _ in _sets(model)}
+        lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
     nl = None
     if config.self_collision:
         nl = neighbors_lib.neighbor_list(
@@ -371,7 +487,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             v = v + jnp.where(mask[:, None], h * gravity, 0.0)
             dx = h * v
         grip = grip0 + (s + 1.0) / config.substeps * (gripper_target - grip0)
-        lams = {name: jnp.zeros(cs.count, dtype) for name, cs in _sets(model)}
+        lams = {name: jnp.zeros(lam_shapes[name], dtype) for name in lam_shapes}
         lam_a = jnp.zeros(grasp.offset.shape, dtype)
         lam_n = zeros_p
         lam_t = jnp.zeros_like(x)
@@ -379,14 +495,18 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
                 if config.method == "gauss_seidel":
-                    dx, lams = _solve_gauss_seidel(model, x, dx, w, lams, alpha_scale)
+                    dx, lams = _solve_gauss_seidel(model, x, dx, w, lams, alpha_scale, blocks)
                 else:
                     dx, lams = _solve_jacobi(
                         model, x, dx, w, lams, alpha_scale, config.relaxation, counts
                     )
             if nl is not None:
                 with jax.named_scope("self_collision"):
-                    dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance)
+                    dx, shift = _solve_self_collision(
+                        x, dx, w, nl, config.self_collision_distance,
+                        config.self_collision_friction,
+                        config.self_collision_friction * config.kinetic_friction_ratio,
+                    )
                     x = x + shift
             with jax.named_scope("grasp"):
                 # Rigid anchor: C = x_p - target (vector), zero compliance.
@@ -473,7 +593,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         anchor_force=jnp.where(ok, anchor * inv_s, 0.0),
         valid=ok,
     )
-    return new_state, contacts
+    overflow = jnp.zeros((), bool) if nl is None else nl.overflow
+    return new_state, contacts, overflow
 
 
 def step(model: ClothModel, colliders, state: ClothState, gripper_target: jax.Array, *, config: SolverConfig):
@@ -489,7 +610,8 @@ def step(model: ClothModel, colliders, state: ClothState, gripper_target: jax.Ar
     Returns:
       (new state, Contacts of the frame).
     """
-    return _frame(model, colliders, config, state, gripper_target)
+    new_state, contacts, _ = _frame(model, colliders, config, state, gripper_target)
+    return new_state, contacts
 
 
 @struct.dataclass
@@ -500,11 +622,16 @@ class Rollout:
       x: (T, P, 3) positions at each frame end [m].
       max_speed: (T,) fastest valid particle at each frame end [m/s].
       contacts: Contacts with a leading T axis.
+      neighbor_overflow: (T,) bool, the frame's self-collision neighbour list was truncated
+        (some particle had more than ``neighbor_capacity`` candidates, or a hash bucket more
+        than ``cell_capacity``): pairs were missed; raise the capacities. Always False
+        without self-collision. ``check_rollout`` turns it into an error on the host.
     """
 
     x: jax.Array
     max_speed: jax.Array
     contacts: Contacts
+    neighbor_overflow: jax.Array
 
 
 def rollout(model: ClothModel, colliders, state: ClothState, gripper_path: jax.Array, *, config: SolverConfig):
@@ -521,8 +648,47 @@ def rollout(model: ClothModel, colliders, state: ClothState, gripper_path: jax.A
         frame = jax.checkpoint(frame)
 
     def body(st, target):
-        st, contacts = frame(st, target)
+        st, contacts, overflow = frame(st, target)
         speed = jnp.max(jnp.where(model.mask, safe.safe_norm(st.v), 0.0))
-        return st, Rollout(x=st.x, max_speed=speed, contacts=contacts)
+        return st, Rollout(x=st.x, max_speed=speed, contacts=contacts, neighbor_overflow=overflow)
 
     return jax.lax.scan(body, state, gripper_path)
+
+
+class SimulationError(RuntimeError):
+    """A rollout whose results must not be used (blown up, or self-collision pairs missed)."""
+
+
+def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seeds=None) -> dict:
+    """Host-side health report of a (possibly batched) rollout; raises on missed collisions.
+
+    Blown-up scenes are frozen and flagged inside ``jit``; here they are counted and named
+    (by their position in the batch, or by ``seeds`` (B,) when given) so they can be rerun.
+    A truncated self-collision neighbour list means pairs were missed and the cloth may have
+    passed through itself: that raises ``SimulationError`` naming the capacities.
+
+    Args:
+      state: final ClothState (leading batch axes allowed).
+      out: the Rollout.
+      config: the SolverConfig it ran with.
+      seeds: optional per-scene identifiers (same leading shape as ``state.blown_up``).
+
+    Returns:
+      {"scenes": int, "blown_up": int, "blown_up_scenes": [(seed or index, frame), ...]}.
+    """
+    blown = np.asarray(state.blown_up).reshape(-1)
+    frames = np.asarray(state.blowup_frame).reshape(-1)
+    names = np.arange(blown.size) if seeds is None else np.asarray(seeds).reshape(-1)
+    overflow = np.asarray(out.neighbor_overflow)
+    if overflow.any():
+        scene_axes = tuple(range(overflow.ndim - 1))
+        frames_hit = int(overflow.any(axis=scene_axes).sum()) if scene_axes else int(overflow.sum())
+        raise SimulationError(
+            f"self-collision neighbour list overflowed in {frames_hit} frame(s): more than "
+            f"neighbor_capacity={config.neighbor_capacity} candidates within "
+            f"{config.self_collision_distance + config.self_collision_margin:.4g} m of a particle "
+            f"or more than cell_capacity={config.cell_capacity} particles in a hash bucket; "
+            "raise neighbor_capacity / cell_capacity (or lower self_collision_margin)"
+        )
+    bad = [(names[i].item(), int(frames[i])) for i in np.flatnonzero(blown)]
+    return {"scenes": int(blown.size), "blown_up": len(bad), "blown_up_scenes": bad}
