@@ -94,6 +94,9 @@ class SolverConfig:
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
       blowup_speed: a particle faster than this marks the scene as blown up [m/s].
       remat_frames: recompute each frame in the backward pass (memory ~ T, not T x substeps).
+      color_unroll: unroll factor of the Gauss-Seidel colour loop (``lax.scan(unroll=...)``);
+        on a GPU each loop trip costs kernel launches and a loop-condition round trip, so
+        unrolling trades compile time for fewer trips. True unrolls fully.
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -115,6 +118,7 @@ class SolverConfig:
     hash_table_size: int = 4096
     blowup_speed: float = 50.0
     remat_frames: bool = False
+    color_unroll: int | bool = 1
 
     def __post_init__(self):
         errors = []
@@ -134,6 +138,8 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
+        if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
+            errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.self_collision_friction < 0:
             errors.append(f"self_collision_friction must be >= 0, got {self.self_collision_friction}")
         if len(self.gravity) != 3:
@@ -357,7 +363,7 @@ def _sets(model: ClothModel):
     )
 
 
-def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks):
+def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unroll=1):
     """One Gauss-Seidel sweep over the colours of each kind; lams are in colour layout (K, S, ...)."""
     new_lams = {}
     for name, _, project, _ in _sets(model):
@@ -368,7 +374,9 @@ def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks):
             # Rows of one colour share no particle: the scatter has no conflicts.
             return dx.at[rows.idx].add(corr), lam + dlam
 
-        dx, new_lams[name] = jax.lax.scan(color_step, dx, (blocks[name], lams[name]))
+        dx, new_lams[name] = jax.lax.scan(
+            color_step, dx, (blocks[name], lams[name]), unroll=color_unroll
+        )
     return dx, new_lams
 
 
@@ -495,7 +503,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
                 if config.method == "gauss_seidel":
-                    dx, lams = _solve_gauss_seidel(model, x, dx, w, lams, alpha_scale, blocks)
+                    dx, lams = _solve_gauss_seidel(
+                        model, x, dx, w, lams, alpha_scale, blocks, config.color_unroll
+                    )
                 else:
                     dx, lams = _solve_jacobi(
                         model, x, dx, w, lams, alpha_scale, config.relaxation, counts
