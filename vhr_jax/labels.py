@@ -1,0 +1,142 @@
+"""Force and contact labels: particle contact forces spread over the observed object points.
+
+Shape glossary: N observation points, P particles (one contact per particle per frame).
+
+The VHR paper's labels (Sec. III-B, Eq. 2): each particle contact force F_j (normal force
+magnitude, at contact point x_j on the object surface) goes to the observed object points x_i
+with d_ij = ||x_j - x_i|| < eps (3.12 cm), with weights w_ij = d_ij^-xi (xi = 0.5) normalised over
+those points: F_{j->i} = F_j w_ij / sum_k w_kj. The label f_i = sum_j F_{j->i}; the contact label
+is f_i > 0.
+
+A contact that lands exactly on an observed point (d = 0, an infinite weight) gives its whole
+force to that point, split equally if several points coincide: the limit of the weights as the
+distance goes to 0. A contact with no object point within eps reaches no point: its force is
+reported as ``unassigned_force``, so that sum_i f_i + unassigned = total contact force.
+
+Gradients: the labels are targets; nothing here needs to be differentiated, but every
+operation is safe (no NaN gradients) in the point positions and forces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from vhr_jax import safe
+from vhr_jax.sense.observation import Observation, PointKind
+
+#: The VHR paper's label radius eps [m] and distance exponent xi.
+PAPER_LABEL_RADIUS_M = 0.0312
+PAPER_LABEL_EXPONENT = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelConfig:
+    """Static label settings.
+
+    Attributes:
+      radius_m: eps, a contact reaches object points closer than this [m].
+      exponent: xi, weights are distance^-xi [-].
+    """
+
+    radius_m: float = PAPER_LABEL_RADIUS_M
+    exponent: float = PAPER_LABEL_EXPONENT
+
+    def __post_init__(self):
+        errors = []
+        if not 0 < self.radius_m <= 1.0:
+            errors.append(f"radius_m must be in (0, 1] m, got {self.radius_m}"
+                          + ("; this looks like millimetres" if self.radius_m > 1 else ""))
+        if not self.exponent >= 0:
+            errors.append(f"exponent must be >= 0, got {self.exponent}")
+        if errors:
+            raise ValueError("invalid LabelConfig: " + "; ".join(errors))
+
+
+@struct.dataclass
+class Labels:
+    """Targets of one observation.
+
+    Attributes:
+      force: (N,) normal contact force on each observed point [N]; 0 off the object.
+      contact: (N,) bool, force > 0.
+      mask: (N,) bool, the object points the labels apply to.
+      unassigned_force: () force of contacts with no object point within eps [N].
+      total_force: () sum of all contact forces of the frame [N].
+      valid: () bool, the frame's simulation and observation are usable (not blown up, no
+        overflow).
+    """
+
+    force: jax.Array
+    contact: jax.Array
+    mask: jax.Array
+    unassigned_force: jax.Array
+    total_force: jax.Array
+    valid: jax.Array
+
+
+def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
+                      *, radius: float, exponent: float):
+    """Spreads contact forces over points with inverse-distance weights inside a radius.
+
+    Args:
+      points: (N, 3) observed object points [m]; point_mask: (N,) bool.
+      contact_points: (P, 3) contact points [m]; contact_forces: (P,) magnitudes [N];
+      contact_mask: (P,) bool, real contacts.
+      radius: eps [m]; exponent: xi.
+
+    Returns:
+      force: (N,) [N]; unassigned: () force that reached no point [N].
+    """
+    contact_forces = jnp.where(contact_mask, contact_forces, 0.0)
+    d2 = jnp.sum((contact_points[:, None, :] - points[None, :, :]) ** 2, axis=-1)  # (P, N)
+    within = point_mask[None, :] & (d2 < radius * radius)
+    exact = within & (d2 == 0)
+    any_exact = jnp.any(exact, axis=1, keepdims=True)
+    positive = within & (d2 > 0)
+    # w = d^-xi = (d^2)^(-xi / 2), evaluated only where d > 0.
+    inverse = jnp.where(positive, jnp.power(jnp.where(positive, d2, 1.0), -0.5 * exponent), 0.0)
+    weight = jnp.where(any_exact, exact.astype(d2.dtype), inverse)
+    total = jnp.sum(weight, axis=1, keepdims=True)
+    share = safe.safe_div(weight, total)
+    force = jnp.sum(share * contact_forces[:, None], axis=0)
+    reached = jnp.any(within, axis=1)
+    unassigned = jnp.sum(jnp.where(reached, 0.0, contact_forces))
+    return force, unassigned
+
+
+def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
+                particle_mask=None) -> Labels:
+    """Labels of one frame from the simulator's contacts (a ``vhr_jax.sim.xpbd.Contacts``).
+
+    Args:
+      obs: the frame's observation (labels go to its object points).
+      contacts: per-particle ``touching`` (P,), ``point`` (P, 3) [m], ``force`` (P,) [N] and the
+        frame's ``valid``.
+      config: eps and xi.
+      particle_mask: optional (P,) bool, real particles.
+
+    Returns:
+      ``Labels`` aligned with ``obs.points``.
+    """
+    on_object = obs.is_kind(PointKind.OBJECT)
+    contact_mask = jnp.asarray(contacts.touching, bool) & (contacts.force > 0)
+    if particle_mask is not None:
+        contact_mask = contact_mask & particle_mask
+    forces = jnp.where(contact_mask, contacts.force, 0.0)
+    force, unassigned = distribute_forces(
+        obs.points, on_object, contacts.point, forces, contact_mask,
+        radius=config.radius_m, exponent=config.exponent,
+    )
+    force = jnp.where(on_object, force, 0.0)
+    return Labels(
+        force=force,
+        contact=force > 0,
+        mask=on_object,
+        unassigned_force=unassigned,
+        total_force=jnp.sum(forces),
+        valid=jnp.asarray(contacts.valid, bool) & ~obs.overflow,
+    )

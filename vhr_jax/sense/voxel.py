@@ -1,0 +1,126 @@
+"""Voxel grid filter: the centroid of the points in each occupied voxel, at a fixed capacity.
+
+Shape glossary: N input points, C output capacity (static).
+
+Grid origin. ``origin=None`` follows Open3D's ``voxel_down_sample``: the grid's corner is
+``min(points) - voxel_size / 2`` over the valid points, so a cloud's lowest point sits in the
+middle of its voxel. A fixed ``origin`` (3,) [m] anchors the grid in the world instead, so that
+static surfaces fall in the same voxels every frame. Point p lies in voxel
+``floor((p - origin) / voxel_size)``.
+
+Implementation: one lexicographic sort of the integer voxel coordinates (``lax.sort`` over three
+keys, no hashing and no key overflow), run boundaries as segment ids, ``segment_sum`` for the
+centroids. Output voxels come in ascending (ix, iy, iz) order; past the capacity the remaining
+voxels (the highest in that order) are dropped and ``overflow`` is set, with ``count`` the true
+number of occupied voxels, so the host can raise naming both.
+
+Gradients: centroids are differentiable in the point positions (segment means); the voxel
+assignment is piecewise constant (its integer keys carry no gradient).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from vhr_jax.safe import safe_div
+
+#: Voxel size of the VHR paper [m].
+PAPER_VOXEL_SIZE_M = 0.0156
+#: Sort key of invalid points: above any real voxel coordinate.
+_INVALID_KEY = jnp.iinfo(jnp.int32).max
+#: Largest |voxel coordinate| kept; points beyond are out of any sane grid and dropped.
+_MAX_COORD = 2**30
+
+
+class CapacityError(ValueError):
+    """More elements than a fixed capacity holds; the message names the count and capacity."""
+
+
+@struct.dataclass
+class VoxelCloud:
+    """Centroids of occupied voxels, padded to a capacity C.
+
+    Attributes:
+      points: (C, 3) centroids [m]; zeros where masked.
+      mask: (C,) bool, True for occupied voxels.
+      count: () int32 occupied voxels (may exceed C).
+      overflow: () bool, count > C (the voxels past C were dropped).
+    """
+
+    points: jax.Array
+    mask: jax.Array
+    count: jax.Array
+    overflow: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.points.shape[-2]
+
+
+def voxel_coordinates(points: jax.Array, voxel_size: float, origin: jax.Array) -> jax.Array:
+    """(N, 3) int32 voxel coordinates floor((p - origin) / voxel_size), clamped to +-2^30."""
+    coord = jnp.floor((points - origin) / voxel_size)
+    return jnp.clip(coord, -_MAX_COORD, _MAX_COORD).astype(jnp.int32)
+
+
+def cloud_origin(points: jax.Array, mask: jax.Array, voxel_size: float) -> jax.Array:
+    """Open3D's grid corner: min over valid points minus half a voxel; zeros if none are valid."""
+    low = jnp.min(jnp.where(mask[:, None], points, jnp.inf), axis=0)
+    return jnp.where(jnp.any(mask), low - 0.5 * voxel_size, 0.0)
+
+
+def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capacity: int,
+                 origin: jax.Array | None = None) -> VoxelCloud:
+    """Replaces the points of each occupied voxel by their centroid.
+
+    Non-finite points are treated as masked out (never propagated).
+
+    Args:
+      points: (N, 3) positions [m].
+      mask: (N,) bool, True for real points.
+      voxel_size: voxel side [m] (static).
+      capacity: C, voxels kept (static).
+      origin: (3,) grid corner [m]; None for Open3D's cloud-relative corner.
+
+    Returns:
+      The ``VoxelCloud`` (C voxels).
+    """
+    n = points.shape[0]
+    mask = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
+    points = jnp.where(mask[:, None], points, 0.0)
+    if origin is None:
+        origin = cloud_origin(points, mask, voxel_size)
+    coord = voxel_coordinates(jax.lax.stop_gradient(points), voxel_size, jax.lax.stop_gradient(origin))
+    keys = [jnp.where(mask, coord[:, i], _INVALID_KEY) for i in range(3)]
+    order = jnp.arange(n, dtype=jnp.int32)
+    *sorted_keys, order = jax.lax.sort((*keys, order), num_keys=3)
+    valid = jnp.take(mask, order)
+    key = jnp.stack(sorted_keys, axis=-1)
+    new_run = jnp.concatenate([jnp.ones((min(n, 1),), bool), jnp.any(key[1:] != key[:-1], axis=-1)])
+    run = jnp.cumsum(new_run.astype(jnp.int32)) - 1
+    count = jnp.sum(new_run & valid).astype(jnp.int32)
+    segment = jnp.where(valid, run, capacity)  # out of range: dropped by segment_sum
+    sums = jax.ops.segment_sum(jnp.take(points, order, axis=0), segment, num_segments=capacity)
+    counts = jax.ops.segment_sum(valid.astype(points.dtype), segment, num_segments=capacity)
+    out_mask = counts > 0
+    centroids = safe_div(sums, counts[:, None])
+    return VoxelCloud(
+        points=jnp.where(out_mask[:, None], centroids, 0.0),
+        mask=out_mask,
+        count=count,
+        overflow=count > capacity,
+    )
+
+
+def check_voxel_cloud(cloud: VoxelCloud, what: str = "voxel cloud") -> None:
+    """Host side: raises ``CapacityError`` naming the count and capacity if a cloud overflowed."""
+    count = np.asarray(cloud.count)
+    if np.any(np.asarray(cloud.overflow)):
+        worst = int(count.max())
+        raise CapacityError(
+            f"{what}: {worst} occupied voxels exceed the capacity of {cloud.capacity}; raise the "
+            f"capacity to at least {worst}"
+        )
