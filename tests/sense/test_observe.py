@@ -175,10 +175,21 @@ def test_capacity_exactly_full_works_and_one_over_raises():
     assert bool(obs_over.overflow) and bool(over.cloth_overflow) and int(over.cloth_count) == 20
     with pytest.raises(CapacityError, match=r"20 cloth voxels exceed cloth_voxel_capacity = 19"):
         observe.check_observation_info(over, over_config)
-    # The observation capacity alone, one over: the last cloth point is dropped and reported.
+    # The observation capacity alone, one over: one point is dropped and reported; the rest of
+    # the layout (gripper, objects, cloth) is the full observation less one point.
     tight = _config(voxel_origin=(0.0, 0.0, 0.0), capacity=n - 1, cloth_voxel_capacity=20, object_voxel_capacity=64)
     obs_tight, info_tight = run(tight)
     assert bool(obs_tight.overflow) and int(info_tight.dropped) == 1
+    assert bool(obs_tight.mask.all())
+    full_points = {tuple(p) for p in np.round(np.asarray(obs.points), 6)}
+    tight_points = {tuple(p) for p in np.round(np.asarray(obs_tight.points), 6)}
+    assert tight_points <= full_points and len(full_points - tight_points) == 1
+    # Ten points of room for 1 + kept + 20: both object and cloth points survive the thinning.
+    thin = _config(voxel_origin=(0.0, 0.0, 0.0), capacity=11, cloth_voxel_capacity=20, object_voxel_capacity=64)
+    obs_thin, _ = run(thin)
+    kinds = np.asarray(obs_thin.kind)[np.asarray(obs_thin.mask)]
+    assert len(kinds) == 11 and kinds[0] == int(PointKind.GRIPPER)
+    assert (kinds == int(PointKind.OBJECT)).sum() >= 1 and (kinds == int(PointKind.CLOTH)).sum() >= 5
     with pytest.raises(CapacityError, match=rf"{n} points exceed capacity = {n - 1}"):
         observe.check_observation_info(info_tight, tight)
 

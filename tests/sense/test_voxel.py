@@ -75,8 +75,26 @@ def test_exactly_full_capacity_and_one_over():
     assert int(over.count) == 5 and bool(over.overflow) and bool(over.mask.all())
     with pytest.raises(CapacityError, match=r"5 occupied voxels exceed the capacity of 4"):
         check_voxel_cloud(over, "cloth cloud")
-    # Dropping is deterministic: the 4 lowest voxels in (ix, iy, iz) order are kept.
-    np.testing.assert_allclose(_as_sorted(over.points), _as_sorted(full.points)[:4], atol=1e-7)
+    # Thinning is deterministic: ranks 0, 1, 2, 3, 4 go to slots floor(r * 4 / 5) = 0, 0, 1, 2,
+    # 3, the first of each slot is kept: voxels 0, 2, 3, 4 in (ix, iy, iz) order.
+    np.testing.assert_allclose(_as_sorted(over.points), _as_sorted(full.points)[[0, 2, 3, 4]], atol=1e-7)
+
+
+def test_an_overflowing_cloud_is_thinned_evenly_not_cut_at_one_side():
+    """Ten times the capacity: the kept voxels are true voxel centroids spread over the cloud."""
+    rng = np.random.default_rng(7)
+    points = rng.uniform(0.0, 1.0, (4000, 3)).astype(np.float32)
+    capacity = 64
+    cloud = _run(points, np.ones(len(points), bool), capacity)
+    reference = _run(points, np.ones(len(points), bool), 4096)
+    assert bool(cloud.overflow) and int(cloud.count) == int(reference.count) > 10 * capacity
+    kept = np.asarray(cloud.points)[np.asarray(cloud.mask)]
+    assert len(kept) == capacity
+    true = np.asarray(reference.points)[np.asarray(reference.mask)]
+    d = np.min(np.linalg.norm(kept[:, None] - true[None], axis=-1), axis=1)
+    assert d.max() < 1e-6  # every kept point is one of the true centroids
+    # Spread: the kept x cover the cloud's range (a cut would keep only the lowest x).
+    assert kept[:, 0].min() < 0.1 and kept[:, 0].max() > 0.9
 
 
 def test_non_finite_points_are_dropped_not_propagated():

@@ -10,9 +10,10 @@ than tau = 6.25 cm from every cloth point are removed; the gripper point is adde
 one padded ``Observation`` per frame, laid out as [gripper, kept object points, cloth points],
 each group compacted in order and the rest masked.
 
-Capacities are static (``SenseConfig``). Inside jit nothing raises: points past a capacity are
-dropped (the highest voxels in the filter's order, then the tail of the layout above) and the
-frame's ``Observation.overflow`` is set; ``ObservationInfo`` carries the true counts and
+Capacities are static (``SenseConfig``). Inside jit nothing raises: past a capacity an evenly
+spread deterministic subsample is kept (every (count / capacity)-th voxel in the filter's
+order; every (count / room)-th point over the object and cloth points of the layout above) and
+the frame's ``Observation.overflow`` is set; ``ObservationInfo`` carries the true counts and
 ``check_observation_info`` raises on the host naming the count and the capacity.
 
 The paper's ``-particle`` variant (ground-truth cloth particles in place of the cloth cloud) is
@@ -180,8 +181,19 @@ def assemble(object_points, object_keep, cloth_points, cloth_mask, gripper, grip
     first = 1 if include_gripper else 0
     kept = jnp.sum(object_keep).astype(jnp.int32)
     cloth_count = jnp.sum(cloth_mask).astype(jnp.int32)
-    object_slot = jnp.where(object_keep, first + jnp.cumsum(object_keep) - 1, capacity)
-    cloth_slot = jnp.where(cloth_mask, first + kept + jnp.cumsum(cloth_mask) - 1, capacity)
+    # Ranks over [object, cloth]; over capacity every (count / room)-th point is kept (the first
+    # of each slot), so both groups are thinned evenly instead of the cloth tail being cut.
+    real = jnp.concatenate([object_keep, cloth_mask])
+    rank = jnp.cumsum(real.astype(jnp.int32)) - 1
+    room = capacity - first
+    total = kept + cloth_count
+    over = total > room
+    ratio = room / jnp.maximum(total, 1).astype(jnp.float32)
+    slot_of = lambda r: jnp.floor(r.astype(jnp.float32) * ratio).astype(jnp.int32)
+    thinned = slot_of(rank)
+    first_of_slot = (rank == 0) | (thinned != slot_of(rank - 1))
+    slot = jnp.where(real & (~over | first_of_slot), first + jnp.where(over, thinned, rank), capacity)
+    object_slot, cloth_slot = slot[: object_keep.shape[0]], slot[object_keep.shape[0]:]
     dtype = jnp.float32
     points = jnp.zeros((capacity, 3), dtype)
     kind = jnp.full((capacity,), int(PointKind.OBJECT), jnp.int32)

@@ -10,9 +10,11 @@ static surfaces fall in the same voxels every frame. Point p lies in voxel
 
 Implementation: one lexicographic sort of the integer voxel coordinates (``lax.sort`` over three
 keys, no hashing and no key overflow), run boundaries as segment ids, ``segment_sum`` for the
-centroids. Output voxels come in ascending (ix, iy, iz) order; past the capacity the remaining
-voxels (the highest in that order) are dropped and ``overflow`` is set, with ``count`` the true
-number of occupied voxels, so the host can raise naming both.
+centroids. Output voxels come in ascending (ix, iy, iz) order. Past the capacity C a
+deterministic subsample spread evenly over that order is kept (voxel rank r goes to slot
+floor(r C / count), the first voxel of each slot is kept: every (count / C)-th voxel), so an
+overflowing cloud is thinned everywhere rather than cut off at one side; ``overflow`` is set,
+with ``count`` the true number of occupied voxels, so the host can raise naming both.
 
 Gradients: centroids are differentiable in the point positions (segment means); the voxel
 assignment is piecewise constant (its integer keys carry no gradient).
@@ -47,7 +49,7 @@ class VoxelCloud:
       points: (C, 3) centroids [m]; zeros where masked.
       mask: (C,) bool, True for occupied voxels.
       count: () int32 occupied voxels (may exceed C).
-      overflow: () bool, count > C (the voxels past C were dropped).
+      overflow: () bool, count > C (an evenly spread subsample of C voxels was kept).
     """
 
     points: jax.Array
@@ -102,7 +104,14 @@ def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capac
     new_run = jnp.concatenate([jnp.ones((min(n, 1),), bool), jnp.any(key[1:] != key[:-1], axis=-1)])
     run = jnp.cumsum(new_run.astype(jnp.int32)) - 1
     count = jnp.sum(new_run & valid).astype(jnp.int32)
-    segment = jnp.where(valid, run, capacity)  # out of range: dropped by segment_sum
+    # Over capacity: keep every (count / C)-th voxel (the first of each slot), evenly spread.
+    over = count > capacity
+    ratio = capacity / jnp.maximum(count, 1).astype(jnp.float32)
+    slot_of = lambda r: jnp.floor(r.astype(jnp.float32) * ratio).astype(jnp.int32)
+    slot = jnp.where(over, slot_of(run), run)
+    first_of_slot = (run == 0) | (slot_of(run) != slot_of(run - 1))
+    keep = valid & (~over | first_of_slot)
+    segment = jnp.where(keep, slot, capacity)  # out of range: dropped by segment_sum
     sums = jax.ops.segment_sum(jnp.take(points, order, axis=0), segment, num_segments=capacity)
     counts = jax.ops.segment_sum(valid.astype(points.dtype), segment, num_segments=capacity)
     out_mask = counts > 0
