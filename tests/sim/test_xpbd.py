@@ -240,7 +240,7 @@ def test_written_out_projections_equal_autodiff_of_the_constraint_functions():
         w = jnp.asarray(rng.uniform(0.5, 2.0, 25))
         for name, project in (("stretch", xpbd._project_stretch), ("shear", xpbd._project_shear)):
             cs = getattr(model, name)
-            rows = xpbd._all_rows(cs)
+            rows = xpbd._all_rows(cs, w)
             lam = jnp.asarray(rng.normal(0.0, 1e-6, cs.count))
             corr, dlam = project(rows, x0, dx, w, lam, 1e6, 0.7)
             ref_corr, ref_dlam = xpbd._project(xpbd._CONSTRAINT_FNS[name], rows, x0, dx, w, lam, 1e6, 0.7)

@@ -238,28 +238,33 @@ _CONSTRAINT_FNS = {"stretch": _stretch_c, "shear": _shear_c, "bend": _bend_c}
 
 
 class _Rows(NamedTuple):
-    """Constraint rows gathered for one projection: (R, ...) slices of a ConstraintSet."""
+    """Constraint rows gathered for one projection: (R, ...) slices of a ConstraintSet.
+
+    ``w`` is (R, arity), the inverse masses of each row's particles (constant in a rollout).
+    """
 
     idx: jax.Array
     rest: jax.Array
     compliance: jax.Array
     aux: jax.Array
     mask: jax.Array
+    w: jax.Array
 
 
-def _all_rows(cs: ConstraintSet) -> _Rows:
-    return _Rows(cs.idx, cs.rest, cs.compliance, cs.aux, cs.mask)
+def _all_rows(cs: ConstraintSet, w: jax.Array) -> _Rows:
+    return _Rows(cs.idx, cs.rest, cs.compliance, cs.aux, cs.mask, w[cs.idx])
 
 
-def _color_blocks(cs: ConstraintSet) -> _Rows:
+def _color_blocks(cs: ConstraintSet, w: jax.Array) -> _Rows:
     """The rows of each colour as (K, S, ...) blocks; padding rows are masked.
 
     Gathered once per frame so the colour loop of every substep slices contiguous blocks
-    instead of gathering constraint data again.
+    instead of gathering constraint data (and inverse masses) again.
     """
     valid = cs.colors < cs.count
     rows = jnp.where(valid, cs.colors, 0)
-    return _Rows(cs.idx[rows], cs.rest[rows], cs.compliance[rows], cs.aux[rows], cs.mask[rows] & valid)
+    idx = cs.idx[rows]
+    return _Rows(idx, cs.rest[rows], cs.compliance[rows], cs.aux[rows], cs.mask[rows] & valid, w[idx])
 
 
 def _relative(idx, x0, dx):
@@ -269,7 +274,8 @@ def _relative(idx, x0, dx):
     first particle: (x0_i - x0_first) + (dx_i - dx_first). Differences of nearby float32 values
     are exact, which keeps corrections of a few micrometres accurate on coordinates of metres.
     """
-    return (x0[idx] - x0[idx[:, :1]]) + (dx[idx] - dx[idx[:, :1]])
+    xs0, dxs = x0[idx], dx[idx]  # one gather each; the first particle is a slice of it
+    return (xs0 - xs0[:, :1]) + (dxs - dxs[:, :1])
 
 
 def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
@@ -282,7 +288,7 @@ def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     alpha_scale = 1 / h^2 turns compliance into alpha_tilde.
     """
     xs = _relative(rows.idx, x0, dx)
-    ws = w[rows.idx]
+    ws = rows.w
     c, grad_c = jax.vmap(jax.value_and_grad(c_fn))(xs, rows.rest, rows.aux)
     alpha_tilde = rows.compliance * alpha_scale
     denom = jnp.sum(ws * jnp.sum(grad_c * grad_c, axis=-1), axis=-1) + alpha_tilde
@@ -297,7 +303,7 @@ def _project_stretch(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     d = _relative(rows.idx, x0, dx)[:, 1]
     length = safe.safe_norm(d)
     n = safe.safe_div(d, length[:, None])
-    ws = w[rows.idx]
+    ws = rows.w
     alpha_tilde = rows.compliance * alpha_scale
     dlam = safe.safe_div(-(length - rows.rest) - alpha_tilde * lam, ws[:, 0] + ws[:, 1] + alpha_tilde)
     dlam = jnp.where(rows.mask, dlam, 0.0) * step_scale
@@ -324,7 +330,7 @@ def _project_shear(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     g2 = f1 * inv12[:, None] - f2 * safe.safe_div(cos, n2 * n2)[:, None]
     g_edges = jnp.einsum("rmj,rjd->rmd", rows.aux, jnp.stack([g1, g2], axis=1))  # (R, 2, 3)
     grad_c = jnp.concatenate([-jnp.sum(g_edges, axis=1, keepdims=True), g_edges], axis=1)
-    ws = w[rows.idx]
+    ws = rows.w
     alpha_tilde = rows.compliance * alpha_scale
     denom = jnp.sum(ws * jnp.sum(grad_c * grad_c, axis=-1), axis=-1) + alpha_tilde
     dlam = safe.safe_div(-(cos - rows.rest) - alpha_tilde * lam, denom)
@@ -340,7 +346,7 @@ def _project_isometric_bend(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale
     """
     k = rows.aux  # (R, 4)
     xs = _relative(rows.idx, x0, dx)
-    ws = w[rows.idx]
+    ws = rows.w
     c = jnp.einsum("ra,rad->rd", k, xs)
     alpha_tilde = rows.compliance * alpha_scale
     denom = jnp.sum(ws * k * k, axis=-1) + alpha_tilde
@@ -393,7 +399,7 @@ def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
     new_lams = {}
     for name, cs, project, _ in _sets(model):
         scale = relaxation / jnp.maximum(jnp.max(counts[cs.idx], axis=1), 1.0)
-        corr, dlam = project(_all_rows(cs), x0, dx, w, lams[name], alpha_scale, scale)
+        corr, dlam = project(_all_rows(cs, w), x0, dx, w, lams[name], alpha_scale, scale)
         total = total.at[cs.idx].add(corr)
         new_lams[name] = lams[name] + dlam
     return dx + total, new_lams
@@ -468,7 +474,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         counts = _constraint_counts(model)
         lam_shapes = {name: (cs.count,) + shape for name, cs, _, shape in _sets(model)}
     else:
-        blocks = {name: _color_blocks(cs) for name, cs, _, _ in _sets(model)}
+        blocks = {name: _color_blocks(cs, w) for name, cs, _, _ in _sets(model)}
         lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
     nl = None
     if config.self_collision:
