@@ -36,10 +36,12 @@ from vhr_jax.sim import validation, xpbd
 from vhr_jax.sim.colliders import GeomType
 
 #: Scene sizes: (cloth particles per side, cloth width [m], capacities (object voxels, cloth
-#: voxels, observation points)).
+#: voxels, observation points, cloth pixels, cloth raster pairs)). The last two hold the frames
+#: here with room (dressing: ~37k of 77k pixels, ~120k pairs of the 1.1M window tests; the
+#: washcloth's 62k window tests are cheaper unpacked, None).
 SCENES = {
-    "dressing": (48, 0.9, (2048, 4096, 6144)),
-    "bathing": (12, 0.2, (1024, 512, 1024)),
+    "dressing": (48, 0.9, (2048, 4096, 6144, 49152, 196608)),
+    "bathing": (12, 0.2, (1024, 512, 1024, 8192, None)),
 }
 ARM_RADIUS_M = 0.045
 ARM_HALF_LENGTH_M = 0.3
@@ -60,7 +62,7 @@ def device_info() -> dict:
 
 
 def make_scene(name: str):
-    n, width, (object_capacity, cloth_capacity, capacity) = SCENES[name]
+    n, width, (object_capacity, cloth_capacity, capacity, pixel_capacity, pair_capacity) = SCENES[name]
     horizontal = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # capsule along x
     colliders = validation.colliders_of(
         [(GeomType.PLANE, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
@@ -73,8 +75,10 @@ def make_scene(name: str):
     r = ARM_RADIUS_M + 0.005
     y = np.abs(x[:, 1])
     x[:, 2] = ARM_HEIGHT_M + np.where(y < r, np.sqrt(np.maximum(r * r - y * y, 0.0)), -(y - r) * 0.8)
-    config = observe.SenseConfig(object_voxel_capacity=object_capacity,
-                                 cloth_voxel_capacity=cloth_capacity, capacity=capacity)
+    config = observe.SenseConfig(camera=camera.CameraConfig(raster_pair_capacity=pair_capacity),
+                                 object_voxel_capacity=object_capacity,
+                                 cloth_voxel_capacity=cloth_capacity, capacity=capacity,
+                                 cloth_pixel_capacity=pixel_capacity)
     pose = camera.look_at((0.5, -0.6, 1.1), (0.0, 0.0, ARM_HEIGHT_M))
     return config, colliders, cloth, x.astype(np.float32), pose
 
@@ -115,7 +119,7 @@ def bench(name: str, batches, repeats, info):
             friction=jnp.zeros_like(x), geom=jnp.zeros(p, jnp.int32), anchor_force=jnp.zeros(3),
             valid=jnp.asarray(True),
         )
-        return obs, obs_info, labels_lib.make_labels(obs, contacts)
+        return obs, obs_info, labels_lib.make_labels(obs, contacts, object_slots=config.object_slots)
 
     rng = np.random.default_rng(0)
     for batch in batches:
@@ -131,6 +135,8 @@ def bench(name: str, batches, repeats, info):
             "object_kept": float(np.mean(np.asarray(obs_info.object_kept))),
             "overflow_frames": int(np.sum(np.asarray(obs.overflow))),
             "raster_overflow": int(np.max(np.asarray(obs_info.raster_overflow))),
+            "cloth_pixels": int(np.max(np.asarray(obs_info.cloth_pixel_count))),
+            "raster_pairs": int(np.max(np.asarray(obs_info.raster_pair_count))),
         })
     for row in rows:
         row.update(info)

@@ -165,3 +165,26 @@ def test_labels_of_a_simulated_drape_conserve_force():
     hot = np.asarray(obs.points)[np.asarray(labels.contact)]
     touching = np.asarray(contacts.point)[np.asarray(contacts.touching) & (np.asarray(contacts.force) > 0)]
     assert (np.linalg.norm(hot[:, None] - touching[None], axis=-1).min(axis=1) < EPS).all()
+
+
+def test_object_slots_label_only_the_leading_points_and_flag_strays():
+    rng = np.random.default_rng(5)
+    n, slots = 60, 25
+    points = rng.uniform(0, 0.1, (n, 3))
+    kind = np.where(np.arange(n) < slots, int(PointKind.OBJECT), int(PointKind.CLOTH))
+    obs = make_observation(points, kind, rng.random(n) < 0.9)
+    contacts = _contacts(np.ones(30, bool), rng.uniform(0, 0.1, (30, 3)), rng.uniform(0, 1, 30))
+    everything = jax.jit(make_labels)(obs, contacts)
+    leading = jax.jit(lambda o, c: make_labels(o, c, object_slots=slots))(obs, contacts)
+    # Fewer terms per row sum: the same values to float32 rounding.
+    np.testing.assert_allclose(np.asarray(leading.force), np.asarray(everything.force), rtol=1e-6, atol=1e-9)
+    assert bool(leading.valid)
+    # An object point past the slots would get no force: the frame is marked not valid.
+    stray = make_observation(points, np.full(n, int(PointKind.OBJECT)), obs.mask)
+    assert not bool(jax.jit(lambda o, c: make_labels(o, c, object_slots=slots))(stray, contacts).valid)
+
+
+def test_paper_exponent_weights_match_pow_to_float32_rounding():
+    d2 = jnp.asarray(np.random.default_rng(6).uniform(1e-10, EPS * EPS, 10_000), jnp.float32)
+    fast = np.asarray(jax.jit(lambda d: labels_lib._inverse_distance_weight(d, XI))(d2))
+    np.testing.assert_allclose(fast, np.asarray(d2, np.float64) ** (-0.5 * XI), rtol=2e-7)

@@ -13,6 +13,12 @@ force to that point, split equally if several points coincide: the limit of the 
 distance goes to 0. A contact with no object point within eps reaches no point: its force is
 reported as ``unassigned_force``, so that sum_i f_i + unassigned = total contact force.
 
+Cost: every (contact, point) pair is tested, P x N. ``make_labels`` with ``object_slots``
+(``SenseConfig.object_slots``: the gripper slot plus C_O) tests only the leading slots where
+``observe`` places every object point, a third of a dressing observation. For the paper's xi =
+0.5 the weight (d^2)^(-1/4) is ``rsqrt(sqrt(d^2))`` (two cheap correctly rounded operations
+instead of ``pow``'s exp and log; the two agree to float32 rounding, ~1e-7 relative).
+
 Gradients: the labels are targets; nothing here needs to be differentiated, but every
 operation is safe (no NaN gradients) in the point positions and forces.
 """
@@ -67,7 +73,7 @@ class Labels:
       unassigned_force: () force of contacts with no object point within eps [N].
       total_force: () sum of all contact forces of the frame [N].
       valid: () bool, the frame's simulation and observation are usable (not blown up, no
-        overflow).
+        overflow, no object point past ``object_slots``).
     """
 
     force: jax.Array
@@ -76,6 +82,13 @@ class Labels:
     unassigned_force: jax.Array
     total_force: jax.Array
     valid: jax.Array
+
+
+def _inverse_distance_weight(d2, exponent: float):
+    """d^-xi from d^2 > 0 (static xi): ``rsqrt(sqrt(d2))`` for the paper's xi = 0.5, else pow."""
+    if exponent == PAPER_LABEL_EXPONENT:
+        return jax.lax.rsqrt(jnp.sqrt(d2))
+    return jnp.power(d2, -0.5 * exponent)
 
 
 def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
@@ -92,13 +105,15 @@ def distribute_forces(points, point_mask, contact_points, contact_forces, contac
       force: (N,) [N]; unassigned: () force that reached no point [N].
     """
     contact_forces = jnp.where(contact_mask, contact_forces, 0.0)
-    d2 = jnp.sum((contact_points[:, None, :] - points[None, :, :]) ** 2, axis=-1)  # (P, N)
+    # Summed per component (not a length-3 ``sum``): the same value, and it vectorises.
+    delta = [contact_points[:, None, i] - points[None, :, i] for i in range(3)]
+    d2 = delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]  # (P, N)
     within = point_mask[None, :] & (d2 < radius * radius)
     exact = within & (d2 == 0)
     any_exact = jnp.any(exact, axis=1, keepdims=True)
     positive = within & (d2 > 0)
     # w = d^-xi = (d^2)^(-xi / 2), evaluated only where d > 0.
-    inverse = jnp.where(positive, jnp.power(jnp.where(positive, d2, 1.0), -0.5 * exponent), 0.0)
+    inverse = jnp.where(positive, _inverse_distance_weight(jnp.where(positive, d2, 1.0), exponent), 0.0)
     weight = jnp.where(any_exact, exact.astype(d2.dtype), inverse)
     total = jnp.sum(weight, axis=1, keepdims=True)
     share = safe.safe_div(weight, total)
@@ -109,7 +124,7 @@ def distribute_forces(points, point_mask, contact_points, contact_forces, contac
 
 
 def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
-                particle_mask=None) -> Labels:
+                particle_mask=None, *, object_slots: int | None = None) -> Labels:
     """Labels of one frame from the simulator's contacts (a ``vhr_jax.sim.xpbd.Contacts``).
 
     Args:
@@ -118,25 +133,31 @@ def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
         frame's ``valid``.
       config: eps and xi.
       particle_mask: optional (P,) bool, real particles.
+      object_slots: static S; when given, only the first S points are tested against the
+        contacts (``SenseConfig.object_slots``: ``observe`` puts every object point there). An
+        object point past S would get no force: the frame is then marked not ``valid``.
 
     Returns:
       ``Labels`` aligned with ``obs.points``.
     """
     on_object = obs.is_kind(PointKind.OBJECT)
+    n = on_object.shape[0]
+    slots = n if object_slots is None else min(int(object_slots), n)
+    stray = jnp.any(on_object[slots:])
     contact_mask = jnp.asarray(contacts.touching, bool) & (contacts.force > 0)
     if particle_mask is not None:
         contact_mask = contact_mask & particle_mask
     forces = jnp.where(contact_mask, contacts.force, 0.0)
     force, unassigned = distribute_forces(
-        obs.points, on_object, contacts.point, forces, contact_mask,
+        obs.points[:slots], on_object[:slots], contacts.point, forces, contact_mask,
         radius=config.radius_m, exponent=config.exponent,
     )
-    force = jnp.where(on_object, force, 0.0)
+    force = jnp.where(on_object, jnp.pad(force, (0, n - slots)), 0.0)
     return Labels(
         force=force,
         contact=force > 0,
         mask=on_object,
         unassigned_force=unassigned,
         total_force=jnp.sum(forces),
-        valid=jnp.asarray(contacts.valid, bool) & ~obs.overflow,
+        valid=jnp.asarray(contacts.valid, bool) & ~obs.overflow & ~stray,
     )

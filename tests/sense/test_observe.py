@@ -274,3 +274,28 @@ def test_config_validation():
         SenseConfig(cloth_source="mesh")
     with pytest.raises(ValueError, match="capacity"):
         SenseConfig(capacity=0)
+
+
+def test_pixel_and_pair_capacities_exactly_full_work_and_one_short_raises(scene_run):
+    colliders, x, faces, pose, config, image, frame, objects, obs, info, _ = scene_run
+    pixels, pairs = int(info.cloth_pixel_count), int(info.raster_pair_count)
+    assert pixels > 0 and pairs > 0
+
+    def with_capacities(pixel_capacity, pair_capacity):
+        cam = CameraConfig(intrinsics=SMALL, raster_window_px=16, raster_pair_capacity=pair_capacity)
+        return _config(camera=cam, cloth_pixel_capacity=pixel_capacity)
+
+    full = with_capacities(pixels, pairs)
+    _, _, _, packed, packed_info = _pipeline(full, colliders, faces)(pose, x, GRIP, VEL)
+    observe.check_observation_info(packed_info, full)
+    assert not bool(packed.overflow)
+    assert int(packed_info.cloth_pixel_count) == pixels and int(packed_info.raster_pair_count) == pairs
+    np.testing.assert_array_equal(np.asarray(packed.kind), np.asarray(obs.kind))
+    np.testing.assert_array_equal(np.asarray(packed.mask), np.asarray(obs.mask))
+    np.testing.assert_allclose(np.asarray(packed.points), np.asarray(obs.points), atol=CENTROID_ATOL)
+    for short, name, count in ((with_capacities(pixels - 1, None), "cloth_pixel_capacity", pixels),
+                               (with_capacities(None, pairs - 1), "raster_pair_capacity", pairs)):
+        _, _, _, over, over_info = _pipeline(short, colliders, faces)(pose, x, GRIP, VEL)
+        assert bool(over.overflow)
+        with pytest.raises(CapacityError, match=rf"{count} .*{name} = {count - 1}"):
+            observe.check_observation_info(over_info, short)

@@ -288,3 +288,26 @@ def test_ray_kernels_have_finite_gradients_on_hits_and_misses():
         assert hit.any() and not hit.all(), name  # both hits and misses were differentiated
         for g in grads:
             assert np.isfinite(np.asarray(g)).all(), name
+
+
+def test_packed_raster_pairs_equal_the_windows_and_overflow_is_counted():
+    rng = np.random.default_rng(3)
+    x, faces = _crumpled_cloth(rng)
+    pose = camera.look_at((0.2, -0.4, 0.5), (0.0, 0.0, 0.0))
+    windows = CameraConfig(intrinsics=SMALL, raster_window_px=24)
+    depth, shade, overflow, needed = jax.jit(
+        lambda x: raycast.render_cloth_counted(windows, pose, x, faces))(x)
+    needed = int(needed)
+    assert needed > 0
+    for capacity in (needed, needed + 1):  # exactly full, and room to spare
+        packed = CameraConfig(intrinsics=SMALL, raster_window_px=24, raster_pair_capacity=capacity)
+        d, s, o, count = jax.jit(lambda x: raycast.render_cloth_counted(packed, pose, x, faces))(x)
+        assert int(count) == needed and int(o) == int(overflow)
+        # The same tests on the same pairs: same coverage, depth to float32 rounding.
+        np.testing.assert_array_equal(np.asarray(d) > 0, np.asarray(depth) > 0)
+        np.testing.assert_allclose(np.asarray(d), np.asarray(depth), atol=DEPTH_ATOL)
+        np.testing.assert_allclose(np.asarray(s), np.asarray(shade), atol=1e-5)
+    short = CameraConfig(intrinsics=SMALL, raster_window_px=24, raster_pair_capacity=needed - 1)
+    d, _, _, count = jax.jit(lambda x: raycast.render_cloth_counted(short, pose, x, faces))(x)
+    assert int(count) == needed  # reported, so the host can name count and capacity
+    assert (np.asarray(d) > 0).sum() <= (np.asarray(depth) > 0).sum()

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vhr_jax.sense import voxel
 from vhr_jax.sense.voxel import CapacityError, check_voxel_cloud, voxel_filter
 
 VOXEL = 0.0156
@@ -155,3 +156,23 @@ def test_centroid_gradients_are_finite_and_exact():
     # Each point weighs 1 / (points in its voxel) in its centroid: per coordinate the
     # gradients sum to the number of voxels.
     np.testing.assert_allclose(grad.sum(axis=0), count, rtol=1e-5)
+
+
+def test_compacting_first_gives_the_same_bits_and_overflow_is_counted():
+    rng = np.random.default_rng(11)
+    points = jnp.asarray(rng.uniform(0.0, 0.1, (600, 3)).astype(np.float32))
+    mask = jnp.asarray(rng.random(600) < 0.3)
+    count = int(mask.sum())
+    filt = lambda p, m: voxel.voxel_filter(p, m, voxel_size=0.0156, capacity=256)
+    full = jax.jit(filt)(points, mask)
+    for capacity in (count, count + 7):  # exactly full, and room to spare
+        packed, packed_mask, n, over = jax.jit(
+            lambda p, m, c=capacity: voxel.compact_points(p, m, c))(points, mask)
+        assert int(n) == count and not bool(over)
+        np.testing.assert_array_equal(np.asarray(packed)[np.asarray(packed_mask)],
+                                      np.asarray(points)[np.asarray(mask)])
+        again = jax.jit(filt)(packed, packed_mask)
+        np.testing.assert_array_equal(np.asarray(again.points), np.asarray(full.points))
+        np.testing.assert_array_equal(np.asarray(again.mask), np.asarray(full.mask))
+    packed, packed_mask, n, over = jax.jit(lambda p, m: voxel.compact_points(p, m, count - 1))(points, mask)
+    assert int(n) == count and bool(over) and int(packed_mask.sum()) == count - 1

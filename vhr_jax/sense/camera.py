@@ -154,6 +154,11 @@ class CameraConfig:
       raster_window_px: side of the pixel window each cloth triangle is rasterised in; a
         triangle whose on-screen bounding box is larger is counted in ``raster_overflow``.
       mesh_pixel_chunk: pixels ray cast at once against mesh triangles.
+      raster_pair_capacity: None to test every triangle against its whole K x K window (F K^2
+        ray-triangle tests); else R, the (triangle, pixel) pairs inside the triangles' clipped
+        bounding boxes packed into R slots (a dressing cloth fills a tenth of its windows).
+        Pairs past R are not tested and counted in ``Image.raster_pair_count`` (R is exceeded
+        when that count is above it; the frame is then flagged as overflowing).
     """
 
     intrinsics: Intrinsics = dataclasses.field(default_factory=d435i_intrinsics)
@@ -161,6 +166,7 @@ class CameraConfig:
     max_depth_m: float = DEFAULT_MAX_DEPTH_M
     raster_window_px: int = DEFAULT_RASTER_WINDOW_PX
     mesh_pixel_chunk: int = DEFAULT_MESH_PIXEL_CHUNK
+    raster_pair_capacity: int | None = None
 
     def __post_init__(self):
         errors = []
@@ -177,6 +183,8 @@ class CameraConfig:
                 f"raster_window_px and mesh_pixel_chunk must be >= 1, got "
                 f"{self.raster_window_px}, {self.mesh_pixel_chunk}"
             )
+        if self.raster_pair_capacity is not None and self.raster_pair_capacity < 1:
+            errors.append(f"raster_pair_capacity must be None or >= 1, got {self.raster_pair_capacity}")
         if errors:
             raise CameraError("invalid CameraConfig: " + "; ".join(errors))
 

@@ -38,7 +38,8 @@ from vhr_jax.sense import camera as camera_lib
 from vhr_jax.sense import raycast
 from vhr_jax.sense.camera import CameraConfig, CameraPose
 from vhr_jax.sense.observation import Observation, PointKind
-from vhr_jax.sense.voxel import PAPER_VOXEL_SIZE_M, CapacityError, VoxelCloud, voxel_filter
+from vhr_jax.sense.voxel import (PAPER_VOXEL_SIZE_M, CapacityError, VoxelCloud, compact_points,
+                                 voxel_filter)
 
 #: The VHR paper's crop radius tau [m].
 PAPER_CROP_RADIUS_M = 0.0625
@@ -63,6 +64,10 @@ class SenseConfig:
       cloth_source: "depth" (the rendered cloth cloud) or "particles" (ground-truth particles).
       voxel_origin: None for Open3D's cloud-relative grid, else a fixed (3,) world corner [m].
       include_gripper: add the gripper point (the paper's contact models drop it).
+      cloth_pixel_capacity: None to voxel filter every pixel of the frame; else Q_C, the cloth
+        pixels packed (in pixel order) into Q_C slots before the filter, whose sort then costs
+        Q_C instead of Q = H * W. Past Q_C an evenly spread subsample of pixels is filtered and
+        the frame's ``overflow`` is set; ``check_observation_info`` names count and capacity.
     """
 
     camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
@@ -74,6 +79,12 @@ class SenseConfig:
     cloth_source: Literal["depth", "particles"] = "depth"
     voxel_origin: tuple[float, float, float] | None = None
     include_gripper: bool = True
+    cloth_pixel_capacity: int | None = None
+
+    @property
+    def object_slots(self) -> int:
+        """Leading observation slots that hold every object point: the gripper's and C_O."""
+        return int(self.include_gripper) + self.object_voxel_capacity
 
     def __post_init__(self):
         errors = []
@@ -87,6 +98,8 @@ class SenseConfig:
         for name in ("object_voxel_capacity", "cloth_voxel_capacity", "capacity"):
             if int(getattr(self, name)) < 1:
                 errors.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.cloth_pixel_capacity is not None and int(self.cloth_pixel_capacity) < 1:
+            errors.append(f"cloth_pixel_capacity must be None or >= 1, got {self.cloth_pixel_capacity}")
         if self.cloth_source not in CLOTH_SOURCES:
             errors.append(f"cloth_source must be one of {CLOTH_SOURCES}, got {self.cloth_source!r}")
         if self.voxel_origin is not None and len(self.voxel_origin) != 3:
@@ -118,6 +131,11 @@ class ObservationInfo:
       dropped: () int32 points past the capacity N.
       object_overflow, cloth_overflow: () bool, a voxel capacity was exceeded.
       raster_overflow: () int32 cloth triangles not fully rendered.
+      cloth_pixel_count: () int32 valid cloth pixels (or particles) before the filter.
+      cloth_pixel_overflow: () bool, more cloth pixels than ``cloth_pixel_capacity``.
+      raster_pair_count: () int32 (triangle, pixel) pairs the cloth render needed tested.
+      raster_pair_overflow: () bool, more than ``camera.raster_pair_capacity`` (pairs past it
+        were not tested).
     """
 
     object_count: jax.Array
@@ -128,6 +146,10 @@ class ObservationInfo:
     object_overflow: jax.Array
     cloth_overflow: jax.Array
     raster_overflow: jax.Array
+    cloth_pixel_count: jax.Array
+    cloth_pixel_overflow: jax.Array
+    raster_pair_count: jax.Array
+    raster_pair_overflow: jax.Array
 
 
 def check_observation_info(info: ObservationInfo, config: SenseConfig) -> None:
@@ -143,6 +165,12 @@ def check_observation_info(info: ObservationInfo, config: SenseConfig) -> None:
     if np.any(np.asarray(info.cloth_overflow)):
         problems.append(f"{worst(info.cloth_count)} cloth voxels exceed cloth_voxel_capacity = "
                         f"{config.cloth_voxel_capacity}")
+    if np.any(np.asarray(info.cloth_pixel_overflow)):
+        problems.append(f"{worst(info.cloth_pixel_count)} cloth pixels exceed cloth_pixel_capacity "
+                        f"= {config.cloth_pixel_capacity}")
+    if np.any(np.asarray(info.raster_pair_overflow)):
+        problems.append(f"{worst(info.raster_pair_count)} cloth (triangle, pixel) pairs exceed "
+                        f"camera.raster_pair_capacity = {config.camera.raster_pair_capacity}")
     if np.any(np.asarray(info.dropped) > 0):
         problems.append(f"{worst(info.point_count)} points exceed capacity = {config.capacity}")
     if np.any(np.asarray(info.raster_overflow) > 0):
@@ -156,9 +184,16 @@ def check_observation_info(info: ObservationInfo, config: SenseConfig) -> None:
 
 
 def crop_near(object_points, object_mask, cloth_points, cloth_mask, radius: float) -> jax.Array:
-    """(C_O,) bool: real object points closer than ``radius`` [m] to some real cloth point."""
-    d2 = jnp.sum((object_points[:, None, :] - cloth_points[None, :, :]) ** 2, axis=-1)
-    near = jnp.any((d2 < radius * radius) & cloth_mask[None, :], axis=1)
+    """(C_O,) bool: real object points closer than ``radius`` [m] to some real cloth point.
+
+    Brute force over the C_O x C_C pairs, written as a min over cloth points (padding moved to
+    infinity) of squared distances summed per component: a min-reduction of plain arithmetic
+    that vectorises, where an ``any`` over a length-3 ``sum`` did not (9x faster on a CPU).
+    """
+    far = jnp.where(jnp.asarray(cloth_mask, bool)[:, None], cloth_points, jnp.inf)
+    delta = [object_points[:, None, i] - far[None, :, i] for i in range(3)]
+    d2 = delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]  # (C_O, C_C)
+    near = jnp.min(d2, axis=1, initial=jnp.inf) < radius * radius
     return jnp.asarray(object_mask, bool) & near
 
 
@@ -238,7 +273,8 @@ def object_cloud(config: SenseConfig, pose: CameraPose, object_image: raycast.Im
 
 
 def observe_points(config: SenseConfig, objects: VoxelCloud, cloth_points, cloth_mask, gripper,
-                   gripper_velocity, *, filter_cloth: bool = True, raster_overflow=0):
+                   gripper_velocity, *, filter_cloth: bool = True, raster_overflow=0,
+                   raster_pair_count=0):
     """The shared core: (cloth filter), crop, assemble. Every path ends here.
 
     Args:
@@ -248,12 +284,25 @@ def observe_points(config: SenseConfig, objects: VoxelCloud, cloth_points, cloth
       gripper: (3,) [m]; gripper_velocity: (3,) [m/s].
       filter_cloth: voxel filter the cloth points (False for ground-truth particles).
       raster_overflow: () int cloth triangles not fully rendered (passed through to the info).
+      raster_pair_count: () int (triangle, pixel) pairs the render needed (checked against
+        ``camera.raster_pair_capacity``).
 
     Returns:
       (Observation with N = config.capacity points, ObservationInfo).
     """
     cloth_mask = jnp.asarray(cloth_mask, bool) & jnp.all(jnp.isfinite(cloth_points), axis=-1)
     cloth_points = jnp.where(cloth_mask[:, None], cloth_points, 0.0)
+    pixel_count = jnp.sum(cloth_mask).astype(jnp.int32)
+    raster_pair_count = jnp.asarray(raster_pair_count, jnp.int32)
+    pair_capacity = config.camera.raster_pair_capacity
+    pair_overflow = (jnp.zeros((), bool) if pair_capacity is None
+                     else raster_pair_count > pair_capacity)
+    pixel_overflow = jnp.zeros((), bool)
+    pixel_capacity = config.cloth_pixel_capacity
+    if filter_cloth and pixel_capacity is not None and pixel_capacity < cloth_mask.shape[0]:
+        with jax.named_scope("compact_cloth_pixels"):
+            cloth_points, cloth_mask, pixel_count, pixel_overflow = compact_points(
+                cloth_points, cloth_mask, pixel_capacity)
     if filter_cloth:
         with jax.named_scope("voxel_cloth"):
             cloth = voxel_filter(cloth_points, cloth_mask, voxel_size=config.voxel_size_m,
@@ -261,14 +310,15 @@ def observe_points(config: SenseConfig, objects: VoxelCloud, cloth_points, cloth
         cloth_points, cloth_mask = cloth.points, cloth.mask
         cloth_count, cloth_overflow = cloth.count, cloth.overflow
     else:
-        cloth_count, cloth_overflow = jnp.sum(cloth_mask).astype(jnp.int32), jnp.zeros((), bool)
+        cloth_count, cloth_overflow = pixel_count, jnp.zeros((), bool)
     with jax.named_scope("crop"):
         keep = crop_near(objects.points, objects.mask, cloth_points, cloth_mask, config.crop_radius_m)
     obs, point_count, dropped = assemble(
         objects.points, keep, cloth_points, cloth_mask, gripper, gripper_velocity,
         capacity=config.capacity, include_gripper=config.include_gripper,
     )
-    obs = obs.replace(overflow=obs.overflow | objects.overflow | cloth_overflow)
+    obs = obs.replace(overflow=obs.overflow | objects.overflow | cloth_overflow | pixel_overflow
+                      | pair_overflow)
     info = ObservationInfo(
         object_count=objects.count,
         object_kept=jnp.sum(keep).astype(jnp.int32),
@@ -278,6 +328,10 @@ def observe_points(config: SenseConfig, objects: VoxelCloud, cloth_points, cloth
         object_overflow=objects.overflow,
         cloth_overflow=cloth_overflow,
         raster_overflow=jnp.asarray(raster_overflow, jnp.int32),
+        cloth_pixel_count=pixel_count,
+        cloth_pixel_overflow=pixel_overflow,
+        raster_pair_count=raster_pair_count,
+        raster_pair_overflow=pair_overflow,
     )
     return obs, info
 
@@ -287,7 +341,8 @@ def observe_image(config: SenseConfig, pose: CameraPose, objects: VoxelCloud, im
     """Observation of one rendered or sensed frame: its cloth pixels, filtered, cropped."""
     points, mask = segment_cloud(config.camera, pose, image.depth, image.segment, PointKind.CLOTH)
     return observe_points(config, objects, points, mask, gripper, gripper_velocity,
-                          raster_overflow=image.raster_overflow)
+                          raster_overflow=image.raster_overflow,
+                          raster_pair_count=image.raster_pair_count)
 
 
 def observe(config: SenseConfig, pose: CameraPose, object_image: raycast.Image, objects: VoxelCloud,

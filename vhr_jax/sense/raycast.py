@@ -14,7 +14,10 @@ triangles, in pixel chunks). Cloth: each triangle is tested against the pixel ra
 K x K window at its projected bounding box, and the nearest hit per pixel wins (a scatter-min
 z-buffer). That is the same ray-triangle test as brute force over all pixels, skipping pixels
 outside the triangle's bounding box; a triangle whose box exceeds the window is counted in
-``Image.raster_overflow`` (its pixels past the window are missed).
+``Image.raster_overflow`` (its pixels past the window are missed). With
+``CameraConfig.raster_pair_capacity`` R only the (triangle, pixel) pairs inside each clipped box
+are tested, packed into R slots (triangle of a slot by a binary search of the running box
+areas): the same tests, so the same image, at the cost of the covered pixels.
 
 Gradients: depth is treated as non-differentiable. Every render stops gradients at its inputs
 (``stop_gradient``), so ``jax.grad`` through a render is zero and finite, never NaN.
@@ -61,6 +64,8 @@ class Image:
       geom: (H, W) int32 index of the geom seen, -1 for cloth or no return.
       shade: (H, W) Lambert shading in [0, 1] (headlight) for the colour image.
       raster_overflow: () int32 cloth triangles not fully rasterised (see module docstring).
+      raster_pair_count: () int32 (triangle, pixel) pairs the cloth needed tested; above
+        ``CameraConfig.raster_pair_capacity`` the pairs past it were not (0 for rigid renders).
     """
 
     depth: jax.Array
@@ -68,6 +73,7 @@ class Image:
     geom: jax.Array
     shade: jax.Array
     raster_overflow: jax.Array
+    raster_pair_count: jax.Array = struct.field(default_factory=lambda: jnp.zeros((), jnp.int32))
 
 
 @struct.dataclass
@@ -380,6 +386,15 @@ def render_geoms(config: CameraConfig, pose: CameraPose, colliders: Colliders,
 def render_cloth(config: CameraConfig, pose: CameraPose, x: jax.Array, faces, face_mask=None):
     """Depth of the cloth mesh at particle positions x, by windowed ray-triangle tests.
 
+    Returns (depth, shade, overflow) as ``render_cloth_counted`` without its pair count.
+    """
+    return render_cloth_counted(config, pose, x, faces, face_mask)[:3]
+
+
+def render_cloth_counted(config: CameraConfig, pose: CameraPose, x: jax.Array, faces,
+                         face_mask=None):
+    """Depth of the cloth mesh at particle positions x, by windowed ray-triangle tests.
+
     Args:
       config: camera settings (``raster_window_px`` K is the window side).
       pose: camera pose.
@@ -389,7 +404,8 @@ def render_cloth(config: CameraConfig, pose: CameraPose, x: jax.Array, faces, fa
 
     Returns:
       depth: (H, W) nearest cloth depth [m], 0 where no cloth; shade: (H, W) Lambert shading;
-      overflow: () int32 triangles not fully rasterised.
+      overflow: () int32 triangles not fully rasterised; pair_count: () int32 (triangle, pixel)
+      pairs inside the clipped boxes (all tested unless above ``raster_pair_capacity``).
     """
     pose = jax.lax.stop_gradient(pose)
     x = jax.lax.stop_gradient(x)
@@ -411,30 +427,45 @@ def render_cloth(config: CameraConfig, pose: CameraPose, x: jax.Array, faces, fa
     v_hi = jnp.clip(jnp.floor(jnp.max(v, -1)), -1, h - 1).astype(jnp.int32)
     too_big = in_front & ((u_hi - u_lo + 1 > k) | (v_hi - v_lo + 1 > k))
     skipped = face_mask & ~in_front
-    offsets = np.arange(k, dtype=np.int32)
-    cu = u_lo[:, None, None] + offsets[None, None, :]  # (F, 1, K)
-    cv = v_lo[:, None, None] + offsets[None, :, None]  # (F, K, 1)
-    inside = in_front[:, None, None] & (cu <= u_hi[:, None, None]) & (cv <= v_hi[:, None, None])
-    cu, cv = jnp.broadcast_to(cu, (f, k, k)), jnp.broadcast_to(cv, (f, k, k))
+    if config.raster_pair_capacity is None or f == 0:
+        offsets = np.arange(k, dtype=np.int32)
+        cu = u_lo[:, None, None] + offsets[None, None, :]  # (F, 1, K)
+        cv = v_lo[:, None, None] + offsets[None, :, None]  # (F, K, 1)
+        inside = in_front[:, None, None] & (cu <= u_hi[:, None, None]) & (cv <= v_hi[:, None, None])
+        cu, cv = jnp.broadcast_to(cu, (f, k, k)), jnp.broadcast_to(cv, (f, k, k))
+        face_id = jnp.broadcast_to(jnp.arange(f, dtype=jnp.int32)[:, None, None], (f, k, k))
+        pair_count = jnp.sum(inside).astype(jnp.int32)
+        # Each face against its own window: vmap over faces keeps the face's vertices unbatched.
+        test = jax.vmap(jax.vmap(jax.vmap(ray_triangle, in_axes=(None, 0, None)), in_axes=(None, 0, None)),
+                        in_axes=(None, 0, 0))
+        tested = tri
+    else:
+        # Pair slot s belongs to the face whose running box-area interval holds s.
+        box_u = jnp.where(in_front, jnp.clip(u_hi - u_lo + 1, 0, k), 0)
+        box_v = jnp.where(in_front, jnp.clip(v_hi - v_lo + 1, 0, k), 0)
+        end = jnp.cumsum(box_u * box_v)
+        pair_count = end[-1]
+        slot = jnp.arange(config.raster_pair_capacity, dtype=jnp.int32)
+        face_id = jnp.minimum(jnp.searchsorted(end, slot, side="right"), f - 1).astype(jnp.int32)
+        local = slot - (end[face_id] - box_u[face_id] * box_v[face_id])
+        row_len = jnp.maximum(box_u[face_id], 1)
+        cu = u_lo[face_id] + local % row_len
+        cv = v_lo[face_id] + local // row_len
+        inside = slot < pair_count
+        test = jax.vmap(ray_triangle, in_axes=(None, 0, 0))
+        tested = tri[face_id]  # (R, 3, 3)
     rays = jnp.stack(
-        [(cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy, jnp.ones((f, k, k))], axis=-1
+        [(cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy, jnp.ones(cu.shape)], axis=-1
     ).astype(tri.dtype)
-    origin = jnp.zeros(3, tri.dtype)
-    t, _ = jax.vmap(
-        jax.vmap(jax.vmap(ray_triangle, in_axes=(None, 0, None)), in_axes=(None, 0, None)),
-        in_axes=(None, 0, 0),
-    )(origin, rays, tri)  # rays have z = 1, so t is depth
+    t, _ = test(jnp.zeros(3, tri.dtype), rays, tested)  # rays have z = 1, so t is depth
     hit = inside & camera_lib.valid_depth(config, t)
-    flat = jnp.where(hit, cv * w + cu, h * w)  # out of range: dropped
-    depth = jnp.full((h * w,), jnp.inf, tri.dtype).at[flat.reshape(-1)].min(
-        jnp.where(hit, t, jnp.inf).reshape(-1), mode="drop"
-    )
+    flat = jnp.where(hit, cv * w + cu, h * w).reshape(-1)  # out of range: dropped
+    depth = jnp.full((h * w,), jnp.inf, tri.dtype).at[flat].min(
+        jnp.where(hit, t, jnp.inf).reshape(-1), mode="drop")
     # The winning triangle of each pixel (lowest index on ties), for its normal.
-    wins = hit & (t == depth.at[flat].get(mode="fill", fill_value=jnp.inf))
-    face_id = jnp.broadcast_to(jnp.arange(f, dtype=jnp.int32)[:, None, None], (f, k, k))
-    winner = jnp.full((h * w,), f, jnp.int32).at[jnp.where(wins, flat, h * w).reshape(-1)].min(
-        face_id.reshape(-1), mode="drop"
-    )
+    wins = hit.reshape(-1) & (t.reshape(-1) == depth.at[flat].get(mode="fill", fill_value=jnp.inf))
+    winner = jnp.full((h * w,), f, jnp.int32).at[jnp.where(wins, flat, h * w)].min(
+        face_id.reshape(-1), mode="drop")
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
     face_normal = safe_normalize(jnp.cross(e1, e2))  # camera frame
@@ -447,16 +478,19 @@ def render_cloth(config: CameraConfig, pose: CameraPose, x: jax.Array, faces, fa
         jnp.where(found, depth, 0.0).reshape(h, w),
         jnp.where(found, shade, 0.0).reshape(h, w),
         overflow,
+        pair_count,
     )
 
 
-def composite(object_image: Image, cloth_depth, cloth_shade, raster_overflow=0) -> Image:
+def composite(object_image: Image, cloth_depth, cloth_shade, raster_overflow=0,
+              raster_pair_count=0) -> Image:
     """The frame: cloth in front of the rigid render where nearer (occlusion both ways).
 
     Args:
       object_image: the render of the rigid geoms without the cloth.
       cloth_depth: (H, W) cloth depth [m], 0 where no cloth. cloth_shade: (H, W).
       raster_overflow: () int cloth triangles not fully rasterised.
+      raster_pair_count: () int (triangle, pixel) pairs the cloth needed tested.
     """
     rigid = jnp.where(object_image.depth > 0, object_image.depth, jnp.inf)
     cloth = jnp.where(cloth_depth > 0, cloth_depth, jnp.inf)
@@ -467,14 +501,15 @@ def composite(object_image: Image, cloth_depth, cloth_shade, raster_overflow=0) 
         geom=jnp.where(cloth_wins, -1, object_image.geom).astype(jnp.int32),
         shade=jnp.where(cloth_wins, cloth_shade, object_image.shade),
         raster_overflow=jnp.asarray(object_image.raster_overflow + raster_overflow, jnp.int32),
+        raster_pair_count=jnp.asarray(object_image.raster_pair_count + raster_pair_count, jnp.int32),
     )
 
 
 def render_frame(config: CameraConfig, pose: CameraPose, object_image: Image, x, faces,
                  face_mask=None) -> Image:
     """The rigid render (computed once per scene) with the cloth at positions x (P, 3) [m]."""
-    depth, shade, overflow = render_cloth(config, pose, x, faces, face_mask)
-    return composite(object_image, depth, shade, overflow)
+    depth, shade, overflow, pair_count = render_cloth_counted(config, pose, x, faces, face_mask)
+    return composite(object_image, depth, shade, overflow, pair_count)
 
 
 def colour(image: Image) -> jax.Array:

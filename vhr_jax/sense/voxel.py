@@ -98,7 +98,9 @@ def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capac
     coord = voxel_coordinates(jax.lax.stop_gradient(points), voxel_size, jax.lax.stop_gradient(origin))
     keys = [jnp.where(mask, coord[:, i], _INVALID_KEY) for i in range(3)]
     order = jnp.arange(n, dtype=jnp.int32)
-    *sorted_keys, order = jax.lax.sort((*keys, order), num_keys=3)
+    # Stable: the points of a voxel are summed in input order, so compacting the input first
+    # (``compact_points``, which keeps that order) gives the same bits.
+    *sorted_keys, order = jax.lax.sort((*keys, order), num_keys=3, is_stable=True)
     valid = jnp.take(mask, order)
     key = jnp.stack(sorted_keys, axis=-1)
     new_run = jnp.concatenate([jnp.ones((min(n, 1),), bool), jnp.any(key[1:] != key[:-1], axis=-1)])
@@ -122,6 +124,44 @@ def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capac
         count=count,
         overflow=count > capacity,
     )
+
+
+def even_slots(rank: jax.Array, real: jax.Array, count: jax.Array, capacity: int) -> jax.Array:
+    """Slot of each element ranked ``rank`` among ``count`` real ones, for a capacity C.
+
+    Within capacity the slot is the rank; past it every (count / C)-th element (the first of
+    each slot floor(rank C / count)) keeps one, the rest get C (out of range, dropped by
+    ``mode="drop"`` scatters), so an overflowing set is thinned evenly, not cut at one side.
+    """
+    over = count > capacity
+    ratio = capacity / jnp.maximum(count, 1).astype(jnp.float32)
+    slot_of = lambda r: jnp.floor(r.astype(jnp.float32) * ratio).astype(jnp.int32)
+    thinned = slot_of(rank)
+    first_of_slot = (rank == 0) | (thinned != slot_of(rank - 1))
+    return jnp.where(real & (~over | first_of_slot), jnp.where(over, thinned, rank), capacity)
+
+
+def compact_points(points: jax.Array, mask: jax.Array, capacity: int):
+    """Packs the masked points, in order, into C leading slots (static shape, one scatter).
+
+    Used before the voxel filter so that its sort sees the pixels a segment covers rather than
+    the whole image. Past the capacity an evenly spread subsample is kept (``even_slots``).
+
+    Args:
+      points: (N, 3) [m]; mask: (N,) bool.
+      capacity: C (static).
+
+    Returns:
+      points: (C, 3) [m], zeros past the real ones; mask: (C,) bool; count: () int32 masked
+      points (may exceed C); overflow: () bool, count > C.
+    """
+    mask = jnp.asarray(mask, bool)
+    rank = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    count = jnp.sum(mask).astype(jnp.int32)
+    slot = even_slots(rank, mask, count, capacity)
+    packed = jnp.zeros((capacity, 3), points.dtype).at[slot].set(points, mode="drop")
+    packed_mask = jnp.zeros((capacity,), bool).at[slot].set(True, mode="drop")
+    return packed, packed_mask, count, count > capacity
 
 
 def check_voxel_cloud(cloud: VoxelCloud, what: str = "voxel cloud") -> None:
