@@ -1,0 +1,158 @@
+"""GNS: the architecture against a NumPy reference, the invariances, jraph batching, overflow, overfitting."""
+
+import jax
+import jraph
+import numpy as np
+import pytest
+from model_fixtures import init_params, overfit, padded_observation, random_cloud, random_force, small_gns, stack
+
+from vhr_jax.models import common, count_params, gns, graph
+from vhr_jax.models.common import Target
+
+#: The PyTorch peer's and learning_to_simulate's count at latent 128, 2 hidden layers, 10 steps.
+PAPER_GNS_PARAMS = 1_588_609
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    points, kind = random_cloud(np.random.default_rng(0), 60, 30)
+    return points, kind
+
+
+@pytest.fixture(scope="module")
+def model_and_params(cloud):
+    model = gns.make_gns(small_gns())
+    params = init_params(model)
+    return model, params, jax.jit(model.apply)
+
+
+def test_default_parameter_count():
+    obs = padded_observation(*random_cloud(np.random.default_rng(1), 20, 10))
+    shapes = jax.eval_shape(gns.make_gns().init, jax.random.key(0), obs)
+    assert count_params(shapes) == PAPER_GNS_PARAMS
+
+
+def _layer_norm(x, p, eps=1e-6):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def _mlp(x, p, layer_norm):
+    layers = sorted(k for k in p if k.startswith("dense_"))
+    for i, name in enumerate(layers):
+        x = x @ np.asarray(p[name]["kernel"], np.float64) + np.asarray(p[name]["bias"], np.float64)
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+    return _layer_norm(x, {k: np.asarray(v, np.float64) for k, v in p["layer_norm"].items()}) if layer_norm else x
+
+
+def test_interaction_step_equals_concatenated_numpy_reference():
+    """The split first edge layer computes MLP([e, v_s, v_r]) of the concatenated layer."""
+    rng = np.random.default_rng(2)
+    n, e, latent = 9, 20, 8
+    senders = rng.integers(0, n, e).astype(np.int32)
+    receivers = rng.integers(0, n, e).astype(np.int32)
+    v = rng.normal(size=(n, latent)).astype(np.float32)
+    ef = rng.normal(size=(e, latent)).astype(np.float32)
+    g = jraph.GraphsTuple(nodes=v, edges=ef, senders=senders, receivers=receivers,
+                          n_node=np.array([n]), n_edge=np.array([e]), globals=None)
+    step = gns.InteractionStep(latent_size=latent, hidden_size=16, hidden_layers=2, layer_norm=True)
+    params = jax.jit(step.init)(jax.random.key(1), g)["params"]
+    out = jax.jit(step.apply)({"params": params}, g)
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
+    kernel = np.concatenate([p["edge_in_edge"]["kernel"], p["edge_in_sender"]["kernel"], p["edge_in_receiver"]["kernel"]])
+    vd, ed = v.astype(np.float64), ef.astype(np.float64)
+    h = np.maximum(np.concatenate([ed, vd[senders], vd[receivers]], -1) @ kernel + p["edge_in_edge"]["bias"], 0.0)
+    edge_update = _mlp(h, p["edge_mlp"], True)
+    aggregated = np.zeros((n, latent))
+    np.add.at(aggregated, receivers, edge_update)
+    node_update = _mlp(np.concatenate([vd, aggregated], -1), p["node_mlp"], True)
+    np.testing.assert_allclose(np.asarray(out.edges), ed + edge_update, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out.nodes), vd + node_update, rtol=1e-4, atol=1e-4)
+
+
+def test_translation_invariance_is_exact(model_and_params):
+    """Points on a 2^-10 m grid shifted by a grid multiple: differences are exact in float32."""
+    model, params, apply = model_and_params
+    rng = np.random.default_rng(3)
+    points, kind = random_cloud(rng, 60, 30)
+    points = (np.round(points * 1024) / 1024).astype(np.float32)
+    shift = np.array([0.25, -0.5, 0.125], np.float32)
+    a = apply(params, padded_observation(points, kind))
+    b = apply(params, padded_observation(points + shift, kind))
+    assert np.any(np.asarray(a.value) != 0)
+    np.testing.assert_array_equal(np.asarray(a.value), np.asarray(b.value))
+
+
+def test_permutation_equivariance(model_and_params, cloud):
+    model, params, apply = model_and_params
+    points, kind = cloud
+    perm = np.random.default_rng(4).permutation(len(points))
+    a = apply(params, padded_observation(points, kind))
+    b = apply(params, padded_observation(points[perm], kind[perm]))
+    np.testing.assert_allclose(np.asarray(b.value), np.asarray(a.value)[perm], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(b.valid), np.asarray(a.valid)[perm])
+
+
+def test_padding_invariance(model_and_params, cloud):
+    """Extra masked points (holding garbage, inserted between real ones) change no valid output."""
+    model, params, apply = model_and_params
+    points, kind = cloud
+    n = len(points)
+    a = apply(params, padded_observation(points, kind))
+    padded = padded_observation(points, kind, capacity=n + 17, pad_value=0.01)
+    order = np.random.default_rng(5).permutation(n + 17)
+    shuffled = jax.tree_util.tree_map(lambda x: x[order] if x.ndim and x.shape[0] == n + 17 else x, padded)
+    b = jax.jit(model.apply)(params, shuffled)
+    inverse = np.argsort(order)
+    np.testing.assert_allclose(np.asarray(b.value)[inverse][:n], np.asarray(a.value), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(b.value)[inverse][n:], 0.0)
+
+
+def test_jraph_batched_graph_matches_per_frame(model_and_params):
+    """Two frames batched on the host with jraph's padding give each frame's own outputs."""
+    model, params, _ = model_and_params
+    config = model.config
+    rng = np.random.default_rng(6)
+    net = gns.EncodeProcessDecode(config)
+    inputs = [common.point_inputs(padded_observation(*random_cloud(rng, n, 12), capacity=60), Target.FORCE) for n in (30, 45)]
+    graphs, _ = jax.jit(jax.vmap(lambda i: gns.frame_graph(config, i)))(stack(inputs))
+    singles = np.asarray(jax.jit(jax.vmap(lambda g: net.apply({"params": params}, g)))(graphs))[:, :-1, 0]
+    frames = [jax.tree_util.tree_map(lambda x, b=b: np.asarray(x[b]), graphs) for b in range(2)]
+    batch = graph.pad_graphs(frames, node_capacity=160, edge_capacity=2 * config.edge_capacity + 64, graph_capacity=6)
+    out = np.asarray(jax.jit(lambda g: net.apply({"params": params}, g))(batch))[:, 0]
+    np.testing.assert_allclose(out[:60], singles[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out[61:121], singles[1], rtol=1e-5, atol=1e-5)
+
+
+def test_edge_overflow_sets_the_prediction_flag(model_and_params, cloud):
+    """RELIABILITY row 3: a graph over its edge budget is flagged in jit and named on the host."""
+    _, params, _ = model_and_params  # parameter shapes do not depend on the edge capacity
+    obs = padded_observation(*cloud)
+    config = small_gns(edge_capacity=16)
+    model = gns.make_gns(config)
+    pred, edges = jax.jit(lambda o: (model.apply(params, o), gns.count_edges(config, o)))(obs)
+    assert bool(pred.overflow) and bool(np.all(np.isfinite(np.asarray(pred.value))))
+    with pytest.raises(ValueError, match=f"{int(edges.count)} edges but edge_capacity is 16"):
+        graph.check_edge_capacity(edges)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="latent_size"):
+        gns.GNSConfig(latent_size=0)
+    with pytest.raises(ValueError, match="edge_capacity"):
+        gns.GNSConfig(edge_capacity=-3)
+    assert gns.GNSConfig(target="contact").target is Target.CONTACT
+    assert gns.GNSConfig().edge_capacity_for(100) == gns.EDGES_PER_POINT * 100
+
+
+def test_overfits_a_small_batch():
+    target = Target.FORCE
+    rng = np.random.default_rng(7)
+    clouds = [random_cloud(rng, 30, 14) for _ in range(2)]
+    obs = stack([padded_observation(p, k, capacity=48) for p, k in clouds])
+    force = np.stack([np.pad(random_force(rng, p, k), (0, 48 - len(k))) for p, k in clouds])
+    model = gns.make_gns(small_gns(target))
+    first, last = overfit(model, target, obs, force, steps=300)
+    assert last < first / 100, (first, last)

@@ -1,0 +1,260 @@
+"""What every model shares: the target, the per-point inputs, the ``Prediction`` and the ``Model`` face.
+
+Shape glossary (models): N points (the observation's static capacity), F input features per
+point, E edges (static edge capacity), S centroids of a set-abstraction level, K neighbours
+per centroid, B frames of a batch (``jax.vmap`` adds it; the models themselves take one frame).
+
+Inputs follow the VHR paper (Sec. IV-B): force models see object, cloth and gripper points
+with the features [gripper velocity (3) [m/s], one-hot kind (3)]; contact models drop the
+gripper point and see only the object indicator (1). Positions never enter as features except
+through their differences (GNS) or after centring (PointNet++, MLP).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from vhr_jax import safe
+from vhr_jax.sense.observation import KIND_COUNT, Observation, PointKind
+
+#: Parameters of any model: a plain pytree (nested dicts of arrays).
+Params = Any
+
+
+class Target(enum.Enum):
+    """What a model predicts per object point."""
+
+    #: Contact normal force magnitude [N] (regression, masked MSE on contact points).
+    FORCE = "force"
+    #: Contact logit [-] (binary cross-entropy; sigmoid gives the contact probability).
+    CONTACT = "contact"
+
+
+def feature_size(target: Target) -> int:
+    """F, the number of per-point input features for ``target``."""
+    return 3 + KIND_COUNT if Target(target) is Target.FORCE else 1
+
+
+@struct.dataclass
+class Prediction:
+    """A model's per-point output for one frame (a leading B under ``vmap``).
+
+    Attributes:
+      value: (N,) float32 force [N] (``Target.FORCE``) or contact logit [-]
+        (``Target.CONTACT``) per point; exactly 0 where ``valid`` is False.
+      valid: (N,) bool, the real object points, i.e. where ``value`` means something.
+      overflow: () bool, the observation overflowed its capacity or the model dropped
+        something to fit a capacity (e.g. radius-graph edges beyond ``edge_capacity``).
+        The output is then incomplete: exclude the frame, or grow the capacity.
+    """
+
+    value: jax.Array
+    valid: jax.Array
+    overflow: jax.Array
+
+
+@struct.dataclass
+class PointInputs:
+    """An observation as the models read it (one frame).
+
+    Attributes:
+      points: (N, 3) float32 positions [m], 0 where ``mask`` is False.
+      mask: (N,) bool, points the model may look at: real and finite, and for contact models
+        not the gripper.
+      kind: (N,) int32 ``PointKind``.
+      features: (N, F) float32 per-point features, 0 where ``mask`` is False.
+      output_mask: (N,) bool, real object points (where a prediction is made).
+    """
+
+    points: jax.Array
+    mask: jax.Array
+    kind: jax.Array
+    features: jax.Array
+    output_mask: jax.Array
+
+
+def check_single_frame(obs: Observation, model_name: str) -> None:
+    """Trace-time check that ``obs`` is one frame, with a hint for batches (RELIABILITY row 18)."""
+    if obs.points.ndim != 2 or obs.points.shape[-1] != 3:
+        raise ValueError(
+            f"{model_name}.apply takes one observation with points (N, 3), got points "
+            f"{tuple(obs.points.shape)}; for a batch use "
+            "jax.vmap(model.apply, in_axes=(None, 0))(params, observations)"
+        )
+    if obs.mask.shape != obs.points.shape[:1] or obs.kind.shape != obs.points.shape[:1]:
+        raise ValueError(
+            f"{model_name}: observation fields disagree: points {tuple(obs.points.shape)}, "
+            f"kind {tuple(obs.kind.shape)}, mask {tuple(obs.mask.shape)}"
+        )
+    if obs.gripper_velocity.shape != (3,):
+        raise ValueError(
+            f"{model_name}: gripper_velocity must be (3,), got {tuple(obs.gripper_velocity.shape)}"
+        )
+
+
+def check_batch(obs: Observation, model_name: str) -> None:
+    """Trace-time check that ``obs`` is a batch of frames (points (B, N, 3))."""
+    if obs.points.ndim != 3 or obs.points.shape[-1] != 3:
+        raise ValueError(
+            f"{model_name}.apply_batch takes observations with points (B, N, 3), got "
+            f"{tuple(obs.points.shape)}; for one frame use model.apply"
+        )
+
+
+def point_inputs(obs: Observation, target: Target) -> PointInputs:
+    """Masks and per-point features of one frame for a model predicting ``target``.
+
+    Float64 inputs are cast to float32 (so that x64 mode neither recompiles nor changes the
+    parameter dtype). Non-finite points are treated as padding, so a NaN never reaches another
+    point's output.
+
+    Args:
+      obs: one ``Observation`` (points (N, 3) [m]).
+      target: ``Target.FORCE`` (features [gripper velocity, one-hot kind]) or
+        ``Target.CONTACT`` (gripper dropped, feature [is object]).
+
+    Returns:
+      the ``PointInputs``.
+    """
+    target = Target(target)
+    points = jnp.asarray(obs.points, jnp.float32)
+    kind = jnp.asarray(obs.kind, jnp.int32)
+    mask = jnp.asarray(obs.mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
+    if target is Target.CONTACT:
+        mask = mask & (kind != int(PointKind.GRIPPER))
+    points = jnp.where(mask[:, None], points, 0.0)
+    if target is Target.FORCE:
+        velocity = jnp.asarray(obs.gripper_velocity, jnp.float32)
+        velocity = jnp.where(jnp.isfinite(velocity), velocity, 0.0)
+        features = jnp.concatenate(
+            [
+                jnp.broadcast_to(velocity, points.shape),
+                jax.nn.one_hot(kind, KIND_COUNT, dtype=jnp.float32),
+            ],
+            axis=-1,
+        )
+    else:
+        features = (kind == int(PointKind.OBJECT)).astype(jnp.float32)[:, None]
+    features = jnp.where(mask[:, None], features, 0.0)
+    output_mask = mask & (kind == int(PointKind.OBJECT))
+    return PointInputs(points=points, mask=mask, kind=kind, features=features, output_mask=output_mask)
+
+
+def centre(points: jax.Array, mask: jax.Array) -> jax.Array:
+    """Positions minus the mean of the masked ones (translation invariance, Qi et al. 2017).
+
+    Args:
+      points: (N, 3) [m]. mask: (N,) bool.
+
+    Returns:
+      (N, 3) centred positions [m], 0 where ``mask`` is False (all 0 if no point is valid).
+    """
+    count = jnp.sum(mask, dtype=points.dtype)
+    mean = safe.safe_div(jnp.sum(jnp.where(mask[:, None], points, 0.0), axis=0), count)
+    return jnp.where(mask[:, None], points - mean, 0.0)
+
+
+def make_prediction(value: jax.Array, inputs: PointInputs, overflow: jax.Array) -> Prediction:
+    """Wraps a raw (N,) output: zero outside the object points, overflow flag attached."""
+    value = jnp.where(inputs.output_mask, value.astype(jnp.float32), 0.0)
+    return Prediction(value=value, valid=inputs.output_mask, overflow=jnp.asarray(overflow, bool))
+
+
+class MLP(nn.Module):
+    """Dense layers with ReLU between them, optionally a LayerNorm on the output.
+
+    Attributes:
+      widths: output width of each layer; the last layer is linear (unless ``activate_final``).
+      layer_norm: LayerNorm after the last layer (GNS, Sanchez-Gonzalez et al. 2020).
+      activate_final: ReLU after the last layer too (PointNet++'s shared MLPs).
+      kernel_init: initialiser of every kernel.
+    """
+
+    widths: Sequence[int]
+    layer_norm: bool = False
+    activate_final: bool = False
+    kernel_init: Callable = nn.initializers.lecun_normal()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, width in enumerate(self.widths):
+            x = nn.Dense(width, kernel_init=self.kernel_init, name=f"dense_{i}")(x)
+            if i < len(self.widths) - 1 or self.activate_final:
+                x = nn.relu(x)
+        if self.layer_norm:
+            x = nn.LayerNorm(name="layer_norm")(x)
+        return x
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """The face every model family shows: pure ``init`` and ``apply``.
+
+    Attributes:
+      name: the family (``"gns"``, ``"pointnet2"``, ``"mlp"``, ``"constant"``,
+        ``"neighbourhood"``).
+      config: the family's frozen config.
+      init: ``init(key, example_observation) -> params`` (a plain pytree).
+      apply: ``apply(params, observation) -> Prediction`` for one frame; pure, jittable,
+        vmappable (``jax.vmap(model.apply, in_axes=(None, 0))``) and differentiable with
+        respect to the parameters and the observation's points.
+      apply_batch: ``apply_batch(params, observations) -> Prediction`` for frames with a
+        leading axis B; the same values as ``jax.vmap(apply, in_axes=(None, 0))`` (its
+        default), computed faster where a family knows how (GNS: one flat graph).
+    """
+
+    name: str
+    config: Any
+    init: Callable[[jax.Array, Observation], Params]
+    apply: Callable[[Params, Observation], Prediction]
+    apply_batch: Callable[[Params, Observation], Prediction] | None = None
+
+    def __post_init__(self):
+        if self.apply_batch is None:
+            object.__setattr__(self, "apply_batch", jax.vmap(self.apply, in_axes=(None, 0)))
+
+
+def check_params(model: Model, params: Params, example: Observation) -> None:
+    """Trace-time check that ``params`` fit ``model`` on observations like ``example`` (no compile).
+
+    For parameters restored from a checkpoint: a feature-width or capacity mismatch (e.g. a
+    force model's 6 input features against a contact config's 1) is named by its path and
+    both shapes instead of failing deep inside a layer (RELIABILITY row 5).
+
+    Raises:
+      ValueError naming the first differing entry.
+    """
+    expected = jax.eval_shape(model.init, jax.random.key(0), example)
+    want = dict(jax.tree_util.tree_flatten_with_path(expected)[0])
+    got = dict(jax.tree_util.tree_flatten_with_path(params)[0])
+    hint = f"{model.name} with target {getattr(model.config, 'target', None)}, capacity N = {example.points.shape[-2]}"
+    for path in sorted(set(want) | set(got), key=jax.tree_util.keystr):
+        name = "params" + jax.tree_util.keystr(path)
+        if path not in got:
+            raise ValueError(f"{name} is missing; the model ({hint}) expects shape {tuple(want[path].shape)}")
+        if path not in want:
+            raise ValueError(f"{name} is not a parameter of the model ({hint})")
+        if tuple(got[path].shape) != tuple(want[path].shape):
+            raise ValueError(
+                f"{name} has shape {tuple(got[path].shape)}, the model ({hint}) expects {tuple(want[path].shape)}"
+            )
+
+
+def count_params(params: Params) -> int:
+    """Number of scalars in a parameter pytree."""
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+def check_positive(name: str, value, *, allow_zero: bool = False) -> None:
+    """Config validation helper: raise ``ValueError`` naming the field unless value > 0."""
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {value}")

@@ -1,0 +1,210 @@
+"""Graph Network-based Simulator (Sanchez-Gonzalez et al. 2020) on jraph: encode, process, decode.
+
+The VHR paper's GNN (Sec. IV-B): nodes are all points of the observation (object, cloth and,
+for force models, the gripper point), edges the radius graph of :mod:`vhr_jax.models.graph`
+(alpha = 3.75 cm, at least one cloth end). Node inputs are the per-point features of
+:func:`vhr_jax.models.common.point_inputs`; edge inputs the displacement sender - receiver
+and its norm, over alpha; no absolute positions, so the model is exactly translation
+invariant and, with sum aggregation, permutation equivariant.
+
+Architecture, as in Sanchez-Gonzalez et al. 2020 (``learning_to_simulate``):
+
+- encode: node MLP and edge MLP to the latent size, each followed by LayerNorm;
+- process: ``message_passing_steps`` interaction networks with unshared weights,
+  ``latent_graph_k = latent_graph_{k-1} + InteractionNetwork_k(latent_graph_{k-1})`` on nodes
+  and edges (sum aggregation over incoming edges of the edge updates);
+- decode: a node MLP without LayerNorm to one output per node.
+Every MLP has ``hidden_layers`` ReLU layers of ``hidden_size`` and a linear output layer.
+
+Implementation note (same function, fewer operations): the first layer of each edge MLP acts
+on ``[e, v_sender, v_receiver]``; its kernel is split into three blocks, and the two node
+blocks are applied once per node before the gather instead of once per edge. With E about 13 N
+at dressing size this removes a third of the processor's multiply-adds. Parameter shapes and
+counts are those of the concatenated layer (1,588,609 at the defaults).
+
+Batches: ``jax.vmap(model.apply)`` works; ``model.apply_batch`` gives the same values from one
+flat graph of all frames (:func:`vhr_jax.models.graph.concatenate_frames`), whose plain
+gathers and scatters ran about 2x faster than vmapped ones on CPU (bathing size, B = 8).
+
+Static (recompiles): everything in :class:`GNSConfig`. Dynamic: parameters and observations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import jraph
+
+from vhr_jax.models import common
+from vhr_jax.models import graph as graph_lib
+from vhr_jax.models.common import MLP, Model, Target
+from vhr_jax.sense.observation import Observation
+
+#: Default edge slots per point when ``edge_capacity`` is not given; the synthetic dressing
+#: scene of the benchmark has about 13.5 edges per point, so 16 leaves some room.
+EDGES_PER_POINT = 16
+
+
+@dataclasses.dataclass(frozen=True)
+class GNSConfig:
+    """Static GNS settings (hashable; a change recompiles).
+
+    Attributes:
+      target: ``Target.FORCE`` or ``Target.CONTACT``.
+      latent_size: width of the node and edge latents.
+      hidden_size: width of every hidden MLP layer.
+      hidden_layers: hidden layers per MLP (>= 1).
+      message_passing_steps: processor steps (unshared weights).
+      layer_norm: LayerNorm after the encoder and processor MLPs.
+      radius: alpha, the connectivity radius [m].
+      edge_capacity: E, edge slots per frame; None means ``EDGES_PER_POINT * N``. The cost
+        of message passing grows with E (padding edges are computed too): set it from the
+        data with :func:`vhr_jax.models.graph.edge_capacity_for`.
+      graph_method: how the radius graph is built (``GraphMethod``).
+      cell_capacity: points read per hash bucket (cell-list graphs only).
+    """
+
+    target: Target = Target.FORCE
+    latent_size: int = 128
+    hidden_size: int = 128
+    hidden_layers: int = 2
+    message_passing_steps: int = 10
+    layer_norm: bool = True
+    radius: float = graph_lib.CONNECTIVITY_RADIUS
+    edge_capacity: int | None = None
+    graph_method: graph_lib.GraphMethod = graph_lib.GraphMethod.AUTO
+    cell_capacity: int = 16
+
+    def __post_init__(self):
+        object.__setattr__(self, "target", Target(self.target))
+        object.__setattr__(self, "graph_method", graph_lib.GraphMethod(self.graph_method))
+        for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity"):
+            common.check_positive(name, getattr(self, name))
+        common.check_positive("message_passing_steps", self.message_passing_steps, allow_zero=True)
+        if self.edge_capacity is not None:
+            common.check_positive("edge_capacity", self.edge_capacity)
+
+    def edge_capacity_for(self, point_count: int) -> int:
+        """E for observations of capacity N."""
+        return self.edge_capacity if self.edge_capacity is not None else EDGES_PER_POINT * point_count
+
+
+class InteractionStep(nn.Module):
+    """One processor step: an interaction network with residual node and edge updates."""
+
+    latent_size: int
+    hidden_size: int
+    hidden_layers: int
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, graph: jraph.GraphsTuple) -> jraph.GraphsTuple:
+        # First edge layer split into edge / sender / receiver blocks (module docstring).
+        edge_in = nn.Dense(self.hidden_size, name="edge_in_edge")
+        from_sender = nn.Dense(self.hidden_size, use_bias=False, name="edge_in_sender")(graph.nodes)
+        from_receiver = nn.Dense(self.hidden_size, use_bias=False, name="edge_in_receiver")(graph.nodes)
+        edge_rest = MLP(
+            (self.hidden_size,) * (self.hidden_layers - 1) + (self.latent_size,),
+            layer_norm=self.layer_norm,
+            name="edge_mlp",
+        )
+        node_mlp = MLP(
+            (self.hidden_size,) * self.hidden_layers + (self.latent_size,),
+            layer_norm=self.layer_norm,
+            name="node_mlp",
+        )
+
+        def update_edge_fn(edges, sent, received):
+            return edge_rest(nn.relu(edge_in(edges) + sent["sender"] + received["receiver"]))
+
+        def update_node_fn(nodes, received_edges):
+            return node_mlp(jnp.concatenate([nodes["latent"], received_edges], axis=-1))
+
+        network = jraph.InteractionNetwork(update_edge_fn, update_node_fn)
+        split = graph._replace(nodes={"latent": graph.nodes, "sender": from_sender, "receiver": from_receiver})
+        update = network(split)
+        return graph._replace(nodes=graph.nodes + update.nodes, edges=graph.edges + update.edges)
+
+
+class EncodeProcessDecode(nn.Module):
+    """graph (N nodes x F, E edges x 4) -> (N, 1) per-node output (Sanchez-Gonzalez et al. 2020).
+
+    Works on one padded frame (:func:`vhr_jax.models.graph.graph_from_edges`) or on a
+    jraph-batched graph (:func:`vhr_jax.models.graph.pad_graphs`) alike.
+    """
+
+    config: GNSConfig
+
+    @nn.compact
+    def __call__(self, graph: jraph.GraphsTuple) -> jax.Array:
+        c = self.config
+        widths = (c.hidden_size,) * c.hidden_layers
+        encode = jraph.GraphMapFeatures(
+            embed_edge_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, name="edge_encoder"),
+            embed_node_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, name="node_encoder"),
+        )
+        with jax.named_scope("encode"):
+            latent_graph = encode(graph)
+        with jax.named_scope("process"):
+            for k in range(c.message_passing_steps):
+                latent_graph = InteractionStep(
+                    c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, name=f"processor_{k}"
+                )(latent_graph)
+        with jax.named_scope("decode"):
+            return MLP(widths + (1,), name="decoder")(latent_graph.nodes)
+
+
+def frame_graph(config: GNSConfig, inputs: common.PointInputs) -> tuple[jraph.GraphsTuple, graph_lib.RadiusEdges]:
+    """The padded graph of one frame and its edges (for counting / overflow checks)."""
+    n = inputs.points.shape[0]
+    with jax.named_scope("radius_graph"):
+        edges = graph_lib.radius_edges(
+            inputs.points,
+            inputs.kind,
+            inputs.mask,
+            edge_capacity=config.edge_capacity_for(n),
+            radius=config.radius,
+            method=config.graph_method,
+            cell_capacity=config.cell_capacity,
+        )
+    return graph_lib.graph_from_edges(inputs.points, inputs.features, edges, config.radius), edges
+
+
+def make_gns(config: GNSConfig = GNSConfig()) -> Model:
+    """The GNS as a :class:`~vhr_jax.models.common.Model` (``init`` / ``apply``)."""
+    network = EncodeProcessDecode(config)
+
+    def init(key: jax.Array, example: Observation) -> common.Params:
+        common.check_single_frame(example, "gns")
+        graph, _ = frame_graph(config, common.point_inputs(example, config.target))
+        return network.init(key, graph)["params"]
+
+    def apply(params: common.Params, obs: Observation) -> common.Prediction:
+        common.check_single_frame(obs, "gns")
+        inputs = common.point_inputs(obs, config.target)
+        graph, edges = frame_graph(config, inputs)
+        out = network.apply({"params": params}, graph)[:-1, 0]  # drop the padding node
+        return common.make_prediction(out, inputs, obs.overflow | edges.overflow)
+
+    def apply_batch(params: common.Params, obs: Observation) -> common.Prediction:
+        common.check_batch(obs, "gns")
+        inputs = jax.vmap(lambda o: common.point_inputs(o, config.target))(obs)
+        graphs, edges = jax.vmap(lambda i: frame_graph(config, i))(inputs)
+        b, n = inputs.mask.shape
+        out = network.apply({"params": params}, graph_lib.concatenate_frames(graphs))
+        out = out[:, 0].reshape(b, n + 1)[:, :-1]  # drop each frame's padding node
+        return common.make_prediction(out, inputs, obs.overflow | edges.overflow)
+
+    return Model(name="gns", config=config, init=init, apply=apply, apply_batch=apply_batch)
+
+
+def count_edges(config: GNSConfig, obs: Observation) -> graph_lib.RadiusEdges:
+    """The radius-graph edges the GNS would build for ``obs`` (one frame; ``vmap`` for more).
+
+    Pass the result to :func:`vhr_jax.models.graph.check_edge_capacity` on the host.
+    """
+    common.check_single_frame(obs, "gns")
+    return frame_graph(config, common.point_inputs(obs, config.target))[1]

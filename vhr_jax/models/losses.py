@@ -1,0 +1,59 @@
+"""Training losses of the VHR paper and its combined force prediction (Sec. IV-C).
+
+Force models: mean squared error over the contact points (object points with a positive
+force label). Contact models: binary cross-entropy over the real object points. The final
+estimate keeps the force where the contact probability exceeds beta (chosen on validation
+data for the best F1) and is 0 elsewhere. Every function takes any leading shape (frames,
+batches) and averages over all selected points of all frames.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from vhr_jax import safe
+from vhr_jax.models.common import Prediction, Target
+
+
+def contact_labels(target_force: jax.Array, mask: jax.Array) -> jax.Array:
+    """(..., N) bool contact targets: real object points with a positive force label."""
+    return jnp.asarray(mask, bool) & (target_force > 0)
+
+
+def force_loss(force: jax.Array, target_force: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean squared force error over the contact points [N^2]; 0 if there is none.
+
+    Args:
+      force: (..., N) predicted force [N]. target_force: (..., N) labels [N].
+      mask: (..., N) bool real object points.
+    """
+    contact = contact_labels(target_force, mask)
+    sq = jnp.where(contact, (force - target_force) ** 2, 0.0)
+    return safe.safe_div(jnp.sum(sq), jnp.sum(contact, dtype=sq.dtype))
+
+
+def contact_loss(logit: jax.Array, target_force: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean binary cross-entropy of contact logits over the real object points [-].
+
+    Args:
+      logit: (..., N) contact logits. target_force: (..., N) force labels [N] (contact > 0).
+      mask: (..., N) bool real object points.
+    """
+    mask = jnp.asarray(mask, bool)
+    labels = contact_labels(target_force, mask).astype(logit.dtype)
+    bce = jnp.where(mask, optax.sigmoid_binary_cross_entropy(logit, labels), 0.0)
+    return safe.safe_div(jnp.sum(bce), jnp.sum(mask, dtype=bce.dtype))
+
+
+def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target) -> jax.Array:
+    """The training loss of a model's ``Prediction`` for its ``target`` (masked by ``valid``)."""
+    if Target(target) is Target.FORCE:
+        return force_loss(prediction.value, target_force, prediction.valid)
+    return contact_loss(prediction.value, target_force, prediction.valid)
+
+
+def combined_force(force: jax.Array, contact_logit: jax.Array, beta) -> jax.Array:
+    """(..., N) final force [N]: ``force`` where sigmoid(contact_logit) > beta, else 0."""
+    return jnp.where(jax.nn.sigmoid(contact_logit) > beta, force, 0.0)
