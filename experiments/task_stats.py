@@ -1,0 +1,172 @@
+"""Contact statistics of the four tasks: one JSON line per task, a table on stderr, force plots.
+
+Per task, N trajectories of one split are built and simulated under one ``jax.vmap`` (one
+compilation per task; chunks of ``--batch`` scenes reuse it), frame by frame with the figures
+reduced on the fly (``tasks.scene.simulate_summary``), so memory does not grow with T x P.
+
+Keys of each line: `task`, `trajectories`, `mean_frames`, `contact_trajectory_fraction` (share
+of trajectories whose cloth touches the object in at least a quarter of their frames; the issue
+asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
+`mean_contact_force_n` (mean normal force per contact particle and frame), then the particle
+count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the deepest
+penetration and the timings. A plot of the total contact force over time of trajectory 0 of
+every task goes to ``--out``.
+
+    python experiments/task_stats.py                                  # paper sizes (GPU)
+    python experiments/task_stats.py --config smoke --trajectories 8 --max-frames 120   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vhr_jax import tasks
+from vhr_jax.tasks import registry
+from vhr_jax.tasks import scene as scene_lib
+
+#: A trajectory counts as in contact if the cloth touches the object in this share of its frames.
+CONTACT_FRAME_SHARE = 0.25
+
+
+def task_config(task, args):
+    base = tasks.default_config(task) if args.config == "default" else tasks.smoke_config(task)
+    if args.spacing_scale == 1.0 and args.max_frames is None and args.substeps is None:
+        return base
+    return tasks.scaled_config(base, spacing_scale=args.spacing_scale, max_frames=args.max_frames,
+                               substeps=args.substeps)
+
+
+def run_task(task, args):
+    config = task_config(task, args)
+    solver = config.solver_config
+    make = tasks.scene_maker(task, tasks.Split[args.split.upper()], config)
+    cloth = registry.cloth_model(task, config)  # the same in every scene: shared, not batched
+
+    def one(key):
+        scene = make(key)
+        summary = scene_lib.simulate_summary(scene, config=solver, cloth=cloth)
+        return summary, scene.frame_count
+
+    run = jax.jit(jax.vmap(one))
+    keys = tasks.scene_keys(task, tasks.Split[args.split.upper()], args.trajectories, seed=args.seed)
+    batch = min(args.batch, args.trajectories)
+    chunks = -(-args.trajectories // batch)
+    padded = jnp.concatenate([keys, jnp.repeat(keys[-1:], chunks * batch - args.trajectories, axis=0)])
+    t0 = time.perf_counter()
+    compiled = run.lower(padded[:batch]).compile()
+    compile_s = time.perf_counter() - t0
+    outputs = []
+    t0 = time.perf_counter()
+    for c in range(chunks):
+        outputs.append(jax.device_get(compiled(padded[c * batch:(c + 1) * batch])))
+    run_s = time.perf_counter() - t0
+    summary, frame_count = jax.tree.map(lambda *a: np.concatenate(a)[: args.trajectories], *outputs)
+
+    frames = summary.frames.astype(np.float64)
+    share = summary.contact_frames / np.maximum(frames, 1)
+    blown = np.flatnonzero(summary.blown_up)
+    particle_frames = float(summary.contact_particle_frames.sum())
+    particles = int(np.asarray(cloth.mask).sum())
+    row = {
+        "task": task.name.lower(),
+        "trajectories": int(args.trajectories),
+        "mean_frames": float(frame_count.mean()),
+        "contact_trajectory_fraction": float(np.mean(share >= CONTACT_FRAME_SHARE)),
+        "contact_frame_fraction": float(share.mean()),
+        "mean_contact_force_n": float(summary.force_sum.sum() / max(particle_frames, 1.0)),
+        "mean_total_contact_force_n": float(summary.total_force.sum() / max(frames.sum(), 1.0)),
+        "particles": particles,
+        "substeps": solver.substeps,
+        "self_collision": solver.self_collision,
+        "split": args.split,
+        "blown_up": int(len(blown)),
+        "blown_up_scenes": blown.tolist(),
+        "max_penetration_m": float(summary.penetration.max()),
+        "particle_substeps_per_s": float(particles * frame_count.sum() * solver.substeps / run_s),
+        "compile_s": round(compile_s, 2),
+        "run_s": round(run_s, 2),
+        "device": jax.devices()[0].device_kind,
+    }
+    for i in blown:
+        print(f"warning: {task.name.lower()} scene {i} of split {args.split} (seed {args.seed}) blew up; "
+              f"reproduce with tasks.scene_keys({int(task)}, Split.{args.split.upper()}, {i + 1}, seed={args.seed})[{i}]",
+              file=sys.stderr)
+    return row, summary.total_force[0][: int(frame_count[0])], solver.frame_dt
+
+
+def save_force_plot(path: Path, traces) -> None:
+    """Total contact force over time of one trajectory per task (PNG; CSV if matplotlib is missing)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        csv = path.with_suffix(".csv")
+        with open(csv, "w") as f:
+            f.write("task,time_s,total_contact_force_n\n")
+            for name, (force, dt) in traces.items():
+                for t, value in enumerate(force):
+                    f.write(f"{name},{(t + 1) * dt:.5f},{value:.6g}\n")
+        print(f"matplotlib missing: wrote {csv} instead of a plot", file=sys.stderr)
+        return
+    fig, axes = plt.subplots(len(traces), 1, figsize=(7, 2.2 * len(traces)), squeeze=False)
+    for ax, (name, (force, dt)) in zip(axes[:, 0], traces.items()):
+        ax.plot((np.arange(len(force)) + 1) * dt, force, linewidth=1.0)
+        ax.set_title(f"{name}: total contact normal force, trajectory 0", fontsize=9)
+        ax.set_ylabel("force [N]")
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trajectories", type=int, default=50, help="trajectories per task (default 50)")
+    parser.add_argument("--tasks", default="dressing,bathing,dish_washing,primitive_shapes")
+    parser.add_argument("--split", choices=["train", "validation", "test"], default="train")
+    parser.add_argument("--config", choices=["default", "smoke"], default="default",
+                        help="paper-sized cloth (default) or the CPU-sized test config")
+    parser.add_argument("--spacing-scale", type=float, default=1.0,
+                        help="multiply the cloth particle spacing (2: about a quarter of the particles)")
+    parser.add_argument("--max-frames", type=int, default=None,
+                        help="squeeze trajectories into at most this many frames (faster gripper)")
+    parser.add_argument("--substeps", type=int, default=None, help="solver substeps per frame")
+    parser.add_argument("--batch", type=int, default=50, help="scenes per vmapped call (default 50)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="experiments/out/task_stats", help="directory of the force plot")
+    args = parser.parse_args(argv)
+    if args.trajectories < 1 or args.batch < 1:
+        parser.error("--trajectories and --batch must be >= 1")
+
+    rows, traces = [], {}
+    for name in args.tasks.split(","):
+        task = tasks.Task[name.strip().upper()]
+        row, force, dt = run_task(task, args)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        traces[row["task"]] = (force, dt)
+    save_force_plot(Path(args.out) / "contact_force.png", traces)
+
+    header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "pen mm", "run s")
+    print(" | ".join(header), file=sys.stderr)
+    for r in rows:
+        print(" | ".join([r["task"], str(r["trajectories"]), f"{r['mean_frames']:.0f}",
+                          f"{r['contact_trajectory_fraction']:.2f}", f"{r['contact_frame_fraction']:.2f}",
+                          f"{r['mean_contact_force_n']:.3f}", str(r["particles"]), str(r["blown_up"]),
+                          f"{1e3 * r['max_penetration_m']:.2f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Tests of vhr_jax.tasks.scene: camera transform, host checks, contact summary."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vhr_jax import tasks
+from vhr_jax.tasks import scene as scene_lib
+
+from task_batches import DISTANCES, scene_batches, simulated
+
+
+def test_camera_transform_looks_at_its_target_with_world_up_up():
+    camera = scene_lib.camera_looking_at(jnp.array([0.5, 0.0, 1.0]), (1.0, -1.0, 0.5), 1.5)
+    t = np.asarray(camera.world_from_camera())
+    rot = t[:3, :3]
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-6)
+    assert np.linalg.det(rot) > 0
+    np.testing.assert_allclose(t[:3, 3], camera.position, atol=1e-6)
+    forward = rot[:, 2]
+    to_target = np.asarray(camera.look_at - camera.position)
+    np.testing.assert_allclose(forward, to_target / np.linalg.norm(to_target), atol=1e-6)
+    assert rot[2, 1] < 0  # image down (+y) points down in the world
+    np.testing.assert_allclose(np.linalg.norm(to_target), 1.5, rtol=1e-6)
+
+
+def test_check_scene_names_a_penetrating_cloth_and_millimetres():
+    scene = scene_lib.unstack(scene_batches(tasks.Task.BATHING)[0], 0)
+    scene_lib.check_scene(scene, geom_names=tasks.geom_names(tasks.Task.BATHING), distance_fn=DISTANCES)
+    hand = scene.colliders.pos[6]
+    inside = scene.replace(x0=scene.x0.at[5].set(hand))
+    with pytest.raises(scene_lib.SceneError, match="particle 5 starts .* inside geom hand"):
+        scene_lib.check_scene(inside, geom_names=tasks.geom_names(tasks.Task.BATHING), distance_fn=DISTANCES)
+    millimetres = scene.replace(x0=scene.x0 * 1000.0)
+    with pytest.raises(scene_lib.SceneError, match="millimetres"):
+        scene_lib.check_scene(millimetres, distance_fn=DISTANCES)
+    bad = scene.replace(gripper_path=scene.gripper_path.at[3, 0].set(jnp.nan))
+    with pytest.raises(scene_lib.SceneError, match="gripper_path"):
+        scene_lib.check_scene(bad, distance_fn=DISTANCES)
+
+
+def test_cylinders_are_refused_for_mjx_ray_rendering_only_when_present():
+    scenes = scene_batches(tasks.Task.PRIMITIVE_SHAPES)[0]
+    names = tasks.geom_names(tasks.Task.PRIMITIVE_SHAPES)
+    types = np.asarray(scenes.colliders.geom_type)
+    enabled = np.asarray(scenes.geom_enabled)
+    with_cylinder = [i for i in range(len(enabled)) if (enabled[i] & (types == 5)).any()]
+    without = [i for i in range(len(enabled)) if not (enabled[i] & (types == 5)).any()]
+    assert with_cylinder and without
+    with pytest.raises(scene_lib.SceneError, match="cylinder"):
+        scene_lib.check_renderable(scene_lib.unstack(scenes, with_cylinder[0]), geom_names=names)
+    scene_lib.check_renderable(scene_lib.unstack(scenes, without[0]), geom_names=names)
+    scene_lib.check_renderable(scene_lib.unstack(scene_batches(tasks.Task.BATHING)[0], 0))
+
+
+def test_primitive_scenes_enable_one_geom_per_used_slot_and_park_the_rest():
+    scenes = scene_batches(tasks.Task.PRIMITIVE_SHAPES)[0]
+    enabled = np.asarray(scenes.geom_enabled).reshape(len(scenes.variant), 3, 3)
+    count = np.asarray(scenes.variant)
+    assert set(count) <= {1, 2, 3} and len(set(count)) > 1
+    np.testing.assert_array_equal(enabled.sum(axis=(1, 2)), count)
+    assert np.all(enabled.sum(axis=2) <= 1)
+    parked = np.asarray(scenes.colliders.pos)[~np.asarray(scenes.geom_enabled)]
+    assert np.all(parked[:, 2] <= scene_lib.PARK_POSITION[2])
+
+
+def test_contact_summary_counts_valid_frames_only():
+    final, rollout, summary, _ = simulated(tasks.Task.DISH_WASHING)[0]
+    assert np.all(np.asarray(summary.frames) == rollout.x.shape[1])
+    assert np.all(np.asarray(summary.contact_frames) <= np.asarray(summary.frames))
+    force = np.asarray(summary.total_force)
+    assert np.all(force >= 0) and np.isfinite(np.asarray(summary.mean_contact_force)).all()
+
+
+def test_the_streaming_summary_equals_the_rollout_summary():
+    task = tasks.Task.DISH_WASHING
+    scene = scene_lib.unstack(scene_batches(task)[0], 1)
+    solver = tasks.smoke_config(task).solver_config
+    streamed = jax.jit(lambda s: scene_lib.simulate_summary(s, config=solver, frames=20))(scene)
+    final, rollout, summary, _ = simulated(task)[0]
+    one = jax.tree.map(lambda a: a[1], summary)
+    # One scene against a lane of a vmapped batch: float32 rounding differs a little.
+    assert int(streamed.frames) == int(one.frames)
+    for name in ("contact_frames", "contact_particle_frames"):
+        assert abs(int(getattr(streamed, name)) - int(getattr(one, name))) <= 1
+    np.testing.assert_allclose(streamed.force_sum, one.force_sum, rtol=1e-3)
+    np.testing.assert_allclose(streamed.total_force, one.total_force, rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(streamed.penetration, one.penetration, atol=1e-7)

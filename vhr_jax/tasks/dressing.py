@@ -1,0 +1,168 @@
+"""Assistive dressing: a hospital gown's sleeve pulled from the fingertip to the shoulder.
+
+The robot holds the top of the gown's armhole (the opening the hand enters) and moves it along
+the arm through four waypoints, fingertip, wrist, elbow and shoulder, each perturbed uniformly
+in [-5, 5] cm (the VHR paper, Sec. V-A). The gripper rides the armhole's radius above the arm's
+axis, so the arm passes through the opening; the sleeve catches on the hand, bunches at the
+elbow, and the panel catches on the chest and shoulder at the end.
+
+Departures: the first waypoint leads the fingertip by ``fingertip_lead_m`` along the forearm
+so the opening starts clear of the hand; a gripper point whose grasped particles would end
+inside the body is lifted out (``trajectories.keep_clear``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from vhr_jax.sim import xpbd
+from vhr_jax.sim.cloth import ClothModel, make_cloth
+from vhr_jax.tasks import body as body_lib
+from vhr_jax.tasks import garments
+from vhr_jax.tasks import trajectories as traj
+from vhr_jax.tasks.scene import Scene, camera_looking_at, solver_for_cloth
+from vhr_jax.tasks.splits import Split, held_out
+
+#: The dressing pose: arm reaching forward and out, elbow slightly bent, hand at chest height.
+DRESSING_POSE = body_lib.ArmPose(upper_arm_yaw_deg=25.0, upper_arm_pitch_deg=-10.0,
+                                 forearm_yaw_deg=10.0, forearm_pitch_deg=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DressingConfig:
+    """Static settings of the dressing task.
+
+    Attributes:
+      gown: gown geometry and resolution.
+      material: gown fabric.
+      pose: nominal arm pose and its jitter.
+      trajectory: frame range, speeds, perturbation.
+      solver: solver settings the scenes are built for (self-collision on for the sleeve).
+      fingertip_lead_m: first waypoint ahead of the fingertip along the forearm [m].
+      clearance_m: smallest distance of a grasped particle from the body [m].
+      friction: skin-cloth friction coefficient [-].
+      train_variants, test_variants: body variant table sizes (test variants are held out).
+      camera_direction, camera_distance_m: camera placement relative to the elbow.
+    """
+
+    gown: garments.GownConfig = garments.GownConfig()
+    material: garments.ClothMaterial = garments.GOWN_MATERIAL
+    pose: body_lib.ArmPose = DRESSING_POSE
+    trajectory: traj.TrajectoryConfig = traj.TrajectoryConfig(speed_range_m_s=(0.06, 0.2))
+    solver: xpbd.SolverConfig | None = None
+    fingertip_lead_m: float = 0.06
+    clearance_m: float = 0.012
+    friction: float = 0.5
+    train_variants: int = 100
+    test_variants: int = 20
+    camera_direction: tuple[float, float, float] = (1.0, -1.0, 0.45)
+    camera_distance_m: float = 1.4
+
+    def __post_init__(self):
+        errors = []
+        if self.fingertip_lead_m < self.trajectory.perturbation_m:
+            errors.append(f"fingertip_lead_m {self.fingertip_lead_m} m must be >= the perturbation "
+                          f"{self.trajectory.perturbation_m} m, or the opening may start on the hand")
+        if not 0 < self.clearance_m < 0.05:
+            errors.append(f"clearance_m must be in (0, 0.05) m, got {self.clearance_m}")
+        if self.train_variants < 1 or self.test_variants < 1:
+            errors.append("train_variants and test_variants must be >= 1")
+        if not 0 <= self.friction <= 2:
+            errors.append(f"friction must be in [0, 2], got {self.friction}")
+        if errors:
+            raise ValueError("invalid DressingConfig: " + "; ".join(errors))
+
+    @property
+    def solver_config(self) -> xpbd.SolverConfig:
+        if self.solver is not None:
+            return self.solver
+        return solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m,
+                                gown_cloth(self.gown, self.material)[0].particle_count, True)
+
+
+def _gown_frame(pose: body_lib.ArmPose) -> np.ndarray:
+    """(3, 3) rotation taking the gown's canonical frame onto the nominal forearm's."""
+    _, fore = body_lib.segment_directions(pose)
+    a = np.asarray(fore, np.float64)
+    up = np.array([0.0, 0.0, 1.0])
+    up_perp = up - up.dot(a) * a
+    up_perp /= np.linalg.norm(up_perp)
+    return np.stack([a, np.cross(up_perp, a), up_perp], axis=1)
+
+
+@garments.host_cache
+def gown_cloth(gown: garments.GownConfig, material: garments.ClothMaterial,
+               pose: body_lib.ArmPose = DRESSING_POSE) -> tuple[ClothModel, np.ndarray]:
+    """The gown cloth, oriented along the nominal forearm, and its grasp point (3,) [m]."""
+    mesh, grasp, grasp_point = garments.gown_mesh(gown)
+    rot = _gown_frame(pose)
+    vertices = np.asarray(mesh.vertices) @ rot.T
+    oriented = trimesh.Trimesh(vertices, mesh.faces, process=False)
+    point = rot @ grasp_point
+    cloth = make_cloth(oriented, **material.kwargs(), grasp_particles=grasp, grasp_point=point)
+    return cloth, point
+
+
+def make(key: jax.Array, split: Split, config: DressingConfig) -> Scene:
+    """One dressing scene (traceable in `key`)."""
+    cloth, grasp_point = gown_cloth(config.gown, config.material, config.pose)
+    k_variant, k_pose, k_perturb, k_speed = jax.random.split(key, 4)
+    variant = body_lib.sample_variant(k_variant, held_out(split), config.train_variants, config.test_variants)
+    shape = body_lib.body_shape(variant)
+    upper, fore = body_lib.segment_directions(config.pose, k_pose)
+    colliders, joints = body_lib.body_colliders(shape, upper, fore, config.friction)
+
+    nominal = jnp.stack([joints.fingertip + config.fingertip_lead_m * fore, joints.wrist,
+                         joints.elbow, joints.shoulder])
+    waypoints = traj.perturb(k_perturb, nominal, config.trajectory.perturbation_m)
+    t_cfg = config.trajectory
+    frames, speed = traj.frame_count(k_speed, traj.polyline_length(waypoints), t_cfg.speed_range_m_s,
+                                     t_cfg.frame_range, config.solver_config.frame_dt)
+    # The gripper holds the top of the opening: the armhole's radius above the axis waypoints.
+    lift = jnp.asarray(grasp_point, jnp.float32)
+    guide = traj.interpolate(waypoints, frames, t_cfg.max_frames) + lift
+    start_and_path = jnp.concatenate([waypoints[:1] + lift, guide])
+    start_and_path = traj.keep_clear(colliders, start_and_path, cloth.grasp.offset, cloth.grasp.mask,
+                                     config.clearance_m)
+    start, path = start_and_path[0], start_and_path[1:]
+    path = traj.hold_after(path, frames)
+    x0 = cloth.rest_positions + (start - lift)
+    return Scene(
+        colliders=colliders,
+        geom_enabled=jnp.ones(colliders.geom_count, bool),
+        cloth=cloth,
+        x0=x0,
+        gripper_start=start,
+        gripper_path=path,
+        gripper_velocity=traj.velocities(start, path, config.solver_config.frame_dt),
+        frame_count=frames,
+        frame_mask=traj.frame_mask(frames, t_cfg.max_frames),
+        waypoints=waypoints,
+        nominal_waypoints=nominal,
+        perturbed=jnp.ones(nominal.shape[0], bool),
+        speed=speed,
+        camera=camera_looking_at(joints.elbow, config.camera_direction, config.camera_distance_m),
+        variant=variant,
+        scale=jnp.ones((), jnp.float32),
+    )
+
+
+def default() -> DressingConfig:
+    """The paper-sized task: a gown of about 3,800 particles, 200 to 800 frames."""
+    return DressingConfig()
+
+
+def smoke() -> DressingConfig:
+    """A CPU-sized task: a coarse gown (about 260 particles), 20 substeps."""
+    gown = garments.GownConfig(spacing_m=0.06)
+    cloth = gown_cloth(gown, garments.GOWN_MATERIAL)[0]
+    solver = solver_for_cloth(xpbd.SolverConfig(substeps=20), gown.spacing_m, cloth.particle_count, True)
+    return DressingConfig(gown=gown, solver=solver)
+
+
+GEOM_NAMES = body_lib.GEOM_NAMES

@@ -1,0 +1,355 @@
+"""The scene record every task produces: rigid world, cloth, grasp, gripper trajectory, camera.
+
+Shape glossary: T frames (the task's static ``max_frames``), P particles, G geoms, W waypoints.
+
+A scene is a pytree of arrays with a fixed structure per task (cloth topology and geom types are
+static), so scenes of one task stack with ``jax.tree.map(jnp.stack, ...)`` or come batched from
+``jax.vmap(make_scene)`` and simulate under ``vmap`` with one compilation.
+
+Trajectory convention: ``gripper_start`` is the gripper point before frame 0; ``gripper_path[t]``
+is the gripper point at the end of frame t, the target the solver moves the gripper to during
+that frame; ``gripper_velocity[t]`` is its mean velocity over frame t. Frames at and past
+``frame_count`` hold the gripper still (zero velocity) and are masked out by ``frame_mask``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from vhr_jax import safe
+from vhr_jax.sim import xpbd
+from vhr_jax.sim.cloth import ClothModel
+from vhr_jax.sim.colliders import Colliders, GeomType, signed_distance
+
+#: World up axis (z up everywhere in vhr_jax).
+UP = (0.0, 0.0, 1.0)
+
+
+@struct.dataclass
+class Camera:
+    """A camera pose in the world [m], looking from `position` at `look_at`.
+
+    The camera frame follows the OpenCV convention: +z forward (the optical axis), +x right,
+    +y down in the image.
+
+    Attributes:
+      position: (3,) optical centre [m].
+      look_at: (3,) point on the optical axis [m].
+      up: (3,) world direction that appears up in the image (not parallel to the axis).
+    """
+
+    position: jax.Array
+    look_at: jax.Array
+    up: jax.Array
+
+    def world_from_camera(self) -> jax.Array:
+        """(4, 4) homogeneous transform from camera to world coordinates [m]."""
+        forward = safe.safe_normalize(self.look_at - self.position)
+        right = safe.safe_normalize(jnp.cross(forward, self.up))
+        down = jnp.cross(forward, right)
+        rot = jnp.stack([right, down, forward], axis=-1)  # columns: camera axes in the world
+        top = jnp.concatenate([rot, self.position[..., :, None]], axis=-1)
+        bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], rot.dtype), top.shape[:-2] + (1, 4))
+        return jnp.concatenate([top, bottom], axis=-2)
+
+
+@struct.dataclass
+class Scene:
+    """One randomised, simulatable scene of a task.
+
+    Static per task (changing them recompiles): the cloth topology, the number and types of geoms,
+    T, W. Everything else is an array and varies per scene.
+
+    Attributes:
+      colliders: the rigid world as the cloth sees it, with this scene's sizes and poses. Geoms a
+        scene does not use are parked far below the scene (``geom_enabled`` False).
+      geom_enabled: (G,) bool, the geom is part of this scene (drawn, rendered, labelled).
+      cloth: the cloth model (identical for all scenes of one task and config, so a batch may
+        also share one copy).
+      x0: (P, 3) cloth particle positions at frame 0 [m].
+      gripper_start: (3,) gripper point before frame 0 [m] (the grasp anchors sit at
+        ``gripper_start + cloth.grasp.offset`` in ``x0``).
+      gripper_path: (T, 3) gripper point at the end of each frame [m].
+      gripper_velocity: (T, 3) mean gripper velocity over each frame [m/s].
+      frame_count: () int32 frames of the trajectory (the rest of T is padding).
+      frame_mask: (T,) bool, frame < frame_count.
+      waypoints: (W, 3) the waypoints the trajectory interpolates [m] (after perturbation).
+      nominal_waypoints: (W, 3) the waypoints before the random perturbation [m].
+      perturbed: (W,) bool, the waypoint is a perturbed landmark (the others are derived, e.g.
+        an approach point, or drawn at random on a surface).
+      speed: () gripper speed along the waypoint polyline [m/s].
+      camera: the camera pose.
+      variant: () int32 body variant (dressing, bathing), plate index (dish washing) or number
+        of objects (primitive shapes).
+      scale: () plate scale (dish washing), else 1 [-].
+    """
+
+    colliders: Colliders
+    geom_enabled: jax.Array
+    cloth: ClothModel
+    x0: jax.Array
+    gripper_start: jax.Array
+    gripper_path: jax.Array
+    gripper_velocity: jax.Array
+    frame_count: jax.Array
+    frame_mask: jax.Array
+    waypoints: jax.Array
+    nominal_waypoints: jax.Array
+    perturbed: jax.Array
+    speed: jax.Array
+    camera: Camera
+    variant: jax.Array
+    scale: jax.Array
+
+    @property
+    def max_frames(self) -> int:
+        return self.gripper_path.shape[-2]
+
+
+def stack(scenes) -> Scene:
+    """Stacks scenes of one task along a new leading axis B."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *scenes)
+
+
+def unstack(scenes: Scene, index: int) -> Scene:
+    """Scene `index` of a stacked batch."""
+    return jax.tree.map(lambda leaf: leaf[index], scenes)
+
+
+def simulate(scene: Scene, *, config: xpbd.SolverConfig, frames: int | None = None, cloth: ClothModel | None = None):
+    """Roll the scene out with the XPBD solver (pure; jit and vmap at the call site).
+
+    Args:
+      scene: one scene (vmap for a batch).
+      config: static solver settings (use the task's ``solver_config``).
+      frames: simulate only the first `frames` frames (static), default all T.
+      cloth: a cloth to use instead of ``scene.cloth`` (e.g. one copy shared by a batch).
+
+    Returns:
+      (final ``ClothState``, ``Rollout`` with a leading axis of `frames`).
+    """
+    model = scene.cloth if cloth is None else cloth
+    path = scene.gripper_path if frames is None else scene.gripper_path[:frames]
+    state = xpbd.init_state(model, scene.gripper_start, x=scene.x0)
+    return xpbd.rollout(model, scene.colliders, state, path, config=config)
+
+
+def penetration_depth(colliders: Colliders, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Deepest particle inside any geom [m] (0 when none is inside).
+
+    Args:
+      colliders: the rigid world.
+      x: (..., P, 3) positions [m].
+      mask: (P,) bool particles to count (default all).
+
+    Returns:
+      () depth [m].
+    """
+    phi = jax.vmap(lambda p: jnp.min(signed_distance(colliders, p)[0]))(x.reshape(-1, 3))
+    phi = phi.reshape(x.shape[:-1])
+    if mask is not None:
+        phi = jnp.where(mask, phi, jnp.inf)
+    return jnp.maximum(-jnp.min(phi), 0.0)
+
+
+@struct.dataclass
+class ContactSummary:
+    """Contact figures of one rolled-out scene (the issue's acceptance measures).
+
+    Attributes:
+      frames: () int32 valid frames counted (in the trajectory and not blown up).
+      contact_frames: () int32 of those, frames where some particle touches an enabled geom.
+      contact_particle_frames: () int32 sum over frames of the particles in contact.
+      force_sum: () sum over frames and particles of the contact normal force [N].
+      total_force: (T,) summed normal force over particles per frame [N] (0 on masked frames).
+      blown_up: () bool, the solver's health check failed.
+      penetration: () deepest particle inside a geom over the frames [m].
+    """
+
+    frames: jax.Array
+    contact_frames: jax.Array
+    contact_particle_frames: jax.Array
+    force_sum: jax.Array
+    total_force: jax.Array
+    blown_up: jax.Array
+    penetration: jax.Array
+
+    @property
+    def contact_frame_fraction(self) -> jax.Array:
+        return safe.safe_div(self.contact_frames.astype(jnp.float32), self.frames.astype(jnp.float32))
+
+    @property
+    def mean_contact_force(self) -> jax.Array:
+        """Mean normal force per contact particle and frame [N]."""
+        return safe.safe_div(self.force_sum, self.contact_particle_frames.astype(jnp.float32))
+
+
+def _frame_figures(scene: Scene, contacts: xpbd.Contacts, valid_frame: jax.Array):
+    """Per-frame (touching (P,), force (P,)) restricted to enabled geoms and valid frames."""
+    enabled = scene.geom_enabled[jnp.clip(contacts.geom, 0, None)] & (contacts.geom >= 0)
+    touching = contacts.touching & enabled & scene.cloth.mask & valid_frame & contacts.valid
+    return touching, jnp.where(touching, contacts.force, 0.0)
+
+
+def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.ClothState) -> ContactSummary:
+    """Contact figures of a rollout of `scene` (its first ``rollout.x.shape[0]`` frames)."""
+    contacts = rollout.contacts
+    frames = contacts.force.shape[0]
+    valid = scene.frame_mask[:frames] & contacts.valid
+    touching, force = jax.vmap(lambda c, v: _frame_figures(scene, c, v))(contacts, valid)
+    depth = penetration_depth(scene.colliders, rollout.x, scene.cloth.mask)
+    return ContactSummary(
+        frames=jnp.sum(valid).astype(jnp.int32),
+        contact_frames=jnp.sum(jnp.any(touching, axis=1)).astype(jnp.int32),
+        contact_particle_frames=jnp.sum(touching).astype(jnp.int32),
+        force_sum=jnp.sum(force),
+        total_force=jnp.sum(force, axis=1),
+        blown_up=final_state.blown_up,
+        penetration=depth,
+    )
+
+
+def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | None = None,
+                     cloth: ClothModel | None = None) -> ContactSummary:
+    """Simulates `scene` and returns only its contact figures (pure; jit and vmap at the call site).
+
+    Frame by frame (``xpbd.step`` in a ``lax.scan``), reducing as it goes, so memory does not
+    grow with T x P: the form for large batches on an accelerator.
+    """
+    model = scene.cloth if cloth is None else cloth
+    path = scene.gripper_path if frames is None else scene.gripper_path[:frames]
+    mask = scene.frame_mask[: path.shape[0]]
+    state = xpbd.init_state(model, scene.gripper_start, x=scene.x0)
+    zero_i = jnp.zeros((), jnp.int32)
+
+    def body(carry, inputs):
+        state, contact_frames, particle_frames, force_sum, depth = carry
+        target, valid = inputs
+        state, contacts = xpbd.step(model, scene.colliders, state, target, config=config)
+        touching, force = _frame_figures(scene, contacts, valid)
+        depth = jnp.maximum(depth, jnp.where(valid, penetration_depth(scene.colliders, state.x, model.mask), 0.0))
+        carry = (state, contact_frames + jnp.any(touching).astype(jnp.int32),
+                 particle_frames + jnp.sum(touching).astype(jnp.int32), force_sum + jnp.sum(force), depth)
+        return carry, (jnp.sum(force), valid & contacts.valid)
+
+    init = (state, zero_i, zero_i, jnp.zeros(()), jnp.zeros(()))
+    (final, contact_frames, particle_frames, force_sum, depth), (total, valid) = jax.lax.scan(body, init, (path, mask))
+    return ContactSummary(
+        frames=jnp.sum(valid).astype(jnp.int32),
+        contact_frames=contact_frames,
+        contact_particle_frames=particle_frames,
+        force_sum=force_sum,
+        total_force=total,
+        blown_up=final.blown_up,
+        penetration=depth,
+    )
+
+
+def distances(colliders: Colliders, x: jax.Array) -> jax.Array:
+    """(N, G) signed distance of N points (N, 3) to every geom [m] (jit it for repeated use)."""
+    return jax.vmap(lambda p: signed_distance(colliders, p)[0])(x)
+
+
+class SceneError(ValueError):
+    """A scene the simulator or the renderer cannot handle, found at build time (host side)."""
+
+
+#: Largest plausible extent of an enabled geom or of the cloth [m] (larger means millimetres).
+MAX_SCENE_EXTENT_M = 10.0
+#: Geom types a depth renderer built on ``mjx.ray`` misses silently (see the project notes).
+MJX_RAY_UNSUPPORTED = (GeomType.CYLINDER,)
+
+
+def check_scene(scene: Scene, *, geom_names=None, penetration_tolerance_m: float = 1e-3,
+                distance_fn=distances) -> None:
+    """Host-side validation of one scene; raises ``SceneError`` naming what is wrong.
+
+    Checks: every array finite; cloth and enabled geoms within ``MAX_SCENE_EXTENT_M``; the cloth
+    starts outside every enabled geom (deeper than `penetration_tolerance_m` is an error); frame
+    count within T. `distance_fn` is ``distances`` or the caller's jitted copy of it.
+    """
+    names = list(geom_names) if geom_names is not None else [f"#{g}" for g in range(scene.colliders.geom_count)]
+    for path, leaf in jax.tree_util.tree_leaves_with_path(scene):
+        array = np.asarray(leaf)
+        if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+            raise SceneError(f"scene field {jax.tree_util.keystr(path)} is not finite")
+    enabled = np.asarray(scene.geom_enabled)
+    pos = np.asarray(scene.colliders.pos)[enabled]
+    x0 = np.asarray(scene.x0)[np.asarray(scene.cloth.mask)]
+    points = np.concatenate([pos, x0]) if len(pos) else x0
+    extent = float(np.ptp(points, axis=0).max())
+    if extent > MAX_SCENE_EXTENT_M:
+        raise SceneError(
+            f"scene spans {extent:.3g} m (limit {MAX_SCENE_EXTENT_M} m): it looks like millimetres"
+        )
+    count, frames = int(scene.frame_count), scene.max_frames
+    if not 1 <= count <= frames:
+        raise SceneError(f"frame_count {count} outside 1..{frames} (the task's max_frames)")
+    phi = np.asarray(distance_fn(scene.colliders, jnp.asarray(x0)))
+    phi = np.where(enabled[None], phi, np.inf)
+    worst = np.unravel_index(np.argmin(phi), phi.shape)
+    if -phi[worst] > penetration_tolerance_m:
+        raise SceneError(
+            f"cloth particle {int(worst[0])} starts {-phi[worst] * 1e3:.1f} mm inside geom "
+            f"{names[int(worst[1])]} (tolerance {penetration_tolerance_m * 1e3:.1f} mm)"
+        )
+
+
+def check_renderable(scene: Scene, *, geom_names=None) -> None:
+    """Raises ``SceneError`` if an enabled geom is a type ``mjx.ray`` cannot see (cylinders).
+
+    Call it before rendering a scene's depth through ``mjx.ray``; a renderer built on the
+    colliders' signed distances sees every type.
+    """
+    names = list(geom_names) if geom_names is not None else [f"#{g}" for g in range(scene.colliders.geom_count)]
+    enabled = np.asarray(scene.geom_enabled)
+    if enabled.ndim > 1:
+        enabled = enabled.any(axis=0)
+    types = np.asarray(scene.colliders.geom_type)
+    bad = [names[g] for g in range(len(types)) if enabled[g] and types[g] in MJX_RAY_UNSUPPORTED]
+    if bad:
+        raise SceneError(
+            f"geoms {bad} are cylinders, which mjx.ray misses silently: render this scene with the "
+            "colliders' signed distances, or use a task config without cylinders"
+        )
+
+
+def camera_looking_at(look_at: jax.Array, direction, distance_m: float) -> Camera:
+    """A camera `distance_m` from `look_at` along `direction` (3,), world z up in the image."""
+    direction = jnp.asarray(direction, jnp.float32)
+    direction = direction / jnp.linalg.norm(direction)
+    return Camera(position=look_at + distance_m * direction, look_at=look_at,
+                  up=jnp.asarray(UP, jnp.float32))
+
+
+#: Where geoms a scene does not use are parked, far below everything [m].
+PARK_POSITION = (0.0, 0.0, -100.0)
+
+
+def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: int,
+                     self_collision: bool) -> xpbd.SolverConfig:
+    """`base` with self-collision set up for a cloth of this spacing and size (or off).
+
+    The collision distance must exceed spacing / sqrt(2) (see ``SolverConfig``); pairs within
+    a little more than two spacings at rest are neighbours in the sheet and never collide.
+    """
+    if not self_collision:
+        return dataclasses.replace(base, self_collision=False)
+    table = 1 << int(np.ceil(np.log2(max(2 * particle_count, 64))))
+    return dataclasses.replace(
+        base,
+        self_collision=True,
+        self_collision_distance=SELF_COLLISION_SPACINGS * spacing_m,
+        self_collision_exclusion=SELF_COLLISION_EXCLUSION_SPACINGS * spacing_m,
+        hash_table_size=table,
+    )
+
+
+#: Self-collision distance and rest exclusion radius, in cloth spacings [-].
+SELF_COLLISION_SPACINGS = 0.75
+SELF_COLLISION_EXCLUSION_SPACINGS = 2.2
