@@ -197,7 +197,7 @@ def compile_and_time(fn, args, warmup, iters, donate=None):
     state = list(args)
 
     def call():
-        nonlocal out, state
+        nonlocal out
         out = compiled(*state)
         if donate:  # the step returns the donated arguments' successors first
             for i, k in enumerate(donate):

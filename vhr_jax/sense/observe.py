@@ -36,6 +36,7 @@ from flax import struct
 
 from vhr_jax.sense import camera as camera_lib
 from vhr_jax.sense import raycast
+from vhr_jax.sense import voxel as voxel_lib
 from vhr_jax.sense.camera import CameraConfig, CameraPose
 from vhr_jax.sense.observation import Observation, PointKind
 from vhr_jax.sense.voxel import (PAPER_VOXEL_SIZE_M, CapacityError, VoxelCloud, compact_points,
@@ -220,14 +221,8 @@ def assemble(object_points, object_keep, cloth_points, cloth_mask, gripper, grip
     # of each slot), so both groups are thinned evenly instead of the cloth tail being cut.
     real = jnp.concatenate([object_keep, cloth_mask])
     rank = jnp.cumsum(real.astype(jnp.int32)) - 1
-    room = capacity - first
-    total = kept + cloth_count
-    over = total > room
-    ratio = room / jnp.maximum(total, 1).astype(jnp.float32)
-    slot_of = lambda r: jnp.floor(r.astype(jnp.float32) * ratio).astype(jnp.int32)
-    thinned = slot_of(rank)
-    first_of_slot = (rank == 0) | (thinned != slot_of(rank - 1))
-    slot = jnp.where(real & (~over | first_of_slot), first + jnp.where(over, thinned, rank), capacity)
+    # Dropped points get slot first + room = capacity: out of range for the scatters below.
+    slot = first + voxel_lib.even_slots(rank, real, kept + cloth_count, capacity - first)
     object_slot, cloth_slot = slot[: object_keep.shape[0]], slot[object_keep.shape[0]:]
     dtype = jnp.float32
     points = jnp.zeros((capacity, 3), dtype)

@@ -106,14 +106,8 @@ def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capac
     new_run = jnp.concatenate([jnp.ones((min(n, 1),), bool), jnp.any(key[1:] != key[:-1], axis=-1)])
     run = jnp.cumsum(new_run.astype(jnp.int32)) - 1
     count = jnp.sum(new_run & valid).astype(jnp.int32)
-    # Over capacity: keep every (count / C)-th voxel (the first of each slot), evenly spread.
-    over = count > capacity
-    ratio = capacity / jnp.maximum(count, 1).astype(jnp.float32)
-    slot_of = lambda r: jnp.floor(r.astype(jnp.float32) * ratio).astype(jnp.int32)
-    slot = jnp.where(over, slot_of(run), run)
-    first_of_slot = (run == 0) | (slot_of(run) != slot_of(run - 1))
-    keep = valid & (~over | first_of_slot)
-    segment = jnp.where(keep, slot, capacity)  # out of range: dropped by segment_sum
+    # Over capacity: keep every (count / C)-th voxel, evenly spread; C is dropped by segment_sum.
+    segment = even_slots(run, valid, count, capacity)
     sums = jax.ops.segment_sum(jnp.take(points, order, axis=0), segment, num_segments=capacity)
     counts = jax.ops.segment_sum(valid.astype(points.dtype), segment, num_segments=capacity)
     out_mask = counts > 0

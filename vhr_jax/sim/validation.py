@@ -311,7 +311,7 @@ def bowl_drape(n: int = 13, seconds: float = 2.0, config: xpbd.SolverConfig | No
     """Cloth dropped into a bowl (a mesh collider on a signed-distance grid): it comes to rest
     on the non-convex inner surface, its weight carried by contact and friction, not inside the
     wall (checked against trimesh's exact distance to the mesh)."""
-    from vhr_jax.sim.colliders import MeshGrids, build_mesh_grid, make_mesh_grids
+    from vhr_jax.sim.colliders import build_mesh_grid, make_mesh_grids
 
     config = config or xpbd.SolverConfig(damping=2.0)
     mesh = bowl_mesh()
