@@ -213,6 +213,9 @@ def init_state(model: ClothModel, gripper: jax.Array, x: jax.Array | None = None
 
 
 # --- constraint functions: one constraint, its particles' positions -> scalar -----------------
+# The dihedral bend is projected through jax.grad of its function (``_project``); stretch and
+# shear have written-out projections, and their functions here are the definitions those are
+# tested against.
 
 
 def _stretch_c(xs, rest, aux):
