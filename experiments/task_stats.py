@@ -9,7 +9,12 @@ of trajectories whose cloth touches the object in at least a quarter of their fr
 asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
 `mean_contact_force_n` (mean normal force per contact particle and frame), then the particle
 count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the deepest
-penetration and the timings. A plot of the total contact force over time of trajectory 0 of
+penetration and the timings. The paper's Table 1 columns come from a second pass over the first
+``--observe-trajectories`` scenes (full rollouts, observed through ``sense.scene_view`` every
+``--observe-stride``-th frame): `mean_cloth_points` (cloth voxels after the filter),
+`mean_object_points` (object points after the crop), `mean_object_points_before_crop`,
+`observed_frames`, `observe_overflow_frames` (frames past a capacity), `label_force_fraction`
+(share of the contact force the labels put on observed points) and the camera size. A plot of the total contact force over time of trajectory 0 of
 every task goes to ``--out``.
 
     python experiments/task_stats.py                                  # paper sizes (GPU)
@@ -29,6 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vhr_jax import tasks
+from vhr_jax.sense import observe as observe_lib
+from vhr_jax.sense import scene_view
 from vhr_jax.tasks import registry
 from vhr_jax.tasks import scene as scene_lib
 
@@ -102,6 +109,50 @@ def run_task(task, args):
     return row, summary.total_force[0][: int(frame_count[0])], solver.frame_dt
 
 
+def sense_config(args) -> observe_lib.SenseConfig:
+    """The observation settings of the Table 1 pass: CPU-sized for smoke scenes, else the default."""
+    return scene_view.smoke_config() if args.config == "smoke" else observe_lib.SenseConfig()
+
+
+def observe_task(task, args):
+    """Table 1 columns: mean cloth and object points per frame, on every stride-th frame."""
+    config = task_config(task, args)
+    solver = config.solver_config
+    sense = sense_config(args)
+    split = tasks.Split[args.split.upper()]
+    make = tasks.scene_maker(task, split, config)
+    count = min(args.observe_trajectories, args.trajectories)
+    frames = np.arange(0, config.trajectory.max_frames, args.observe_stride)
+
+    def one(key):
+        scene = make(key)
+        _, rollout = scene_lib.simulate(scene, config=solver)
+        view = scene_view.view_scene(sense, scene, scene_view.task_meshes(task, scene))
+        _, info, labels = scene_view.observe_rollout(sense, scene, view, rollout, frames)
+        return info, labels, scene.frame_mask[frames] & rollout.contacts.valid[frames]
+
+    keys = tasks.scene_keys(task, split, count, seed=args.seed)
+    t0 = time.perf_counter()
+    info, labels, used = jax.device_get(jax.jit(jax.vmap(one))(keys))
+    observe_s = time.perf_counter() - t0
+    overflow = (info.object_overflow | info.cloth_overflow | info.cloth_pixel_overflow
+                | info.raster_pair_overflow | (info.dropped > 0) | (info.raster_overflow > 0))
+    label_force = labels.total_force - labels.unassigned_force
+    intr = sense.camera.intrinsics
+    return {
+        "mean_cloth_points": float(info.cloth_count[used].mean()),
+        "mean_object_points": float(info.object_kept[used].mean()),
+        "mean_object_points_before_crop": float(info.object_count[used].mean()),
+        "observed_frames": int(used.sum()),
+        "observe_trajectories": int(count),
+        "observe_stride": int(args.observe_stride),
+        "observe_overflow_frames": int((overflow & used).sum()),
+        "label_force_fraction": float(label_force[used].sum() / max(float(labels.total_force[used].sum()), 1e-12)),
+        "camera_px": [intr.width, intr.height],
+        "observe_s": round(observe_s, 2),
+    }
+
+
 def save_force_plot(path: Path, traces) -> None:
     """Total contact force over time of one trajectory per task (PNG; CSV if matplotlib is missing)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,27 +195,39 @@ def main(argv=None) -> int:
     parser.add_argument("--substeps", type=int, default=None, help="solver substeps per frame")
     parser.add_argument("--batch", type=int, default=50, help="scenes per vmapped call (default 50)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--observe-trajectories", type=int, default=4,
+                        help="scenes observed for the Table 1 point counts (0: skip that pass)")
+    parser.add_argument("--observe-stride", type=int, default=20, help="observe every n-th frame (default 20)")
     parser.add_argument("--out", default="experiments/out/task_stats", help="directory of the force plot")
     args = parser.parse_args(argv)
     if args.trajectories < 1 or args.batch < 1:
         parser.error("--trajectories and --batch must be >= 1")
+    if args.observe_trajectories < 0 or args.observe_stride < 1:
+        parser.error("--observe-trajectories must be >= 0 and --observe-stride >= 1")
 
     rows, traces = [], {}
     for name in args.tasks.split(","):
         task = tasks.Task[name.strip().upper()]
         row, force, dt = run_task(task, args)
+        if args.observe_trajectories > 0:
+            row.update(observe_task(task, args))
+            if row["observe_overflow_frames"]:
+                print(f"warning: {row['task']}: {row['observe_overflow_frames']} observed frames exceeded a "
+                      "capacity of the observation settings", file=sys.stderr)
         print(json.dumps(row), flush=True)
         rows.append(row)
         traces[row["task"]] = (force, dt)
     save_force_plot(Path(args.out) / "contact_force.png", traces)
 
-    header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "pen mm", "run s")
+    header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "pen mm",
+              "cloth pts", "object pts", "run s")
     print(" | ".join(header), file=sys.stderr)
     for r in rows:
         print(" | ".join([r["task"], str(r["trajectories"]), f"{r['mean_frames']:.0f}",
                           f"{r['contact_trajectory_fraction']:.2f}", f"{r['contact_frame_fraction']:.2f}",
                           f"{r['mean_contact_force_n']:.3f}", str(r["particles"]), str(r["blown_up"]),
-                          f"{1e3 * r['max_penetration_m']:.2f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
+                          f"{1e3 * r['max_penetration_m']:.2f}", f"{r.get('mean_cloth_points', float('nan')):.0f}",
+                          f"{r.get('mean_object_points', float('nan')):.0f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
     return 0
 
 
