@@ -73,12 +73,7 @@ def draw(path: Path, task, scene, frame, obs, info, labels) -> None:
     axes[1].set_title(f"object points by force: sum {force.sum():.2f} N, "
                       f"unassigned {float(labels.unassigned_force):.2f} N", fontsize=9)
     for ax in axes:
-        ax.set_xlim(centre[0] - half, centre[0] + half)
-        ax.set_ylim(centre[1] - half, centre[1] + half)
-        ax.set_zlim(centre[2] - half, centre[2] + half)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=elev, azim=azim)
-        ax.set_axis_off()
+        viz.frame_axis(ax, centre, half, elev, azim)
     fig.suptitle(f"{task.name.lower().replace('_', ' ')}: frame {frame}, {int(info.object_kept)} of "
                  f"{int(info.object_count)} object voxels kept by the crop, {int(info.cloth_count)} cloth voxels")
     fig.tight_layout()

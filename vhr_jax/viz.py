@@ -131,12 +131,7 @@ def draw_scene(scene: Scene, x: np.ndarray | None = None, frames: Sequence[int] 
         ax.plot(*path.T, color=PATH_COLOR, linestyle="--", linewidth=0.8)
         grip = path[min(t + 1, len(path) - 1)]
         ax.scatter(*grip, color=GRIPPER_COLOR, s=30, depthshade=False)
-        ax.set_xlim(centre[0] - half, centre[0] + half)
-        ax.set_ylim(centre[1] - half, centre[1] + half)
-        ax.set_zlim(centre[2] - half, centre[2] + half)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=elev, azim=azim)
-        ax.set_axis_off()
+        frame_axis(ax, centre, half, elev, azim)
         ax.set_title(f"frame {t}", fontsize=9)
     if title:
         fig.suptitle(title)
@@ -150,3 +145,13 @@ def save_scene_figure(path: str, scene: Scene, x: np.ndarray | None = None, fram
     fig = draw_scene(scene, x, frames, **kwargs)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def frame_axis(ax, centre, half: float, elev: float, azim: float) -> None:
+    """A cube of half-width `half` [m] around `centre` (3,), equal aspect, seen from (elev, azim)."""
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_axis_off()
