@@ -27,9 +27,8 @@ ROUND_SECTIONS = 24
 
 def _matplotlib():
     try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
+        # No backend is forced: a notebook keeps its inline one, and matplotlib itself falls back
+        # to Agg without a display.
         import matplotlib.pyplot as plt
         from mpl_toolkits.mplot3d.art3d import Poly3DCollection
     except ImportError as error:  # pragma: no cover - depends on the environment

@@ -251,6 +251,7 @@ def test_non_finite_particles_in_the_depth_path_stay_out(scene_run):
     assert np.isfinite(np.asarray(obs_nan.points)).all()
     touching_40 = int(np.sum(np.any(faces == 40, axis=1)))
     assert int(info_nan.raster_overflow) == touching_40  # its triangles are reported unrendered
+    assert bool(obs_nan.overflow) and not bool(obs.overflow)  # ... and the frame is flagged incomplete
     with pytest.raises(CapacityError, match=rf"{touching_40} cloth triangles were not fully rendered"):
         observe.check_observation_info(info_nan, config)
 

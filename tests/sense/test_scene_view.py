@@ -67,3 +67,15 @@ def test_labels_conserve_force(frame_run):
     np.testing.assert_allclose(force.sum() + float(labels.unassigned_force), total, rtol=1e-4)
     # Force only on observed object points.
     assert np.all(force[~np.asarray(obs.is_kind(PointKind.OBJECT))] == 0)
+
+
+def test_plate_triangles_first_built_inside_a_trace_serve_a_second_trace():
+    """The cached plate bank must hold concrete arrays, not the tracer of the first jit that built it."""
+    scene_view.plate_triangles.cache_clear()
+
+    def total(scale):
+        return jnp.sum(scene_view.plate_triangles().triangles) * scale
+
+    first = jax.jit(total)(1.0)
+    second = jax.jit(lambda s: total(s) + 0.0)(1.0)
+    assert np.isfinite(float(first)) and float(first) == float(second)

@@ -221,6 +221,28 @@ class Model:
             object.__setattr__(self, "apply_batch", jax.vmap(self.apply, in_axes=(None, 0)))
 
 
+def scale_output(model: Model, scale: float) -> Model:
+    """`model` with its per-point output multiplied by a fixed `scale` (same parameters).
+
+    A target normalisation: a force model whose last layer starts at outputs of order 1 N, against
+    labels of order 0.01-1 N, spends its first steps shrinking them and stalls at the mean label
+    (seen on the bathing smoke set: the validation loss stayed at the label variance for 600
+    steps at scale 1, and fell by half within 750 steps at scale 0.1). Sanchez-Gonzalez et al.
+    (2020) normalise their targets for the same reason.
+    """
+    scale = float(scale)
+    if scale == 1.0:
+        return model
+    check_positive("scale", scale)
+
+    def scaled(prediction: Prediction) -> Prediction:
+        return prediction.replace(value=prediction.value * scale)
+
+    return Model(name=model.name, config=model.config, init=model.init,
+                 apply=lambda params, obs: scaled(model.apply(params, obs)),
+                 apply_batch=lambda params, obs: scaled(model.apply_batch(params, obs)))
+
+
 def check_params(model: Model, params: Params, example: Observation) -> None:
     """Trace-time check that ``params`` fit ``model`` on observations like ``example`` (no compile).
 

@@ -312,8 +312,9 @@ def observe_points(config: SenseConfig, objects: VoxelCloud, cloth_points, cloth
         objects.points, keep, cloth_points, cloth_mask, gripper, gripper_velocity,
         capacity=config.capacity, include_gripper=config.include_gripper,
     )
+    # Unrendered cloth triangles leave holes in the cloth cloud: the frame is incomplete too.
     obs = obs.replace(overflow=obs.overflow | objects.overflow | cloth_overflow | pixel_overflow
-                      | pair_overflow)
+                      | pair_overflow | (jnp.asarray(raster_overflow) > 0))
     info = ObservationInfo(
         object_count=objects.count,
         object_kept=jnp.sum(keep).astype(jnp.int32),

@@ -213,7 +213,9 @@ def plate_triangles(sections: int = PLATE_MESH_SECTIONS) -> raycast.MeshTriangle
       ``MeshTriangles`` with M = the number of plates, in the plate-local frame of the grids.
     """
     meshes = [garments.plate_mesh(plate, sections) for plate in garments.PLATES]
-    return raycast.make_mesh_triangles([(m.vertices, m.faces) for m in meshes])
+    # Concrete arrays even when first called inside a trace: a cached tracer would leak into the next one.
+    with jax.ensure_compile_time_eval():
+        return raycast.make_mesh_triangles([(m.vertices, m.faces) for m in meshes])
 
 
 def task_meshes(task, scene, sections: int = PLATE_MESH_SECTIONS) -> raycast.MeshTriangles | None:

@@ -1,0 +1,127 @@
+"""Throughput of the training program: labelled frames generated per second and optimiser steps per second.
+
+One JSON line per (task, model, envs) row on stdout, a readable table on stderr. Per row, in one
+process: a ``vhr_jax.train.Trainer`` of the preset's config (task, model family, ``--envs``
+scenes per task); *generation* times ``Trainer.generate`` (``data.generation_steps_per_chunk``
+steps: every scene simulates ``frame_stride`` frames and its newest frame is rendered, voxel
+filtered, cropped and labelled, then written into the device buffer; ended trajectories are
+replaced); *training* times ``Trainer.train_only`` (``train.train_steps_per_chunk`` Adam steps of
+``--batch-size`` frames sampled from the filled buffer, the radius graph / FPS built inside);
+generation is timed once per task and batch (it does not depend on the model). Minimum over
+``--repeats`` calls after a compiling call (its time is ``*_compile_s``).
+
+Keys: `task`, `model`, `preset`, `envs`, `particles` (per scene), `substeps`, `frame_stride`,
+`capacity` (N), `gen_frames_per_s` (observed, labelled frames per second), `gen_valid_frames_per_s`
+(those usable for training), `sim_frames_per_s` (simulated frames: x frame_stride),
+`train_steps_per_s`, `train_frames_per_s` (x batch size), `gen_s`, compile times, `device`.
+
+    python experiments/bench_train.py                                   # paper sizes (GPU)
+    python experiments/bench_train.py --preset smoke --tasks bathing --envs 4 --repeats 1   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+from vhr_jax import cli
+from vhr_jax import config as config_lib
+from vhr_jax import train as train_lib
+
+
+def timed(fn, carry, repeats):
+    t0 = time.perf_counter()
+    carry, out = fn(carry)
+    jax.block_until_ready(out)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        carry, out = fn(carry)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    return carry, out, compile_s, min(times)
+
+
+def make_trainer(task, model, envs, args):
+    overrides = [f"model.family={model}", f"data.envs={envs}", f"train.batch_size={args.batch_size}",
+                 f"data.generation_steps_per_chunk={args.gen_steps}", f"train.train_steps_per_chunk={args.train_steps}",
+                 f"train.steps={args.train_steps}", f"train.checkpoint_every={args.train_steps}",
+                 f"data.resets_per_step={min(args.resets, envs)}", f"data.frame_stride={args.frame_stride}",
+                 f"data.buffer_frames={max(4096, 2 * envs * len(config_lib.TaskChoice(task).tasks))}",
+                 "data.min_buffer_frames=0", *args.override]
+    return train_lib.Trainer(cli.apply_overrides(config_lib.preset(args.preset, task), overrides))
+
+
+def run_task(task, envs, args):
+    """Rows of one task and batch: generation timed once (it does not depend on the model)."""
+    rows, buffer, generation = [], None, None
+    for model in args.models.split(","):
+        trainer = make_trainer(task, model, envs, args)
+        config = trainer.config
+        t0 = time.perf_counter()
+        carry = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        jax.block_until_ready(carry)
+        init_s = time.perf_counter() - t0
+        if buffer is None:
+            carry, info, gen_compile_s, gen_s = timed(trainer.generate, carry, args.repeats)
+            info = jax.device_get(info)
+            frames = int(info.frames)
+            generation = {"gen_frames_per_s": frames / gen_s, "gen_valid_frames_per_s": int(info.valid_frames) / gen_s,
+                          "sim_frames_per_s": frames * config.data.frame_stride / gen_s, "gen_s": gen_s,
+                          "gen_compile_s": gen_compile_s, "init_s": init_s}
+            buffer = carry.buffer
+        else:
+            carry = carry.replace(buffer=buffer)
+        carry, _, train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
+        buffer = carry.buffer
+        source = trainer.sources[0]
+        rows.append({
+            "task": task, "model": model, "preset": args.preset, "envs": envs,
+            "particles": int(np.asarray(trainer.stream._cloths[0].mask).sum()),
+            "substeps": source.task_config.solver_config.substeps, "frame_stride": config.data.frame_stride,
+            "capacity": trainer.stream.capacity, "batch_size": config.train.batch_size, **generation,
+            "train_steps_per_s": args.train_steps / train_s,
+            "train_frames_per_s": args.train_steps * config.train.batch_size / train_s,
+            "train_compile_s": train_compile_s,
+            "device": args.device_label or jax.devices()[0].device_kind,
+        })
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--tasks", default="dressing,bathing,dish_washing,primitive_shapes")
+    parser.add_argument("--models", default="gnn,pointnet2")
+    parser.add_argument("--preset", default="paper", choices=[p.value for p in config_lib.Preset])
+    parser.add_argument("--envs", default="256", help="comma list of scenes per task")
+    parser.add_argument("--frame-stride", type=int, default=1)
+    parser.add_argument("--gen-steps", type=int, default=4, help="generation steps per timed call")
+    parser.add_argument("--train-steps", type=int, default=20, help="optimiser steps per timed call")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--resets", type=int, default=4, help="data.resets_per_step")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device-label", default=None)
+    parser.add_argument("--override", action="append", default=[], help="a dotted config override (repeatable)")
+    args = parser.parse_args(argv)
+    rows = []
+    for task in args.tasks.split(","):
+        for envs in (int(e) for e in args.envs.split(",")):
+            rows += run_task(task, envs, args)
+    header = (f"{'task':>17} {'model':>9} {'envs':>5} {'P':>5} {'gen fr/s':>9} {'valid fr/s':>10} "
+              f"{'train st/s':>10} {'gen s':>8} {'compile s (gen/train)':>22}")
+    print(header, file=sys.stderr)
+    for r in rows:
+        print(f"{r['task']:>17} {r['model']:>9} {r['envs']:>5} {r['particles']:>5} {r['gen_frames_per_s']:>9.0f} "
+              f"{r['gen_valid_frames_per_s']:>10.0f} {r['train_steps_per_s']:>10.1f} {r['chunk_s']:>8.3f} "
+              f"{r['gen_compile_s']:>10.1f}/{r['train_compile_s']:<10.1f}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# One device call that runs the GPU benchmarks one after another, each under its own time
+# limit, writing JSON lines and stderr per step into $OUT (or ./gpu_out). Usage:
+#   OUT=dir bash experiments/gpu_suite.sh [step ...]     (default: every step)
+set -u
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+PY=${PY:-python3}
+step() {  # name, seconds, command...
+  local name=$1 limit=$2; shift 2
+  echo "== $name (limit ${limit}s) $(date -u +%H:%M:%S)" | tee -a "$OUT/suite.txt"
+  local t0=$(date +%s)
+  timeout "$limit" "$@" > "$OUT/$name.jsonl" 2> "$OUT/$name.err"
+  echo "   rc=$? in $(( $(date +%s) - t0 ))s" | tee -a "$OUT/suite.txt"
+  tail -3 "$OUT/$name.err" | sed 's/^/   /'
+}
+want() { [ $# -eq 0 ] && return 0; local s; for s in "${STEPS[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
+STEPS=("$@")
+has() { [ ${#STEPS[@]} -eq 0 ] && return 0; want "$1"; }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+$PY -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches 1,64,1024 --methods gauss_seidel --frames 2 --max-particles 0
+has unroll && step unroll 70 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-unroll 64 --frames 2 --max-particles 0
+has jacobi && step jacobi 40 $PY experiments/bench_sim.py --sizes 100 --batches 1024 --methods jacobi --frames 2 --max-particles 0
+has observe && step observe 70 $PY experiments/bench_observe.py --batches 1,256
+has validate && step validate 90 $PY experiments/validate_physics.py --size 25
+has models_gns && step models_gns 120 $PY experiments/bench_models.py --models gns --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+has models_pn2 && step models_pn2 100 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+has tasks && step tasks 200 $PY experiments/task_stats.py --trajectories 50 --out "$OUT"
+has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
+exit 0

@@ -1,0 +1,334 @@
+"""The training configuration: data, model and optimisation settings, with the ``smoke`` and ``paper`` presets.
+
+Every field is static (a change recompiles) and validated at construction. ``vhr_jax.train``
+builds one with :func:`preset` and applies the command line's dotted overrides
+(``train.learning_rate=3e-4``, ``model.gns.latent_size=64``; ``vhr_jax.cli``); the resolved
+config is saved in the run directory and identifies the run (``vhr_jax.cli.config_hash``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+from vhr_jax import labels as labels_lib
+from vhr_jax import tasks
+from vhr_jax.models import gns, mlp, pointnet2
+from vhr_jax.models.common import Target
+from vhr_jax.sense import observe as observe_lib
+from vhr_jax.sense import scene_view
+
+
+class TaskChoice(enum.Enum):
+    """What a model is trained on: one task, or the paper's task-agnostic mix."""
+
+    DRESSING = "dressing"
+    BATHING = "bathing"
+    DISH_WASHING = "dish_washing"
+    PRIMITIVE_SHAPES = "primitive_shapes"
+    #: Dressing + bathing + dish washing (primitive shapes held out), the paper's "-A" models.
+    AGNOSTIC = "agnostic"
+
+    @property
+    def tasks(self) -> tuple[tasks.Task, ...]:
+        if self is TaskChoice.AGNOSTIC:
+            return (tasks.Task.DRESSING, tasks.Task.BATHING, tasks.Task.DISH_WASHING)
+        return (tasks.Task[self.name],)
+
+
+class ModelChoice(enum.Enum):
+    """The learned model families (the baselines are fitted by ``vhr_jax.evaluate``)."""
+
+    GNN = "gnn"
+    POINTNET2 = "pointnet2"
+    MLP = "mlp"
+
+    @property
+    def family(self) -> str:
+        """The ``vhr_jax.models.Family`` value."""
+        return "gns" if self is ModelChoice.GNN else self.value
+
+
+class Preset(enum.Enum):
+    """Scene, camera and model sizes: ``smoke`` runs in minutes on a CPU, ``paper`` is the full run."""
+
+    SMOKE = "smoke"
+    PAPER = "paper"
+
+
+#: Observation capacity N of the smoke preset per task (a smoke frame holds 100-800 points).
+SMOKE_CAPACITY = {tasks.Task.DRESSING: 1024, tasks.Task.BATHING: 384, tasks.Task.DISH_WASHING: 512,
+                  tasks.Task.PRIMITIVE_SHAPES: 512}
+#: Trajectory length of the smoke preset [frames] (the paper's trajectories squeezed; same paths).
+SMOKE_MAX_FRAMES = 120
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What the models see and how it is generated.
+
+    Attributes:
+      task: the task, or ``agnostic`` for dressing + bathing + dish washing.
+      preset: scene and camera sizes (``smoke``: coarse cloths, 64 x 48 camera; ``paper``: full size).
+      max_frames: squeeze every trajectory into at most this many frames (None: the preset's).
+      spacing_scale: multiplies the cloth particle spacing (2 gives a quarter of the particles).
+      substeps: solver substeps per frame (None: the task's).
+      particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
+      noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
+      capacity: observation points N (0: the preset's).
+      envs: scenes of each task simulated together.
+      frame_stride: frames simulated per observed frame.
+      resets_per_step: the most fresh scenes per task and generation step.
+      buffer_frames: replay buffer capacity [frames].
+      min_buffer_frames: frames generated before the first optimiser step.
+      generation_steps_per_chunk: generation steps per compiled chunk (with
+        ``train.train_steps_per_chunk``, the generation-to-training ratio).
+      seed: seed of the training scenes (evaluation sets use their own splits' keys).
+      val_trajectories: validation trajectories per task (0: the preset's).
+      test_trajectories: test trajectories per task (0: the preset's).
+      fit_trajectories: training trajectories per task held as a fixed set to fit the baselines.
+      eval_frame_stride: observe every k-th frame of the evaluation trajectories.
+      eval_dir: where evaluation sets are cached ("" : ``eval_sets`` beside the run directory).
+    """
+
+    task: TaskChoice = TaskChoice.BATHING
+    preset: Preset = Preset.SMOKE
+    max_frames: int | None = None
+    spacing_scale: float = 1.0
+    substeps: int | None = None
+    particles: bool = False
+    noise_m: float = 0.0
+    capacity: int = 0
+    envs: int = 8
+    frame_stride: int = 2
+    resets_per_step: int = 2
+    buffer_frames: int = 2048
+    min_buffer_frames: int = 256
+    generation_steps_per_chunk: int = 4
+    seed: int = 0
+    val_trajectories: int = 0
+    test_trajectories: int = 0
+    fit_trajectories: int = 4
+    eval_frame_stride: int = 5
+    eval_dir: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "task", TaskChoice(self.task))
+        object.__setattr__(self, "preset", Preset(self.preset))
+        errors = []
+        for name in ("envs", "frame_stride", "resets_per_step", "buffer_frames", "generation_steps_per_chunk",
+                     "eval_frame_stride", "fit_trajectories"):
+            if int(getattr(self, name)) < 1:
+                errors.append(f"data.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("capacity", "val_trajectories", "test_trajectories", "min_buffer_frames"):
+            if int(getattr(self, name)) < 0:
+                errors.append(f"data.{name} must be >= 0, got {getattr(self, name)}")
+        if self.resets_per_step > self.envs:
+            errors.append(f"data.resets_per_step ({self.resets_per_step}) cannot exceed data.envs ({self.envs})")
+        if self.max_frames is not None and self.max_frames < 2:
+            errors.append(f"data.max_frames must be >= 2 or none, got {self.max_frames}")
+        if self.substeps is not None and self.substeps < 1:
+            errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
+        if not self.spacing_scale > 0:
+            errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
+        if not 0 <= self.noise_m <= 0.1:
+            errors.append(f"data.noise_m must be in [0, 0.1] m, got {self.noise_m}"
+                          + ("; this looks like millimetres: lengths are in metres" if self.noise_m > 0.1 else ""))
+        frames_per_step = self.envs * len(self.task.tasks)
+        if self.buffer_frames < frames_per_step:
+            errors.append(f"data.buffer_frames ({self.buffer_frames}) must hold one generation step "
+                          f"({frames_per_step} frames)")
+        if self.min_buffer_frames > self.buffer_frames:
+            errors.append(f"data.min_buffer_frames ({self.min_buffer_frames}) exceeds data.buffer_frames "
+                          f"({self.buffer_frames})")
+        if errors:
+            raise ValueError("; ".join(errors))
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Which model, for which target, with each family's settings.
+
+    Attributes:
+      family: ``gnn`` (GNS on a radius graph), ``pointnet2`` (PointNet++ MSG) or ``mlp``.
+      target: ``force`` (regression on contact points) or ``contact`` (classification).
+      gns: the GNS settings (its ``target`` follows ``model.target``).
+      pointnet2: the PointNet++ settings (its ``target`` follows ``model.target``).
+      mlp: the MLP settings (its ``target`` follows ``model.target``).
+      force_scale_n: force models predict in units of this force (a fixed target normalisation;
+        ``vhr_jax.models.common.scale_output``) [N]; contact models are not scaled.
+    """
+
+    family: ModelChoice = ModelChoice.GNN
+    target: Target = Target.FORCE
+    gns: gns.GNSConfig = gns.GNSConfig()
+    pointnet2: pointnet2.PointNet2Config = pointnet2.PointNet2Config()
+    mlp: mlp.MLPConfig = mlp.MLPConfig()
+    force_scale_n: float = 0.1
+
+    def __post_init__(self):
+        object.__setattr__(self, "family", ModelChoice(self.family))
+        object.__setattr__(self, "target", Target(self.target))
+        if not 0 < self.force_scale_n <= 100:
+            raise ValueError(f"model.force_scale_n must be in (0, 100] N, got {self.force_scale_n}")
+        for name in ("gns", "pointnet2", "mlp"):
+            object.__setattr__(self, name, dataclasses.replace(getattr(self, name), target=self.target))
+
+    @property
+    def output_scale(self) -> float:
+        """The factor on the model's raw output: ``force_scale_n`` for force models, else 1."""
+        return self.force_scale_n if self.target is Target.FORCE else 1.0
+
+    @property
+    def family_config(self):
+        """The selected family's config."""
+        return {ModelChoice.GNN: self.gns, ModelChoice.POINTNET2: self.pointnet2, ModelChoice.MLP: self.mlp}[self.family]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, checkpoints and logging.
+
+    Attributes:
+      steps: optimiser steps in all.
+      batch_size: frames per optimiser step (paper: 8).
+      learning_rate: Adam's learning rate (paper: 1e-4).
+      train_steps_per_chunk: optimiser steps per compiled chunk (see ``data.generation_steps_per_chunk``).
+      checkpoint_every: steps between checkpoints, each with a validation loss (a multiple of
+        ``train_steps_per_chunk``).
+      keep_checkpoints: latest checkpoints kept (the best by validation loss is kept too).
+      max_consecutive_nonfinite: optimiser steps with a non-finite loss or gradient skipped in a
+        row before the run stops.
+      eval_batch_size: frames per evaluation call.
+      seed: seed of the parameters and of the batch sampling.
+      progress: draw a progress bar on stderr.
+    """
+
+    steps: int = 2000
+    batch_size: int = 8
+    learning_rate: float = 1e-4
+    train_steps_per_chunk: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    max_consecutive_nonfinite: int = 5
+    eval_batch_size: int = 16
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self):
+        errors = []
+        for name in ("steps", "batch_size", "train_steps_per_chunk", "checkpoint_every", "keep_checkpoints",
+                     "max_consecutive_nonfinite", "eval_batch_size"):
+            if int(getattr(self, name)) < 1:
+                errors.append(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            errors.append(f"train.learning_rate must be > 0, got {self.learning_rate}")
+        if self.checkpoint_every % max(self.train_steps_per_chunk, 1):
+            errors.append(f"train.checkpoint_every ({self.checkpoint_every}) must be a multiple of "
+                          f"train.train_steps_per_chunk ({self.train_steps_per_chunk})")
+        if self.steps % max(self.train_steps_per_chunk, 1):
+            errors.append(f"train.steps ({self.steps}) must be a multiple of train.train_steps_per_chunk "
+                          f"({self.train_steps_per_chunk})")
+        if errors:
+            raise ValueError("; ".join(errors))
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A training run.
+
+    Attributes:
+      data: what the models see and how it is generated.
+      model: the model.
+      train: optimisation, checkpoints and logging.
+    """
+
+    data: DataConfig = DataConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+
+
+# --- presets ----------------------------------------------------------------------------------------
+
+
+def smoke_model() -> ModelConfig:
+    """Models small enough to train for minutes on a CPU."""
+    return ModelConfig(
+        gns=gns.GNSConfig(latent_size=32, hidden_size=32, message_passing_steps=3),
+        pointnet2=pointnet2.PointNet2Config(
+            levels=(pointnet2.SetAbstractionLevel(64, (0.04, 0.08), (8, 16), ((16, 16, 32), (16, 16, 32))),
+                    pointnet2.SetAbstractionLevel(16, (0.08, 0.16), (8, 16), ((32, 32, 64), (32, 32, 64)))),
+            propagation_widths=((64, 64), (64, 64)), head_width=32),
+        mlp=mlp.MLPConfig(hidden_widths=(256, 128, 256)),
+    )
+
+
+def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> Config:
+    """The ``smoke`` (CPU, minutes) or ``paper`` (GPU, full size) config for a task."""
+    name, task = Preset(name), TaskChoice(task)
+    if name is Preset.SMOKE:
+        return Config(
+            data=DataConfig(task=task, preset=name, envs=8, frame_stride=2, buffer_frames=2048,
+                            min_buffer_frames=256, generation_steps_per_chunk=2, val_trajectories=4,
+                            test_trajectories=4, fit_trajectories=4, eval_frame_stride=4),
+            model=smoke_model(),
+            train=TrainConfig(steps=1200, train_steps_per_chunk=10, checkpoint_every=400, learning_rate=1e-3),
+        )
+    return Config(
+        data=DataConfig(task=task, preset=name, envs=64, frame_stride=1, resets_per_step=4,
+                        buffer_frames=65536, min_buffer_frames=8192, generation_steps_per_chunk=8,
+                        eval_frame_stride=1),
+        model=ModelConfig(),
+        train=TrainConfig(steps=200_000, train_steps_per_chunk=50, checkpoint_every=5000),
+    )
+
+
+def task_config(data: DataConfig, task: tasks.Task):
+    """The task config a run's scenes are built with (the preset's, scaled by the data settings)."""
+    if data.preset is Preset.SMOKE:
+        base, max_frames = tasks.smoke_config(task), SMOKE_MAX_FRAMES
+    else:
+        base, max_frames = tasks.default_config(task), None
+    max_frames = data.max_frames if data.max_frames is not None else max_frames
+    if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None:
+        return base
+    return tasks.scaled_config(base, spacing_scale=data.spacing_scale, max_frames=max_frames, substeps=data.substeps)
+
+
+def check_task_configs(data: DataConfig) -> list[str]:
+    """Problems of the task configs the data settings scale (empty if none), each naming the fields."""
+    errors = []
+    for task in data.task.tasks:
+        try:
+            task_config(data, task)
+        except ValueError as e:
+            errors.append(f"data.max_frames={data.max_frames} / data.spacing_scale={data.spacing_scale} / "
+                          f"data.substeps={data.substeps} do not give a valid {task.name.lower()} scene: {e} "
+                          "(a shorter trajectory means a faster gripper: raise data.max_frames)")
+    return errors
+
+
+def sense_config(data: DataConfig) -> observe_lib.SenseConfig:
+    """The observation settings of a run (one capacity N for every task of the run)."""
+    base = scene_view.smoke_config() if data.preset is Preset.SMOKE else observe_lib.SenseConfig()
+    capacity = data.capacity
+    if capacity == 0:
+        capacity = (max(SMOKE_CAPACITY[t] for t in data.task.tasks) if data.preset is Preset.SMOKE
+                    else base.capacity)
+    return dataclasses.replace(base, capacity=capacity, cloth_source="particles" if data.particles else "depth")
+
+
+def label_config(data: DataConfig) -> labels_lib.LabelConfig:
+    """The paper's labels (eps = 3.12 cm, xi = 0.5)."""
+    del data
+    return labels_lib.LabelConfig()
+
+
+def eval_trajectories(data: DataConfig, task: tasks.Task, split: tasks.Split) -> int:
+    """Evaluation trajectories of a task and split: the config's, or the paper's."""
+    count = data.val_trajectories if split == tasks.Split.VALIDATION else data.test_trajectories
+    if count:
+        return count
+    from vhr_jax.tasks import splits
+    table = splits.PAPER_PRIMITIVE_TRAJECTORIES if task == tasks.Task.PRIMITIVE_SHAPES else splits.PAPER_TRAJECTORIES
+    return table[split]

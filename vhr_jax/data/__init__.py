@@ -1,0 +1,1 @@
+"""Labelled frames for training and evaluation: the streaming generator, the replay buffer, fixed evaluation sets."""
