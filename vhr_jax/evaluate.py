@@ -137,8 +137,8 @@ def _split_rows(run: RunEvaluation, split: Split) -> tuple[dict, tuple[str, ...]
     return {name: ours, **baseline_rows(run, split)}, metric_names
 
 
-def evaluate_run(run_dir, splits=(Split.VALIDATION, Split.TEST), *, log=print) -> dict:
-    """Evaluates one run and its target's baseline on `splits`; writes ``eval.json`` and ``eval.md``.
+def evaluate_run(run_dir, splits=(Split.VALIDATION, Split.TEST), *, log=print, write: bool = True) -> dict:
+    """Evaluates one run and its target's baseline on `splits`; writes ``eval.json`` and ``eval.md`` (if `write`).
 
     Returns:
       {"model", "target", "beta" (contact runs, chosen on the validation split), "splits":
@@ -156,8 +156,9 @@ def evaluate_run(run_dir, splits=(Split.VALIDATION, Split.TEST), *, log=print) -
         parts += [f"{metrics.METRIC_LABELS.get(m, m)}, {split.name.lower()} split ({run.run_dir.name}):\n\n"
                   + metrics.results_table(rows, columns, m) for m in metric_names]
     record["markdown"] = "\n\n".join(parts)
-    (run.run_dir / "eval.json").write_text(json.dumps(_jsonable(record), indent=2) + "\n")
-    (run.run_dir / "eval.md").write_text(record["markdown"] + "\n")
+    if write:
+        (run.run_dir / "eval.json").write_text(json.dumps(_jsonable(record), indent=2) + "\n")
+        (run.run_dir / "eval.md").write_text(record["markdown"] + "\n")
     return record
 
 
@@ -185,7 +186,7 @@ def evaluate_runs(run_dirs, split: Split = Split.TEST, *, log=print) -> dict:
     rows: dict[str, dict[str, dict]] = {}
     baseline: dict[str, dict[str, dict]] = {}
     for run in runs:
-        record = evaluate_run(run.run_dir, (split,), log=log)
+        record = evaluate_run(run.run_dir, (split,), log=log, write=False)  # the run's own eval.json stays
         for name, cells in record["splits"][Split(split).name.lower()].items():
             table = baseline if name in ("Constant", "Neighbourhood") else rows
             for column, values in cells.items():
