@@ -74,7 +74,7 @@ def run_task(task, envs, args):
             frames = int(info.frames)
             generation = {"gen_frames_per_s": frames / gen_s, "gen_valid_frames_per_s": int(info.valid_frames) / gen_s,
                           "sim_frames_per_s": frames * config.data.frame_stride / gen_s, "gen_s": gen_s,
-                          "gen_compile_s": gen_compile_s, "init_s": init_s}
+                          "gen_compile_s": gen_compile_s}
             buffer = carry.buffer
         else:
             carry = carry.replace(buffer=buffer)
@@ -88,7 +88,7 @@ def run_task(task, envs, args):
             "capacity": trainer.stream.capacity, "batch_size": config.train.batch_size, **generation,
             "train_steps_per_s": args.train_steps / train_s,
             "train_frames_per_s": args.train_steps * config.train.batch_size / train_s,
-            "train_compile_s": train_compile_s,
+            "train_compile_s": train_compile_s, "init_s": init_s,
             "device": args.device_label or jax.devices()[0].device_kind,
         })
         print(json.dumps(rows[-1]), flush=True)
@@ -114,13 +114,17 @@ def main(argv=None):
     for task in args.tasks.split(","):
         for envs in (int(e) for e in args.envs.split(",")):
             rows += run_task(task, envs, args)
+    print_table(rows)
+
+
+def print_table(rows, out=sys.stderr):
     header = (f"{'task':>17} {'model':>9} {'envs':>5} {'P':>5} {'gen fr/s':>9} {'valid fr/s':>10} "
               f"{'train st/s':>10} {'gen s':>8} {'compile s (gen/train)':>22}")
-    print(header, file=sys.stderr)
+    print(header, file=out)
     for r in rows:
         print(f"{r['task']:>17} {r['model']:>9} {r['envs']:>5} {r['particles']:>5} {r['gen_frames_per_s']:>9.0f} "
-              f"{r['gen_valid_frames_per_s']:>10.0f} {r['train_steps_per_s']:>10.1f} {r['chunk_s']:>8.3f} "
-              f"{r['gen_compile_s']:>10.1f}/{r['train_compile_s']:<10.1f}", file=sys.stderr)
+              f"{r['gen_valid_frames_per_s']:>10.0f} {r['train_steps_per_s']:>10.1f} {r['gen_s']:>8.3f} "
+              f"{r['gen_compile_s']:>10.1f}/{r['train_compile_s']:<10.1f}", file=out)
 
 
 if __name__ == "__main__":
