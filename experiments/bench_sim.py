@@ -16,7 +16,7 @@ counted once per batch, with ``--model-per-scene`` once per scene. The bandwidth
 byte count over ``--bandwidth-gbs`` (default on a GPU: 3350 GB/s, H100 SXM HBM3); the
 ``floor_fraction`` is floor time / measured time (1 = at the memory-bandwidth roofline).
 
-Accuracy mode (``--accuracy``): the peers' scenarios of /work/shared/peers/sim_cpu (0.5 m cloth,
+Accuracy mode (``--accuracy``): the peers' scenarios (the CPU peer harnesses' MuJoCo and Newton scripts: 0.5 m cloth,
 0.1 kg, N x N; table = box top at z = 0.30, cloth 2 cm above; sphere r = 0.15 m, top at 0.45, cloth
 2 cm above; hang = vertical sheet held along its top row), one scene each, with force / weight
 averaged over the last ``--avg-time`` seconds, edge strain and speed at the end, and wall time

@@ -507,7 +507,7 @@ def test_describe_splits_several_entries_on_one_line():
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="train", description="Train the example model.")
-    parser.add_argument("--workdir", default="/tmp/run")
+    parser.add_argument("--workdir", default="runs/example")
     cli.add_override_argument(parser, Config)
     return parser
 

@@ -316,3 +316,23 @@ def test_predict_rejects_bad_shapes_and_mismatched_params(uninterrupted):
     swapped = predict.Predictor(force_model=predictor.force_model, contact_model=None, params={"force": contact})
     with pytest.raises(ValueError, match="shape"):
         swapped.check(example)
+
+
+def test_evaluate_command_tables_beside_the_paper(uninterrupted, tmp_path):
+    from vhr_jax import evaluate
+
+    _, run_dir, _ = uninterrupted
+    before = (run_dir / "eval.json").read_text()
+    args = evaluate.build_parser().parse_args([str(run_dir), "--split", "test", "--out", str(tmp_path)])
+    assert evaluate.main(args) == 0
+    tables = json.loads((tmp_path / "results.json").read_text())
+    own = json.loads(before)["splits"]["test"]
+    force = tables["force_mae"]
+    assert force["columns"] == ["bathing"]
+    assert force["rows"]["GNN-S"]["bathing"] == pytest.approx(own["GNN-S"]["bathing"]["force_mae"])
+    assert force["rows"]["Constant"]["bathing"] == pytest.approx(own["Constant"]["bathing"]["force_mae"])
+    assert force["reference"]["GNN-S"]["bathing"] == 0.028  # the paper's GNN-S bathing MAE
+    assert "f1" not in tables  # a force run alone has no contact table
+    assert (run_dir / "eval.json").read_text() == before  # the run's own record is left alone
+    with pytest.raises(cli.ConfigError, match="not a run directory"):
+        evaluate.main(evaluate.build_parser().parse_args([str(tmp_path)]))

@@ -140,11 +140,14 @@ def _split_rows(run: RunEvaluation, split: Split) -> tuple[dict, tuple[str, ...]
 def evaluate_run(run_dir, splits=(Split.VALIDATION, Split.TEST), *, log=print, write: bool = True) -> dict:
     """Evaluates one run and its target's baseline on `splits`; writes ``eval.json`` and ``eval.md`` (if `write`).
 
+    Args:
+      run_dir: a run directory, or a ``RunEvaluation`` of one (its predictions are reused).
+
     Returns:
       {"model", "target", "beta" (contact runs, chosen on the validation split), "splits":
       {split name: {row name: {task column: metrics}}}, "markdown"}.
     """
-    run = RunEvaluation(run_dir, log=log)
+    run = run_dir if isinstance(run_dir, RunEvaluation) else RunEvaluation(run_dir, log=log)
     record = {"model": model_name(run.config), "target": run.target.value, "splits": {}}
     if run.target is Target.CONTACT:
         record["beta"] = run.beta()
@@ -186,7 +189,7 @@ def evaluate_runs(run_dirs, split: Split = Split.TEST, *, log=print) -> dict:
     rows: dict[str, dict[str, dict]] = {}
     baseline: dict[str, dict[str, dict]] = {}
     for run in runs:
-        record = evaluate_run(run.run_dir, (split,), log=log, write=False)  # the run's own eval.json stays
+        record = evaluate_run(run, (split,), log=log, write=False)  # the run's own eval.json stays
         for name, cells in record["splits"][Split(split).name.lower()].items():
             table = baseline if name in ("Constant", "Neighbourhood") else rows
             for column, values in cells.items():
