@@ -77,7 +77,7 @@ from vhr_jax.sim import xpbd
 from vhr_jax.tasks import registry
 from vhr_jax.tasks import scene as scene_lib
 from vhr_jax.tasks.registry import Task, TaskConfig
-from vhr_jax.tasks.splits import PAPER_PRIMITIVE_TRAJECTORIES, PAPER_TRAJECTORIES, Split, scene_keys
+from vhr_jax.tasks.splits import PAPER_PRIMITIVE_TRAJECTORIES, PAPER_TRAJECTORIES, Split, held_out, scene_keys
 
 #: Version of the on-disk format and of the content recipe; part of every hash.
 FORMAT_VERSION = 1
@@ -282,8 +282,12 @@ def build(spec: EvalSetSpec, *, log: Callable[[str], None] | None = None) -> Fra
     solver = registry.solver_config(spec.task, spec.task_config)
 
     t0 = time.perf_counter()
-    # What the compiled code depends on: not the seed, the scene count or `on_overflow`.
-    run = _compiled(dataclasses.replace(spec, trajectories=batch, seed=0, batch=batch, on_overflow="raise"))
+    # What the compiled code depends on: not the seed, the scene count or `on_overflow`, and of the
+    # split only whether it is held out (the keys are inputs): training-fit and validation sets
+    # share one program.
+    program_split = Split.TEST if held_out(spec.split) else Split.TRAIN
+    run = _compiled(dataclasses.replace(spec, split=program_split, trajectories=batch, seed=0, batch=batch,
+                                        on_overflow="raise"))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     parts, blown, overflow_frames = [], [], 0
