@@ -28,4 +28,18 @@ has models_gns && step models_gns 120 $PY experiments/bench_models.py --models g
 has models_pn2 && step models_pn2 100 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 has tasks && step tasks 200 $PY experiments/task_stats.py --trajectories 50 --out "$OUT"
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
+# One force model per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
+# to EVAL_TRAJ trajectories, every 5th frame); the run directories stay outside $OUT (the
+# checkpoints hold the replay buffer), their config, metrics and tables come back.
+if has task_models; then
+  for task in ${MODEL_TASKS:-dressing bathing dish_washing primitive_shapes}; do
+    step "model_$task" ${TASK_LIMIT:-140} $PY -m vhr_jax.train --task "$task" --model gnn --target force --preset paper \
+      --steps ${TASK_STEPS:-2000} --out "runs/$task-force" data.val_trajectories=${EVAL_TRAJ:-10} \
+      data.test_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5 data.buffer_frames=16384 \
+      data.min_buffer_frames=2048 train.checkpoint_every=${TASK_STEPS:-2000} train.learning_rate=${TASK_LR:-1e-3} \
+      train.progress=false data.eval_dir=runs/eval_sets
+    mkdir -p "$OUT/runs/$task-force"
+    cp runs/$task-force/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$task-force/" 2>/dev/null
+  done
+fi
 exit 0

@@ -82,7 +82,9 @@ class Checkpoints:
     error we most want to avoid.
 
     Limitations:
-        Single process only: the JSON files and deletions are not coordinated across hosts.
+        One writer: the JSON files and deletions are not coordinated across hosts, so in a
+        multi-process run only process 0 writes (host copies of the state) and the others open
+        the store with ``writer=False`` after it, to restore.
         The checksum costs one host copy and one sha256 pass over the state per save and per
         restore. It is verified only when every restored leaf has its stored dtype (orbax casts
         to the target's dtype otherwise; that case warns). Python scalars in the state restore
@@ -97,6 +99,7 @@ class Checkpoints:
         keep: int = 2,
         async_save: bool = False,
         allow_config_change: bool = False,
+        writer: bool = True,
     ):
         """Opens (creating if needed) a checkpoint directory and removes killed saves' leftovers.
 
@@ -109,6 +112,10 @@ class Checkpoints:
                 device-to-host copy. Call ``wait`` or ``close`` before exiting.
             allow_config_change: restore steps written by another config with a warning
                 instead of raising ``ConfigMismatchError``.
+            writer: False opens the store read-only (no clean-up, no saves): the other
+                processes of a multi-process run, which restore what process 0 writes. In a
+                multi-process run every process's orbax calls act alone (no cross-host barrier),
+                so save host copies of the state on the writer only.
 
         Raises:
             ValueError: ``keep`` < 1 or ``config_hash`` not a non-empty hex string.
@@ -122,17 +129,34 @@ class Checkpoints:
         self._keep = keep
         self._async = async_save
         self._allow_config_change = allow_config_change
-        self._directory.mkdir(parents=True, exist_ok=True)
-        self._remove_leftovers()
-        handler = ocp.CompositeCheckpointHandler()
-        self._checkpointer = ocp.AsyncCheckpointer(handler) if async_save else ocp.Checkpointer(handler)
+        self._writer = bool(writer)
+        if self._writer:
+            self._directory.mkdir(parents=True, exist_ok=True)
+            self._remove_leftovers()
+        elif not self._directory.is_dir():
+            raise CheckpointError(f"{self._directory} does not exist (a read-only store opens an existing one)")
+        if jax.process_count() > 1:
+            # Each process on its own: process 0 writes host copies, the others only read.
+            me = jax.process_index()
+            mp = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                                    barrier_sync_key_prefix=f"vhr_jax_ckpt_{me}")
+            handler = ocp.CompositeCheckpointHandler(
+                composite_options=ocp.CompositeOptions(multiprocessing_options=mp),
+                **{STATE_ITEM: ocp.StandardCheckpointHandler(multiprocessing_options=mp),
+                   META_ITEM: ocp.JsonCheckpointHandler(multiprocessing_options=mp)})
+            kwargs = {"multiprocessing_options": mp}
+        else:
+            handler, kwargs = ocp.CompositeCheckpointHandler(), {}
+        self._checkpointer = (ocp.AsyncCheckpointer(handler, **kwargs) if async_save
+                              else ocp.Checkpointer(handler, **kwargs))
         # Steps that failed to restore in this session: a later save at or before them may
         # set them aside instead of refusing to overwrite.
         self._failed: set[int] = set()
         # (step, metrics) of a save that may still be in flight; finalised once committed.
         self._pending: tuple[int, dict[str, float]] | None = None
         self._best = self._scan_best()
-        self._write_best()
+        if self._writer:
+            self._write_best()
 
     @property
     def directory(self) -> Path:
@@ -155,6 +179,7 @@ class Checkpoints:
             CheckpointError: ``step`` is not after the latest good committed step.
             TypeError, ValueError: a bad ``step`` or a non-scalar metric.
         """
+        self._check_writer("save")
         step = _check_step(step)
         metrics = _check_metrics(metrics)
         self._finish_pending()
@@ -189,6 +214,7 @@ class Checkpoints:
         Returns:
             The deleted steps, ascending.
         """
+        self._check_writer("discard steps")
         step = _check_step(step)
         self._finish_pending()
         newer = [s for s in self.steps() if s > step]
@@ -322,6 +348,10 @@ class Checkpoints:
         raise CheckpointError(f"no checkpoint in {self._directory} restores ({len(failures)} tried):\n  {tried}")
 
     # Internals ---------------------------------------------------------------------------------
+
+    def _check_writer(self, what: str) -> None:
+        if not self._writer:
+            raise CheckpointError(f"{self._directory} is open read-only (writer=False): cannot {what}")
 
     def _step_dir(self, step: int) -> Path:
         return self._directory / str(step)

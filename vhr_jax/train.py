@@ -20,7 +20,13 @@ tensorboardX is installed, ``tensorboard/``.
 Resume: started again with the same command, a run restores its newest good checkpoint and goes
 on; since the checkpoint holds the stream and the buffer and every key is derived from the step,
 the resumed run computes exactly what an uninterrupted one would (bitwise on CPU). Metric lines
-past the restored step are dropped, so none is repeated.
+past the restored step are dropped, so none is repeated. SIGTERM (a preemption notice) makes the
+run finish its chunk, save a checkpoint of that step and exit with status 143.
+
+Devices: the run is data-parallel over every device of ``jax.devices()`` (``--devices`` for
+fewer), one global program whose numbers do not depend on the count up to floating-point
+reduction order (``vhr_jax.distributed``), so a run saved on 4 devices resumes on 2. Several
+hosts join with ``--coordinator host:port --num-processes P --process-id i``.
 
 Randomness: the scenes from ``data.seed`` (their split's keys), the parameters and the batches
 from ``train.seed`` (batch of step s from ``fold_in(key, s)``).
@@ -33,7 +39,9 @@ import functools
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -45,6 +53,7 @@ from flax import struct
 
 from vhr_jax import cli
 from vhr_jax import config as config_lib
+from vhr_jax import distributed
 from vhr_jax import models
 from vhr_jax.checkpoint import CheckpointError, Checkpoints
 from vhr_jax.data import frames as frames_lib
@@ -106,13 +115,17 @@ class ChunkMetrics:
     buffer_size: jax.Array
 
 
-@functools.lru_cache(maxsize=8)
-def trainer_for(config: config_lib.Config) -> "Trainer":
-    """The ``Trainer`` of a config, shared by every run of that config in this process.
+def trainer_for(config: config_lib.Config, devices: int | None = None) -> "Trainer":
+    """The ``Trainer`` of a config on `devices` devices (all if None), shared within this process.
 
     Its jitted functions compile once; a resumed run, or a notebook that trains again, reuses them.
     """
-    return Trainer(config)
+    return _trainer_for(config, len(jax.devices()) if devices is None else int(devices))
+
+
+@functools.lru_cache(maxsize=8)
+def _trainer_for(config: config_lib.Config, devices: int) -> "Trainer":
+    return Trainer(config, devices=devices)
 
 
 def example_observation(capacity: int):
@@ -130,12 +143,30 @@ def frame_loss(target: Target, value, force, mask) -> jax.Array:
 class Trainer:
     """The compiled pieces of a run (pure functions of a ``Carry``; build once per config).
 
+    The run is data-parallel over `devices` devices (``vhr_jax.distributed``): scenes, buffer
+    slots and batch frames are split over them, parameters replicated. The device count is not
+    part of the config (a run may resume on another count); it must divide ``train.batch_size``,
+    ``data.envs`` and ``data.buffer_frames``.
+
     Args:
       config: the run's config.
+      devices: devices to run on, the first of ``jax.devices()`` (all if None).
+
+    Raises:
+      DistributedError: a size the device count does not divide.
     """
 
-    def __init__(self, config: config_lib.Config):
+    def __init__(self, config: config_lib.Config, devices: int | None = None):
         self.config = config
+        self.mesh = distributed.data_mesh(devices)
+        self.devices = self.mesh.size
+        errors = distributed.split_sizes_errors(
+            {"train.batch_size": config.train.batch_size, "data.envs": config.data.envs,
+             "data.buffer_frames": config.data.buffer_frames}, self.devices)
+        if errors:
+            raise distributed.DistributedError("; ".join(errors))
+        #: Frames per evaluation call: train.eval_batch_size rounded up to a multiple of the devices.
+        self.eval_batch_size = -(-config.train.eval_batch_size // self.devices) * self.devices
         data = config.data
         self.sense = config_lib.sense_config(data)
         self.labels = config_lib.label_config(data)
@@ -149,10 +180,33 @@ class Trainer:
         self.target = config.model.target
         self.optimizer = optax.apply_if_finite(optax.adam(config.train.learning_rate), _NEVER)
         self.example = example_observation(self.stream.capacity)
-        self.chunk = jax.jit(self._chunk, donate_argnums=0)
-        self.generate = jax.jit(self._generate, donate_argnums=0)
-        self.predict = jax.jit(self._predict)
-        self.train_only = jax.jit(self._train_only, donate_argnums=0)
+        replicated, split = distributed.replicated(self.mesh), distributed.split_leading(self.mesh)
+        #: Shardings of a ``Carry``: scenes and buffer slots split, the training state replicated.
+        self._abstract = jax.eval_shape(self.init, jax.random.PRNGKey(0))
+        self.carry_sharding = self._carry_sharding(self._abstract)
+        carry = self.carry_sharding
+        self.initial = jax.jit(self.init, out_shardings=carry)
+        self.chunk = jax.jit(self._chunk, in_shardings=(carry,), out_shardings=(carry, replicated), donate_argnums=0)
+        self.generate = jax.jit(self._generate, in_shardings=(carry,), out_shardings=(carry, replicated),
+                                donate_argnums=0)
+        self.predict = jax.jit(self._predict, in_shardings=(replicated, split, replicated), out_shardings=replicated)
+        self.train_only = jax.jit(self._train_only, in_shardings=(carry,), out_shardings=(carry, replicated),
+                                  donate_argnums=0)
+
+    def _carry_sharding(self, abstract: Carry) -> Carry:
+        replicated = distributed.replicated(self.mesh)
+        return Carry(
+            train=jax.tree.map(lambda _: replicated, abstract.train),
+            envs=distributed.along_leading(abstract.envs, self.mesh),
+            buffer=stream_lib.Buffer(frames=distributed.along_leading(abstract.buffer.frames, self.mesh),
+                                     written=replicated))
+
+    def abstract_carry(self, placed: bool = True) -> Carry:
+        """The shapes, dtypes and (if `placed`) shardings of a ``Carry``: a checkpoint's restore target."""
+        if not placed:
+            return self._abstract
+        return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                            self._abstract, self.carry_sharding)
 
     # --- pure pieces --------------------------------------------------------------------------------
 
@@ -216,6 +270,7 @@ class Trainer:
             key = jax.random.fold_in(state.key, state.step)
             sample_key, noise_key = jax.random.split(key)
             batch, _ = stream_lib.sample(buffer, sample_key, batch_size)
+            batch = jax.lax.with_sharding_constraint(batch, distributed.split_leading(self.mesh))
             loss, grads = jax.value_and_grad(self.loss)(state.params, batch, noise_key)
             updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
             params = optax.apply_updates(state.params, updates)
@@ -233,8 +288,10 @@ class Trainer:
 
     def predictions(self, params, frames: Frames, *, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(F, N) predicted values and (F, N) bool usable points of every frame (one compile)."""
-        size = self.config.train.eval_batch_size
+        size = self.eval_batch_size
         count = frames.count
+        # Committed to the mesh whatever their origin (the carry, a checkpoint): one compile.
+        params = jax.device_put(params, distributed.replicated(self.mesh))
         values, usable = [], []
         key = jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)
         for start in range(0, count, size):
@@ -322,6 +379,29 @@ class MetricsLog:
             self.writer.close()
 
 
+class _Termination:
+    """Catches SIGTERM (preemption) while training: the loop then saves a checkpoint and stops.
+
+    Only in the main thread (where Python delivers signals); elsewhere SIGTERM keeps its default.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.requested = True
+
+    def __exit__(self, *exc_info):
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+
 def _tensorboard(directory: Path):
     try:
         from tensorboardX import SummaryWriter  # optional
@@ -395,47 +475,78 @@ def eval_root(config: config_lib.Config, run_dir: Path) -> Path:
 
 
 def train_and_evaluate(config: config_lib.Config, run_dir, *, allow_config_change: bool = False,
-                       evaluate: bool = True, log=print) -> dict:
+                       evaluate: bool = True, devices: int | None = None, log=print) -> dict:
     """Trains (or resumes) a run in `run_dir` and evaluates it; the entry point notebooks call too.
 
+    `devices`: how many devices the run is split over (all of ``jax.devices()`` if None); a run
+    may resume on another count. In a multi-process run every process calls this with the same
+    config; process 0 writes the run directory (config, metrics, checkpoints of host copies of
+    the state) and the others read what it wrote; the final evaluation is left to
+    ``python -m vhr_jax.evaluate`` (one process).
+
     Returns:
-      {"step": final step, "best_step": ..., "val_loss": best validation loss, "eval": the
-      evaluation record of ``vhr_jax.evaluate.evaluate_run`` (if `evaluate`)}.
+      {"step": final step, "best_step": ..., "val_loss": best validation loss, "terminated":
+      whether SIGTERM stopped the run, "eval": the evaluation record of
+      ``vhr_jax.evaluate.evaluate_run`` (if `evaluate`, alone, and not terminated)}.
     """
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    digest = save_config(config, run_dir, allow_config_change=allow_config_change)
-    trainer = trainer_for(config)
-    root = eval_root(config, run_dir)
-    validation = trainer.eval_frames(root, Split.VALIDATION, log=log)
-    checkpoints = Checkpoints(directory=run_dir / "checkpoints", keep=config.train.keep_checkpoints,
-                              config_hash=digest, allow_config_change=allow_config_change)
-    # The parameters alone, at the same steps, for evaluation and ``predict`` (no stream, no buffer).
-    param_checkpoints = Checkpoints(directory=run_dir / PARAMS_DIR, keep=config.train.keep_checkpoints,
-                                    config_hash=digest, allow_config_change=allow_config_change)
-    key = jax.random.PRNGKey(config.train.seed)
-    abstract = jax.eval_shape(trainer.init, key)
-    restored = checkpoints.restore_latest(abstract)
-    # A kill between the two saves of a step leaves the parameter store one step ahead: drop it.
-    param_checkpoints.discard_after(0 if restored is None else restored[0])
-    if restored is None:
-        # Jitted: distinct output buffers, which the chunks donate.
-        carry = _device_call(jax.jit(trainer.init), key, config=config)
-        step = 0
-        while int(carry.buffer.size) < config.data.min_buffer_frames:
-            carry, _ = _device_call(trainer.generate, carry, config=config)
-        log(f"buffer filled: {int(carry.buffer.size)} frames")
+    writer = distributed.is_writer()
+    alone = jax.process_count() == 1
+    if writer:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        digest = save_config(config, run_dir, allow_config_change=allow_config_change)
     else:
-        step, carry = restored
+        digest = cli.config_hash(config)
+    distributed.agree_on_config(digest)
+    trainer = trainer_for(config, devices)
+    root = eval_root(config, run_dir)
+    # Process 0 builds (or loads) the validation set first; the others then load its files.
+    validation = trainer.eval_frames(root, Split.VALIDATION, log=log) if writer else None
+    distributed.barrier("vhr_jax_validation_set")
+    if not writer:
+        validation = trainer.eval_frames(root, Split.VALIDATION, log=lambda *_: None)
+
+    def stores():
+        common = dict(keep=config.train.keep_checkpoints, config_hash=digest,
+                      allow_config_change=allow_config_change, writer=writer)
+        # The parameters alone, at the same steps, for evaluation and ``predict`` (no stream, no buffer).
+        return (Checkpoints(directory=run_dir / "checkpoints", **common),
+                Checkpoints(directory=run_dir / PARAMS_DIR, **common) if writer else None)
+
+    if writer:
+        checkpoints, param_checkpoints = stores()
+    distributed.barrier("vhr_jax_checkpoints_open")  # the writer has cleaned up killed saves
+    if not writer:
+        checkpoints, param_checkpoints = stores()
+    key = jax.random.PRNGKey(config.train.seed)
+    # Every process reads the checkpoint's host copy and places its part on its devices.
+    restored = checkpoints.restore_latest(trainer.abstract_carry(placed=False))
+    distributed.barrier("vhr_jax_restored")
+    if writer:
+        # A kill between the two saves of a step leaves the parameter store one step ahead: drop it.
+        param_checkpoints.discard_after(0 if restored is None else restored[0])
+    if restored is None:
+        carry = _device_call(trainer.initial, key, config=config)
+        step = 0
+        while int(distributed.to_host(carry.buffer.written)) < config.data.min_buffer_frames:
+            carry, _ = _device_call(trainer.generate, carry, config=config)
+        log(f"buffer filled: {min(int(distributed.to_host(carry.buffer.written)), config.data.buffer_frames)} frames")
+    else:
+        step, host_carry = restored
+        carry = distributed.place(host_carry, trainer.carry_sharding)
+        del host_carry
         log(f"resumed from step {step} ({run_dir / 'checkpoints'})")
-    metrics_log = MetricsLog(run_dir / "metrics.jsonl", step)
-    progress = Progress(config.train.steps, config.train.progress)
+    metrics_log = MetricsLog(run_dir / "metrics.jsonl", step) if writer else None
+    progress = Progress(config.train.steps, config.train.progress and writer)
     chunk_steps = config.train.train_steps_per_chunk
+    termination = _Termination()
+    terminated = False
     try:
+        termination.__enter__()
         while step < config.train.steps:
             t0 = time.perf_counter()
             carry, m = _device_call(trainer.chunk, carry, config=config)
-            m = jax.device_get(m)
+            m = distributed.to_host(m)
             elapsed = time.perf_counter() - t0
             step += chunk_steps
             record = {"step": step, "loss": float(m.loss), "finite_steps": int(m.finite_steps),
@@ -443,31 +554,48 @@ def train_and_evaluate(config: config_lib.Config, run_dir, *, allow_config_chang
                       "valid_frames": int(m.valid_frames), "scenes_replaced": int(m.resets),
                       "blown_up": int(m.blown_up), "buffer_frames": int(m.buffer_size),
                       "steps_per_s": chunk_steps / elapsed, "frames_per_s": int(m.frames) / elapsed}
-            metrics_log.write(record)
+            if writer:
+                metrics_log.write(record)
             progress.update(step, record["loss"], record["steps_per_s"], record["frames_per_s"])
             if int(m.notfinite_in_a_row) >= config.train.max_consecutive_nonfinite:
                 raise TrainingError(
                     f"{int(m.notfinite_in_a_row)} optimiser steps in a row had a non-finite loss or gradient "
                     f"(up to step {step}; train.max_consecutive_nonfinite={config.train.max_consecutive_nonfinite}); "
                     f"those updates were skipped, and checkpoint step {checkpoints.latest_step()} is the last good state")
-            if step % config.train.checkpoint_every == 0 or step >= config.train.steps:
+            # Every process stops at the same step, whichever of them was told to.
+            terminated = distributed.any_process(termination.requested)
+            if step % config.train.checkpoint_every == 0 or step >= config.train.steps or terminated:
                 val_loss = trainer.eval_loss(carry.train.params, validation)
-                metrics_log.write({"step": step, "val_loss": val_loss})
-                param_checkpoints.save(step, carry.train.params, metrics={"val_loss": val_loss})
-                checkpoints.save(step, carry, metrics={"val_loss": val_loss})
+                host = distributed.gather_to_host(carry)
+                if writer:
+                    metrics_log.write({"step": step, "val_loss": val_loss})
+                    param_checkpoints.save(step, host.train.params, metrics={"val_loss": val_loss})
+                    checkpoints.save(step, host, metrics={"val_loss": val_loss})
+                del host
+            if terminated:
+                log(f"\nSIGTERM: stopped at step {step} after saving its checkpoint; the same command resumes")
+                break
     finally:
+        termination.__exit__()
         progress.close()
-        metrics_log.close()
-        checkpoints.wait()
-        param_checkpoints.wait()
-    best = checkpoints.best_step()
+        if writer:
+            metrics_log.close()
+            checkpoints.wait()
+            param_checkpoints.wait()
+    distributed.barrier("vhr_jax_trained")
+    best = checkpoints.best_step() if writer else None
     result = {"step": step, "best_step": best,
-              "val_loss": checkpoints.metadata(best)["metrics"]["val_loss"] if best is not None else None}
+              "val_loss": checkpoints.metadata(best)["metrics"]["val_loss"] if best is not None else None,
+              "terminated": terminated}
     checkpoints.close()
-    param_checkpoints.close()
-    if evaluate:
-        from vhr_jax import evaluate as evaluate_lib
-        result["eval"] = evaluate_lib.evaluate_run(run_dir, log=log)
+    if writer:
+        param_checkpoints.close()
+    if evaluate and not terminated:
+        if alone:
+            from vhr_jax import evaluate as evaluate_lib
+            result["eval"] = evaluate_lib.evaluate_run(run_dir, log=log)
+        elif writer:
+            log(f"a multi-process run is evaluated by one process: python -m vhr_jax.evaluate {run_dir}")
     return result
 
 
@@ -498,6 +626,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--allow-config-change", action="store_true",
                         help="resume a run directory even though its config differs")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    parallel = parser.add_argument_group(
+        "devices and processes", "data-parallel training: scenes, buffer and batches split over devices")
+    parallel.add_argument("--devices", type=int, default=None,
+                          help="devices to train on (default: every device of jax.devices()); must divide "
+                               "train.batch_size, data.envs and data.buffer_frames; a run may resume on another count")
+    parallel.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                          help="several processes: the address of process 0's coordinator")
+    parallel.add_argument("--num-processes", type=int, default=1, help="several processes: how many (default 1)")
+    parallel.add_argument("--process-id", type=int, default=0, help="several processes: this one's index")
+    parallel.add_argument("--process-timeout", type=int, default=120, metavar="SECONDS",
+                          help="several processes: how long to wait for the others to join, or for a lost one "
+                               "before the run stops (default 120)")
     cli.add_override_argument(parser, config_lib.Config)
     return parser
 
@@ -519,14 +659,26 @@ def config_from_args(args: argparse.Namespace) -> config_lib.Config:
     return config
 
 
+#: Exit status of a run stopped by SIGTERM after its final checkpoint (128 + 15, as a shell reports it).
+TERMINATED_EXIT_CODE = 143
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.num_processes > 1:
+        if not args.coordinator:
+            raise cli.ConfigError(["--num-processes > 1 needs --coordinator HOST:PORT (process 0's address)"])
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                               timeout_s=args.process_timeout, heartbeat_timeout_s=args.process_timeout)
     config = config_from_args(args)
     result = train_and_evaluate(config, args.out, allow_config_change=args.allow_config_change,
-                                evaluate=not args.no_eval)
-    if "eval" in result:
+                                evaluate=not args.no_eval, devices=args.devices)
+    if result.get("terminated"):
+        return TERMINATED_EXIT_CODE
+    if "eval" in result and jax.process_index() == 0:
         print(result["eval"]["markdown"])
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(cli.run_cli(main, build_parser(), user_errors=(TrainingError, CheckpointError, splits.EvalSetError)))
+    sys.exit(cli.run_cli(main, build_parser(), user_errors=(TrainingError, CheckpointError, splits.EvalSetError,
+                                                                distributed.DistributedError)))
