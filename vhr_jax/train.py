@@ -227,10 +227,28 @@ class Trainer:
         return jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
 
     def loss(self, params, frames: Frames, key) -> jax.Array:
-        """The masked training loss of a batch of frames (invalid frames and overflows excluded)."""
-        prediction = self.model.apply_batch(params, self.noisy(frames.obs, key))
+        """The masked training loss of a batch of frames (invalid frames and overflows excluded).
+
+        The frames are scored where they lie, each device its share (``jax.shard_map``: the
+        models' graphs never cross devices), as per-frame (sum, count) that combine to exactly
+        the loss of the whole batch.
+        """
+        keys = jax.random.split(key, frames.count)
+        split = jax.sharding.PartitionSpec(distributed.DATA_AXIS)
+        terms = jax.shard_map(self._frame_terms, mesh=self.mesh, in_specs=(jax.sharding.PartitionSpec(), split, split),
+                              out_specs=split)(params, frames, keys)
+        total, count = terms
+        return total.sum() / jnp.maximum(count.sum(), 1.0)
+
+    def _frame_terms(self, params, frames: Frames, keys):
+        """Per-frame (sum, count) of the loss of frames (B_local) with noise keys (B_local, 2)."""
+        obs = frames.obs
+        if self.config.data.noise_m:
+            std = self.config.data.noise_m
+            obs = jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
+        prediction = self.model.apply_batch(params, obs)
         mask = prediction.valid & frames.valid[:, None] & ~prediction.overflow[:, None]
-        return frame_loss(self.target, prediction.value, frames.force, mask)
+        return losses.loss_terms(prediction.value, frames.force, mask, self.target)
 
     def _generate_steps(self, envs, buffer, steps: int):
         def body(carry, _):

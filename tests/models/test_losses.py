@@ -52,3 +52,20 @@ def test_combined_force_and_prediction_loss(batch):
     assert float(losses.prediction_loss(pred, target, Target.FORCE)) == pytest.approx(float(losses.force_loss(force, target, mask)))
     assert float(losses.prediction_loss(pred, target, Target.CONTACT)) == pytest.approx(float(losses.contact_loss(force, target, mask)))
     np.testing.assert_array_equal(np.asarray(losses.contact_labels(target, mask)), mask & (target > 0))
+
+
+@pytest.mark.parametrize("target", [Target.FORCE, Target.CONTACT])
+def test_loss_terms_of_parts_combine_to_the_whole_batch_loss(batch, target):
+    """Per-frame (sum, count), split in any parts (one per device), give the batch loss exactly."""
+    value, force, mask = batch
+    whole = losses.force_loss if target is Target.FORCE else losses.contact_loss
+    total, count = losses.loss_terms(jnp.asarray(value), jnp.asarray(force), jnp.asarray(mask), target)
+    assert total.shape == count.shape == (3,)
+    for parts in ([0, 1, 2, 3], [0, 2, 3], [0, 3]):
+        sums = [float(jnp.sum(total[a:b])) for a, b in zip(parts[:-1], parts[1:])]
+        counts = [float(jnp.sum(count[a:b])) for a, b in zip(parts[:-1], parts[1:])]
+        assert sum(sums) / sum(counts) == pytest.approx(float(whole(value, force, mask)), rel=1e-6)
+    # A frame with nothing counted adds nothing.
+    empty = np.zeros_like(mask)
+    t0, c0 = losses.loss_terms(jnp.asarray(value), jnp.asarray(force), jnp.asarray(empty), target)
+    assert np.all(np.asarray(t0) == 0) and np.all(np.asarray(c0) == 0)

@@ -34,6 +34,23 @@ def force_loss(force: jax.Array, target_force: jax.Array, mask: jax.Array) -> ja
     return safe.safe_div(jnp.sum(sq), jnp.sum(contact, dtype=sq.dtype))
 
 
+def loss_terms(value: jax.Array, target_force: jax.Array, mask: jax.Array, target: Target) -> tuple[jax.Array, jax.Array]:
+    """(sum, count) over the last axis of the loss of `target`: the loss is sum(sum) / sum(count).
+
+    The force loss sums squared errors over contact points, the contact loss cross-entropies over
+    real object points; split this way, a batch can be scored in parts (one per device) and
+    combined exactly as ``force_loss`` / ``contact_loss`` score it whole.
+    """
+    mask = jnp.asarray(mask, bool)
+    if Target(target) is Target.FORCE:
+        counted = contact_labels(target_force, mask)
+        terms = (value - target_force) ** 2
+    else:
+        counted = mask
+        terms = optax.sigmoid_binary_cross_entropy(value, contact_labels(target_force, mask).astype(value.dtype))
+    return jnp.sum(jnp.where(counted, terms, 0.0), -1), jnp.sum(counted, -1, dtype=value.dtype)
+
+
 def contact_loss(logit: jax.Array, target_force: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean binary cross-entropy of contact logits over the real object points [-].
 
