@@ -41,6 +41,12 @@ def eval_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("eval_sets")
 
 
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """One persistent compilation cache for every subprocess (the restarts skip most compiling)."""
+    return tmp_path_factory.mktemp("compile_cache")
+
+
 def overrides(eval_dir) -> list[str]:
     return OVERRIDES + [f"data.eval_dir={eval_dir}"]
 
@@ -57,10 +63,12 @@ def reference(tmp_path_factory, eval_dir):
     return run_dir
 
 
-def launch(run_dir, eval_dir, *, devices=1, process=None, extra=(), log_name="run"):
+def launch(run_dir, eval_dir, *, devices=1, process=None, extra=(), log_name="run", cache=None):
     """`python -m vhr_jax.train` on `devices` forced CPU devices; process = (coordinator, count, index)."""
     argv = [sys.executable, "-m", "vhr_jax.train", "--task", "bathing", "--model", "gnn", "--preset", "smoke",
             "--no-eval", "--out", str(run_dir)]
+    if cache is not None:
+        argv += ["--compile-cache", str(cache)]
     if process is not None:
         coordinator, count, index = process
         argv += ["--coordinator", coordinator, "--num-processes", str(count), "--process-id", str(index),
@@ -126,21 +134,23 @@ def metric_lines(run_dir):
 # --- row 9: SIGKILL and SIGTERM -------------------------------------------------------------------
 
 
-def test_killed_and_preempted_run_ends_bitwise_equal_to_an_uninterrupted_one(reference, eval_dir, tmp_path):
+def test_killed_and_preempted_run_ends_bitwise_equal_to_an_uninterrupted_one(reference, eval_dir, tmp_path,
+                                                                              compile_cache):
     """SIGKILL at a random moment after a checkpoint, then SIGTERM, then a run to the end: same bits."""
     config = config_of(eval_dir)
     run_dir = tmp_path / "force"
     rng = random.Random(0)
 
-    first = launch(run_dir, eval_dir, log_name="killed")
+    first = launch(run_dir, eval_dir, log_name="killed", cache=compile_cache)
     seen = wait_for_checkpoint_after(run_dir, 0, first)
     time.sleep(rng.uniform(0.0, 0.3))
     first.send_signal(signal.SIGKILL)
     assert finish(first) == -signal.SIGKILL
     killed_at = max(committed_steps(run_dir))
     assert 10 <= seen <= killed_at < 30, "the kill must land mid-run"
+    assert any(compile_cache.iterdir()), "--compile-cache kept nothing"
 
-    second = launch(run_dir, eval_dir, log_name="terminated")
+    second = launch(run_dir, eval_dir, log_name="terminated", cache=compile_cache)
     wait_for_checkpoint_after(run_dir, killed_at, second)
     second.send_signal(signal.SIGTERM)
     assert finish(second) == train_lib.TERMINATED_EXIT_CODE, log_text(run_dir, "terminated")[-2000:]
@@ -150,7 +160,7 @@ def test_killed_and_preempted_run_ends_bitwise_equal_to_an_uninterrupted_one(ref
     assert f"SIGTERM: stopped at step {stopped_at}" in text  # nothing lost: it saved where it stopped
 
     if stopped_at < 30:
-        third = launch(run_dir, eval_dir, log_name="finished")
+        third = launch(run_dir, eval_dir, log_name="finished", cache=compile_cache)
         assert finish(third) == 0, log_text(run_dir, "finished")[-2000:]
         assert f"resumed from step {stopped_at}" in log_text(run_dir, "finished")
 
@@ -205,11 +215,11 @@ def test_a_process_that_never_comes_stops_the_run_with_a_message(eval_dir, tmp_p
     assert "RegisterTask" in text or "could not join the run" in text
 
 
-def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eval_dir, tmp_path):
+def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eval_dir, tmp_path, compile_cache):
     """4 devices (killed), then 2 processes of 1 device (one killed: the other stops), then to the end."""
     config = config_of(eval_dir)
     run_dir = tmp_path / "force"
-    four = launch(run_dir, eval_dir, devices=4, log_name="four")
+    four = launch(run_dir, eval_dir, devices=4, log_name="four", cache=compile_cache)
     wait_for_checkpoint_after(run_dir, 0, four)
     four.send_signal(signal.SIGKILL)
     assert finish(four) == -signal.SIGKILL
@@ -218,7 +228,8 @@ def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eva
 
     def pair(log_prefix):
         coordinator = f"127.0.0.1:{free_port()}"
-        return [launch(run_dir, eval_dir, process=(coordinator, 2, i), log_name=f"{log_prefix}{i}") for i in range(2)]
+        return [launch(run_dir, eval_dir, process=(coordinator, 2, i), log_name=f"{log_prefix}{i}", cache=compile_cache)
+                for i in range(2)]
 
     first = pair("lost")
     wait_for_checkpoint_after(run_dir, killed_at, first[0])

@@ -644,6 +644,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--allow-config-change", action="store_true",
                         help="resume a run directory even though its config differs")
     parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    parser.add_argument("--compile-cache", default=os.environ.get("JAX_COMPILATION_CACHE_DIR"), metavar="DIR",
+                        help="keep compiled programs in DIR, so a resumed or repeated run skips most of its "
+                             "compilation (default: $JAX_COMPILATION_CACHE_DIR, else none)")
     parallel = parser.add_argument_group(
         "devices and processes", "data-parallel training: scenes, buffer and batches split over devices")
     parallel.add_argument("--devices", type=int, default=None,
@@ -682,6 +685,9 @@ TERMINATED_EXIT_CODE = 143
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", str(Path(args.compile_cache).absolute()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     if args.num_processes > 1:
         if not args.coordinator:
             raise cli.ConfigError(["--num-processes > 1 needs --coordinator HOST:PORT (process 0's address)"])
