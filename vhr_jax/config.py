@@ -308,9 +308,18 @@ def check_task_configs(data: DataConfig) -> list[str]:
     return errors
 
 
+#: Raster window of the full-size cloths [px]: a stretched full-size gown triangle near the camera
+#: spans more than the camera's default 16 px at 320 x 240 (seen in a dressing trajectory).
+PAPER_RASTER_WINDOW_PX = 24
+
+
 def sense_config(data: DataConfig) -> observe_lib.SenseConfig:
     """The observation settings of a run (one capacity N for every task of the run)."""
-    base = scene_view.smoke_config() if data.preset is Preset.SMOKE else observe_lib.SenseConfig()
+    if data.preset is Preset.SMOKE:
+        base = scene_view.smoke_config()
+    else:
+        base = observe_lib.SenseConfig()
+        base = dataclasses.replace(base, camera=dataclasses.replace(base.camera, raster_window_px=PAPER_RASTER_WINDOW_PX))
     capacity = data.capacity
     if capacity == 0:
         capacity = (max(SMOKE_CAPACITY[t] for t in data.task.tasks) if data.preset is Preset.SMOKE

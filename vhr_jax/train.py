@@ -328,12 +328,15 @@ class Trainer:
         return float(frame_loss(self.target, jnp.asarray(value), jnp.asarray(frames.force), jnp.asarray(mask)))
 
     def eval_spec(self, source: stream_lib.Source, split: Split, trajectories: int | None = None):
+        """The spec of a fixed set. An observation overflow (a capacity, a cloth triangle past the
+        raster window) flags its frame invalid, as the stream does, and the build's log line
+        counts those frames: one rare oversize triangle must not stop a long run."""
         data = self.config.data
         count = trajectories or config_lib.eval_trajectories(data, source.task, split)
         return splits.EvalSetSpec(task=source.task, split=split, trajectories=count,
                                   frame_stride=data.eval_frame_stride, seed=data.seed,
                                   task_config=source.task_config, sense=source.sense, labels=source.labels,
-                                  batch=min(count, max(data.envs, 1)))
+                                  batch=min(count, max(data.envs, 1)), on_overflow="record")
 
     def eval_frames(self, root: Path, split: Split, trajectories: int | None = None, log=print) -> Frames:
         """The run's fixed evaluation frames of a split (every task of the run, built once and cached)."""

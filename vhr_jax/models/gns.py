@@ -64,7 +64,9 @@ class GNSConfig:
         of message passing grows with E (padding edges are computed too): set it from the
         data with :func:`vhr_jax.models.graph.edge_capacity_for`.
       graph_method: how the radius graph is built (``GraphMethod``).
-      cell_capacity: points read per hash bucket (cell-list graphs only).
+      cell_capacity: points read per hash bucket (cell-list graphs only). A 3.75 cm cell of
+        1.56 cm voxels holds about 6 points per surface layer; a full-size primitive-shapes
+        frame (a cube corner under the towel) overflowed 16, so the default reads 32.
     """
 
     target: Target = Target.FORCE
@@ -76,7 +78,7 @@ class GNSConfig:
     radius: float = graph_lib.CONNECTIVITY_RADIUS
     edge_capacity: int | None = None
     graph_method: graph_lib.GraphMethod = graph_lib.GraphMethod.AUTO
-    cell_capacity: int = 16
+    cell_capacity: int = 32
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))

@@ -337,19 +337,32 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
 
     The collision distance must exceed spacing / sqrt(2) (see ``SolverConfig``); pairs within
     a little more than two spacings at rest are neighbours in the sheet and never collide.
+    The neighbour list budgets follow the search radius R in spacings: a sheet layer holds
+    about pi (R / s)^2 particles within R and (R / s)^2 per grid cell, and a gown bunched at
+    the elbow stacks several layers (the full-size gown, R / s = 1.75, reached 56 neighbours
+    and 23 per cell with the old fixed budgets of 16), so ``NEIGHBOR_LAYERS`` and
+    ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8.
     """
     if not self_collision:
         return dataclasses.replace(base, self_collision=False)
     table = 1 << int(np.ceil(np.log2(max(2 * particle_count, 64))))
+    distance = SELF_COLLISION_SPACINGS * spacing_m
+    ratio = (distance + base.self_collision_margin) / spacing_m
+    budget = lambda count: int(8 * np.ceil(max(16.0, count) / 8))  # noqa: E731
     return dataclasses.replace(
         base,
         self_collision=True,
-        self_collision_distance=SELF_COLLISION_SPACINGS * spacing_m,
+        self_collision_distance=distance,
         self_collision_exclusion=SELF_COLLISION_EXCLUSION_SPACINGS * spacing_m,
         hash_table_size=table,
+        neighbor_capacity=budget(NEIGHBOR_LAYERS * np.pi * ratio**2),
+        cell_capacity=budget(CELL_LAYERS * ratio**2),
     )
 
 
 #: Self-collision distance and rest exclusion radius, in cloth spacings [-].
 SELF_COLLISION_SPACINGS = 0.75
 SELF_COLLISION_EXCLUSION_SPACINGS = 2.2
+#: Sheet layers budgeted in a self-collision neighbourhood and in one grid cell [-].
+NEIGHBOR_LAYERS = 6.5
+CELL_LAYERS = 10.0
