@@ -278,7 +278,7 @@ def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> C
         data=DataConfig(task=task, preset=name, envs=64, frame_stride=1, resets_per_step=4,
                         buffer_frames=65536, min_buffer_frames=8192, generation_steps_per_chunk=8,
                         eval_frame_stride=1),
-        model=ModelConfig(),
+        model=ModelConfig(gns=gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT)),
         train=TrainConfig(steps=200_000, train_steps_per_chunk=50, checkpoint_every=5000),
     )
 

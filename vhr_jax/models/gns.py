@@ -43,9 +43,13 @@ from vhr_jax.models import graph as graph_lib
 from vhr_jax.models.common import MLP, Model, Target
 from vhr_jax.sense.observation import Observation
 
-#: Default edge slots per point when ``edge_capacity`` is not given; the synthetic dressing
-#: scene of the benchmark has about 13.5 edges per point, so 16 leaves some room.
+#: Default edge slots per point of the capacity N (``GNSConfig.edges_per_point``). The synthetic
+#: dressing scene of the benchmark has about 13.5 edges per point and a smoke frame fills
+#: little of its capacity, but full-size dressing frames have 21 to 23 per observed point
+#: (55,464 edges for 2,388 points), which at the paper's 2,630 points would overflow
+#: 16 x 4,096 slots: the ``paper`` preset uses ``PAPER_EDGES_PER_POINT``.
 EDGES_PER_POINT = 16
+PAPER_EDGES_PER_POINT = 24
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +64,10 @@ class GNSConfig:
       message_passing_steps: processor steps (unshared weights).
       layer_norm: LayerNorm after the encoder and processor MLPs.
       radius: alpha, the connectivity radius [m].
-      edge_capacity: E, edge slots per frame; None means ``EDGES_PER_POINT * N``. The cost
+      edge_capacity: E, edge slots per frame; None means ``edges_per_point * N``. The cost
         of message passing grows with E (padding edges are computed too): set it from the
         data with :func:`vhr_jax.models.graph.edge_capacity_for`.
+      edges_per_point: edge slots per point of the capacity N when `edge_capacity` is None.
       graph_method: how the radius graph is built (``GraphMethod``).
       cell_capacity: points read per hash bucket (cell-list graphs only). A 3.75 cm cell of
         1.56 cm voxels holds about 6 points per surface layer; a full-size primitive-shapes
@@ -77,13 +82,14 @@ class GNSConfig:
     layer_norm: bool = True
     radius: float = graph_lib.CONNECTIVITY_RADIUS
     edge_capacity: int | None = None
+    edges_per_point: int = EDGES_PER_POINT
     graph_method: graph_lib.GraphMethod = graph_lib.GraphMethod.AUTO
     cell_capacity: int = 32
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
         object.__setattr__(self, "graph_method", graph_lib.GraphMethod(self.graph_method))
-        for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity"):
+        for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point"):
             common.check_positive(name, getattr(self, name))
         common.check_positive("message_passing_steps", self.message_passing_steps, allow_zero=True)
         if self.edge_capacity is not None:
@@ -91,7 +97,7 @@ class GNSConfig:
 
     def edge_capacity_for(self, point_count: int) -> int:
         """E for observations of capacity N."""
-        return self.edge_capacity if self.edge_capacity is not None else EDGES_PER_POINT * point_count
+        return self.edge_capacity if self.edge_capacity is not None else self.edges_per_point * point_count
 
 
 class InteractionStep(nn.Module):
