@@ -220,10 +220,13 @@ class Trainer:
 
     def noisy(self, obs, key):
         """`obs` (B, ...) with the run's position noise (none if ``data.noise_m`` is 0)."""
+        return self._noise(obs, jax.random.split(key, obs.points.shape[0]))
+
+    def _noise(self, obs, keys):
+        """`obs` (B, ...) with the run's position noise, frame b drawn from keys[b]."""
         std = self.config.data.noise_m
         if std == 0:
             return obs
-        keys = jax.random.split(key, obs.points.shape[0])
         return jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
 
     def loss(self, params, frames: Frames, key) -> jax.Array:
@@ -242,11 +245,7 @@ class Trainer:
 
     def _frame_terms(self, params, frames: Frames, keys):
         """Per-frame (sum, count) of the loss of frames (B_local) with noise keys (B_local, 2)."""
-        obs = frames.obs
-        if self.config.data.noise_m:
-            std = self.config.data.noise_m
-            obs = jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
-        prediction = self.model.apply_batch(params, obs)
+        prediction = self.model.apply_batch(params, self._noise(frames.obs, keys))
         mask = prediction.valid & frames.valid[:, None] & ~prediction.overflow[:, None]
         return losses.loss_terms(prediction.value, frames.force, mask, self.target)
 
