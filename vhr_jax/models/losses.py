@@ -29,9 +29,12 @@ def force_loss(force: jax.Array, target_force: jax.Array, mask: jax.Array) -> ja
       force: (..., N) predicted force [N]. target_force: (..., N) labels [N].
       mask: (..., N) bool real object points.
     """
-    contact = contact_labels(target_force, mask)
-    sq = jnp.where(contact, (force - target_force) ** 2, 0.0)
-    return safe.safe_div(jnp.sum(sq), jnp.sum(contact, dtype=sq.dtype))
+    return _mean_of(loss_terms(force, target_force, mask, Target.FORCE))
+
+
+def _mean_of(terms: tuple[jax.Array, jax.Array]) -> jax.Array:
+    total, count = terms
+    return safe.safe_div(jnp.sum(total), jnp.sum(count))
 
 
 def loss_terms(value: jax.Array, target_force: jax.Array, mask: jax.Array, target: Target) -> tuple[jax.Array, jax.Array]:
@@ -58,10 +61,7 @@ def contact_loss(logit: jax.Array, target_force: jax.Array, mask: jax.Array) -> 
       logit: (..., N) contact logits. target_force: (..., N) force labels [N] (contact > 0).
       mask: (..., N) bool real object points.
     """
-    mask = jnp.asarray(mask, bool)
-    labels = contact_labels(target_force, mask).astype(logit.dtype)
-    bce = jnp.where(mask, optax.sigmoid_binary_cross_entropy(logit, labels), 0.0)
-    return safe.safe_div(jnp.sum(bce), jnp.sum(mask, dtype=bce.dtype))
+    return _mean_of(loss_terms(logit, target_force, mask, Target.CONTACT))
 
 
 def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target) -> jax.Array:
