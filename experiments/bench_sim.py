@@ -227,8 +227,10 @@ def run_throughput(args, info):
 # --- accuracy on the peers' scenarios ---------------------------------------------------------
 
 
-def peer_scenario(scenario: str, n: int, config: xpbd.SolverConfig):
-    """(model, colliders, gripper) of the peers' scenario (geometry of mujoco_cloth.py)."""
+def peer_scenario(scenario: str, n: int, config: xpbd.SolverConfig, tethers: bool = False):
+    """(model, colliders, gripper) of the peers' scenario (geometry of mujoco_cloth.py).
+
+    `tethers` adds long-range attachments to the grasp (hang only: the others have no grasp)."""
     if scenario == "table":
         colliders = validation.colliders_of([(GeomType.BOX, (0.0, 0.0, 0.25), (0.4, 0.4, 0.05))])
         model = validation.flat_cloth(n, CLOTH_SIZE_M, 0.32, density_kg_m2=DENSITY_KG_M2)
@@ -238,14 +240,15 @@ def peer_scenario(scenario: str, n: int, config: xpbd.SolverConfig):
         model = validation.flat_cloth(n, CLOTH_SIZE_M, 0.47, density_kg_m2=DENSITY_KG_M2)
         return model, colliders, np.zeros(3)
     if scenario == "hang":
-        model, grip = validation.hanging_cloth(n, CLOTH_SIZE_M, 1.0, density_kg_m2=DENSITY_KG_M2)
+        model, grip = validation.hanging_cloth(n, CLOTH_SIZE_M, 1.0, density_kg_m2=DENSITY_KG_M2,
+                                               tethers=tethers)
         return model, None, grip
     raise ValueError(f"unknown scenario {scenario!r}")
 
 
-def accuracy_row(scenario, n, method, substeps, args, info):
+def accuracy_row(scenario, n, method, substeps, args, info, tethers=False):
     config = xpbd.SolverConfig(substeps=substeps, iterations=args.iterations, method=method)
-    model, colliders, grip = peer_scenario(scenario, n, config)
+    model, colliders, grip = peer_scenario(scenario, n, config, tethers)
     frames = int(round(args.sim_time / config.frame_dt))
     navg = max(1, int(round(args.avg_time / config.frame_dt)))
     grip = jnp.asarray(grip, jnp.float32)
@@ -270,7 +273,8 @@ def accuracy_row(scenario, n, method, substeps, args, info):
     e = np.asarray(model.stretch.idx)
     strain = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) / np.asarray(model.stretch.rest) - 1.0
     row = {
-        "peer": "vhr_jax", "kind": "accuracy", "solver": method, "scenario": scenario, "n": n,
+        "peer": "vhr_jax", "kind": "accuracy", "solver": method + ("+tethers" if tethers else ""),
+        "tethers": tethers, "scenario": scenario, "n": n,
         "nparticles": p, "dt": config.h, "frame_dt": config.frame_dt, "substeps": substeps,
         "iterations": config.iterations, "damping": config.damping,
         "contact_distance": config.contact_distance, "friction": validation.GEOM_FRICTION,
@@ -315,11 +319,12 @@ def run_accuracy(args, info):
     for scenario in args.scenarios:
         for n in args.sizes:
             for method in args.methods:
-                for substeps in args.substeps:
-                    row = accuracy_row(scenario, n, method, substeps, args, info)
+                variants = [False, True] if args.tethers and scenario == "hang" else [False]
+                for substeps, tethers in ((s, t) for t in variants for s in args.substeps):
+                    row = accuracy_row(scenario, n, method, substeps, args, info, tethers)
                     emit(row)
                     force = row.get("total_contact_z_over_mg", row.get("pin_force_z_over_mg"))
-                    log(f"{scenario:>8} {n:>4} {method:>12} {substeps:>5} {row['wall_per_sim_s']:>10.3f} "
+                    log(f"{scenario:>8} {n:>4} {row['solver']:>12} {substeps:>5} {row['wall_per_sim_s']:>10.3f} "
                         f"{row['particle_steps_per_s']:>10.3e} {force:>8.4f} {row['edge_strain_max']:>10.5f} "
                         f"{row['edge_strain_mean']:>9.6f} {row['vmax_end']:>8.4f}")
 
@@ -356,6 +361,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--accuracy", action="store_true", help="run the peers' scenarios instead")
     ap.add_argument("--scenarios", type=_strs, default=["table", "sphere", "hang"])
+    ap.add_argument("--tethers", action="store_true",
+                    help="accuracy: also run the hang scenario with tethers to the grasp")
     ap.add_argument("--sim-time", type=float, default=1.5, help="accuracy: simulated seconds")
     ap.add_argument("--avg-time", type=float, default=0.1,
                     help="accuracy: forces averaged over the last T seconds (MuJoCo peer: 0.1)")

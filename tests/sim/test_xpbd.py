@@ -269,3 +269,111 @@ def test_isometric_and_dihedral_bending_give_the_same_cantilever_sag():
         sags[bending] = 0.5 - float(np.mean(np.asarray(final.x)[tip, 2]))
     assert 0.01 < sags["isometric"] < 0.05, sags
     assert sags["isometric"] == pytest.approx(sags["dihedral"], rel=0.01), sags
+
+
+# --- tethers (long-range attachments) ---------------------------------------------------------
+
+
+def _bellman_ford(edges, lengths, count, sources):
+    """Shortest edge-path distance from the nearest source: plain relaxation until nothing changes."""
+    dist = np.full(count, np.inf)
+    dist[sources] = 0.0
+    for _ in range(count):
+        a, b = edges[:, 0], edges[:, 1]
+        new = dist.copy()
+        np.minimum.at(new, a, dist[b] + lengths)
+        np.minimum.at(new, b, dist[a] + lengths)
+        if np.array_equal(new, dist):
+            break
+        dist = new
+    return dist
+
+
+def test_tether_lengths_are_shortest_edge_paths_to_the_nearest_anchor():
+    rng = np.random.default_rng(0)
+    mesh = cloth_lib.grid_mesh(0.3, 0.2, 9, 7)
+    v = np.asarray(mesh.vertices) + rng.uniform(-0.005, 0.005, (63, 3)) * [1, 1, 0]
+    # A separate triangle that no anchor can reach.
+    v = np.vstack([v, [[1.0, 1.0, 0.0], [1.02, 1.0, 0.0], [1.0, 1.02, 0.0]]])
+    faces = np.vstack([np.asarray(mesh.faces), [[63, 64, 65]]])
+    grasped = np.array([0, 8, 40])
+    import trimesh
+    model = cloth_lib.make_cloth(trimesh.Trimesh(v, faces, process=False), grasp_particles=grasped,
+                                 grasp_point=v[0], tethers=True, tether_slack=1.1)
+    edges = np.asarray(model.stretch.idx)[np.asarray(model.stretch.mask)]
+    lengths = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    nearest = _bellman_ford(edges, lengths, len(v), grasped)
+    per_anchor = np.stack([_bellman_ford(edges, lengths, len(v), [g]) for g in grasped])
+    t = model.tethers
+    mask, anchor, length = (np.asarray(a) for a in (t.mask, t.anchor, t.length))
+    expect_mask = np.isfinite(nearest) & ~np.isin(np.arange(len(v)), grasped)
+    np.testing.assert_array_equal(mask, expect_mask)
+    np.testing.assert_allclose(length[mask], 1.1 * nearest[mask], rtol=1e-6)
+    # The tethering anchor is a nearest one (ties may go either way).
+    np.testing.assert_allclose(per_anchor[anchor[mask], np.flatnonzero(mask)], nearest[mask], rtol=1e-9)
+    assert per_anchor.min(0)[mask].max() > 0.1  # paths that go well beyond one edge
+    with pytest.raises(ValueError, match="tether_slack"):
+        cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=v[0], tethers=True, tether_slack=0.9)
+    with pytest.raises(ValueError, match="grasp_particles"):
+        cloth_lib.make_cloth(mesh, tethers=True)
+
+
+def test_tethers_keep_a_hanging_sheet_at_rest_length_and_carry_its_weight():
+    """10 substeps: without tethers the sheet stretches and bounces; with them it hangs still."""
+    config = xpbd.SolverConfig(substeps=10)
+    results = {}
+    for tethers in (False, True):
+        model, grip = val.hanging_cloth(24, 0.5, 1.0, tethers=tethers)
+        final, out = val.run(model, None, grip, 90, config)
+        anchor = np.asarray(out.contacts.anchor_force)[-val.AVERAGE_FRAMES:].mean(axis=0)
+        results[tethers] = (anchor / val._weight(model), val.edge_strain(model, final.x).max())
+    (f_free, s_free), (f_teth, s_teth) = results[False], results[True]
+    assert s_free > 0.02  # the edge constraints alone do not hold the length at 10 substeps
+    assert s_teth < 1e-3
+    assert abs(f_teth[2] - 1.0) <= val.HANG_FORCE_TOL
+    assert np.abs(f_teth[:2]).max() < 1e-3
+
+
+def test_slack_tethers_change_nothing():
+    """A cloth resting on a table, its corner pushed inwards by the gripper: every tether is slack.
+
+    (1 % slack: at rest, the particles in line with the corner sit exactly at tether length.)"""
+    colliders = val.colliders_of([(GeomType.BOX, (0.0, 0.0, 0.25), (0.4, 0.4, 0.05))])
+    config = xpbd.SolverConfig(substeps=10)
+    path = jnp.linspace(jnp.array([-0.15, -0.15, 0.305]), jnp.array([-0.05, -0.05, 0.305]), 40)
+    runs = []
+    for tethers in (False, True):
+        mesh = cloth_lib.grid_mesh(0.3, 0.3, 10, 10, z=0.305)  # resting height
+        corner = np.array([0])
+        model = cloth_lib.make_cloth(mesh, grasp_particles=corner, grasp_point=np.asarray(mesh.vertices)[0],
+                                     tethers=tethers, tether_slack=1.01)
+        runs.append(val.run(model, colliders, path[0], 40, config, path=path))
+    (f0, o0), (f1, o1) = runs
+    np.testing.assert_allclose(np.asarray(f1.x), np.asarray(f0.x), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(o1.contacts.anchor_force), np.asarray(o0.contacts.anchor_force), atol=1e-6)
+    assert float(jnp.abs(o0.contacts.anchor_force).max()) > 1e-3  # the anchor does push
+
+
+def test_gradients_through_taut_tethers_match_central_differences():
+    with jax.enable_x64(True):
+        model, grip = val.hanging_cloth(4, 0.1, 0.5, stretch_modulus_n_m=20.0, tethers=True)
+        model = _to64(model)
+        config = xpbd.SolverConfig(substeps=6, damping=0.0)
+        frames = 5
+        base_path = jnp.tile(jnp.asarray(grip, jnp.float64), (frames, 1))
+        weights = jax.random.normal(jax.random.PRNGKey(0), model.rest_positions.shape, jnp.float64)
+
+        def loss(path_delta):
+            state = xpbd.init_state(model, base_path[0], x=model.rest_positions)
+            final, out = xpbd.rollout(model, None, state, base_path + path_delta, config=config)
+            return jnp.sum(weights * final.x) + jnp.sum(out.contacts.anchor_force[:, 0])
+
+        # Sideways moves keep every tether taut (gravity pulls each particle away from its anchor).
+        delta = jnp.zeros_like(base_path).at[:, 0].set(0.002 * jnp.arange(frames))
+        g = jax.jit(jax.grad(loss))(delta)
+        f = jax.jit(loss)
+        eps = 1e-6
+        for i, j in [(0, 0), (2, 0), (4, 1), (3, 2)]:
+            e = jnp.zeros_like(delta).at[i, j].set(eps)
+            fd = (f(delta + e) - f(delta - e)) / (2 * eps)
+            assert abs(float(g[i, j]) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-9, (i, j, g[i, j], fd)

@@ -22,7 +22,14 @@ XPBD compliance is the inverse stiffness, alpha = 1 / k.
 A triangle whose three edges are stiff cannot shear, so the shear term matters only where the
 stretch compliance is not small; both are kept because cloth from a mesh has no warp and weft.
 
-Limitations: no anisotropy (warp / weft), no strain limiting; the colouring for Gauss-Seidel is
+Tethers (optional, ``make_cloth(..., tethers=True)``): long-range attachments (Kim, Chentanez,
+Mueller 2012), one unilateral constraint per particle that keeps it within its rest geodesic
+distance (shortest path along mesh edges) of the nearest grasp anchor. They cost one parallel
+projection per iteration and stop a cloth hanging from the gripper from stretching under its own
+weight, which the edge constraints alone reach only with many substeps (XPBD's iteration-count
+dependence); slack, they do nothing. Their pull is part of the gripper's anchor force.
+
+Limitations: no anisotropy (warp / weft), no strain limiting beyond tethers; the colouring for Gauss-Seidel is
 greedy and then balanced (not minimal). With few substeps a stiff bending modulus is not
 reached (XPBD's iteration-count dependence): a clamped strip of B = 0.02 N m sags 3x more at
 40 substeps than at 160.
@@ -92,6 +99,21 @@ class Grasp:
 
 
 @struct.dataclass
+class Tethers:
+    """Long-range attachments: particle p stays within `length[p]` of grasp anchor `anchor[p]`.
+
+    Attributes:
+      anchor: (P,) int32 row of ``Grasp`` whose anchor point tethers the particle.
+      length: (P,) largest allowed distance to that anchor point [m] (rest geodesic x slack).
+      mask: (P,) bool, False for grasped, padding and unreachable particles.
+    """
+
+    anchor: jax.Array
+    length: jax.Array
+    mask: jax.Array
+
+
+@struct.dataclass
 class ClothModel:
     """Constant data of one cloth: topology, rest state, masses and compliances.
 
@@ -108,6 +130,7 @@ class ClothModel:
         c = sum_a K_a x_a with the hinge's cotangent weights K in aux (H, 4) (Bergou et al.
         2006); with ``"dihedral"`` the dihedral angle minus its rest value (aux unused).
       grasp: the anchored particles.
+      tethers: long-range attachments to the grasp anchors, or None (none; the default).
       bending: static, ``"isometric"`` or ``"dihedral"`` (which constraint `bend` holds).
     """
 
@@ -120,6 +143,7 @@ class ClothModel:
     shear: ConstraintSet
     bend: ConstraintSet
     grasp: Grasp
+    tethers: Tethers | None = None
     bending: str = struct.field(pytree_node=False, default="isometric")
 
     @property
@@ -260,6 +284,8 @@ def make_cloth(
     units: str = "m",
     grasp_particles: np.ndarray | None = None,
     grasp_point: np.ndarray | None = None,
+    tethers: bool = False,
+    tether_slack: float = 1.0,
 ) -> ClothModel:
     """Build a cloth from a triangle mesh: one particle per vertex.
 
@@ -280,6 +306,8 @@ def make_cloth(
       units: 'm' or 'mm' (converted once here).
       grasp_particles: (A,) particles anchored to the gripper, or None for no grasp.
       grasp_point: (3,) gripper point at grasp time [m]; required with `grasp_particles`.
+      tethers: add long-range attachments to the grasp anchors (needs `grasp_particles`).
+      tether_slack: tether length over the rest geodesic distance (>= 1; 1 = inextensible).
 
     Returns:
       The ClothModel.
@@ -344,6 +372,11 @@ def make_cloth(
         bend = _make_set(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 4 if bending == "isometric" else 1)), 4)
 
     grasp = make_grasp(vertices, grasp_particles, grasp_point)
+    tether_set = None
+    if tethers:
+        if grasp_particles is None or len(grasp_particles) == 0:
+            raise ValueError("tethers=True needs grasp_particles: a tether ends at a grasp anchor")
+        tether_set = make_tethers(edges, edge_len, particle_count, grasp_particles, tether_slack)
     return ClothModel(
         rest_positions=jnp.asarray(vertices, jnp.float32),
         mass=jnp.asarray(mass, jnp.float32),
@@ -354,6 +387,7 @@ def make_cloth(
         shear=shear,
         bend=bend,
         grasp=grasp,
+        tethers=tether_set,
         bending=bending,
     )
 
@@ -398,6 +432,36 @@ def make_grasp(vertices, particles, point) -> Grasp:
         particle=jnp.asarray(particles, jnp.int32),
         offset=jnp.asarray(offset, jnp.float32),
         mask=jnp.ones(len(particles), bool),
+    )
+
+
+def make_tethers(edges, edge_len, particle_count: int, grasp_particles, slack: float = 1.0) -> Tethers:
+    """Tether every particle to its nearest grasp anchor along the mesh edges (host-side).
+
+    The length is the shortest edge path in the rest mesh (multi-source Dijkstra), which is
+    never shorter than the true geodesic, so a tether never pulls a cloth at rest.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    if not slack >= 1.0:
+        raise ValueError(f"tether_slack must be >= 1 (a tether shorter than the cloth pulls it), got {slack}")
+    grasp_particles = np.asarray(grasp_particles, np.int64)
+    edges = np.asarray(edges, np.int64)
+    graph = coo_matrix((np.asarray(edge_len, np.float64), (edges[:, 0], edges[:, 1])),
+                       shape=(particle_count, particle_count)).tocsr()
+    dist, _, source = dijkstra(graph, directed=False, indices=grasp_particles, min_only=True,
+                               return_predecessors=True)
+    reachable = np.isfinite(dist) & (source >= 0)
+    row_of = np.full(particle_count, 0, np.int64)
+    row_of[grasp_particles] = np.arange(len(grasp_particles))
+    anchor = np.where(reachable, row_of[np.where(reachable, source, 0)], 0)
+    mask = reachable.copy()
+    mask[grasp_particles] = False
+    return Tethers(
+        anchor=jnp.asarray(anchor, jnp.int32),
+        length=jnp.asarray(np.where(mask, dist * slack, 0.0), jnp.float32),
+        mask=jnp.asarray(mask),
     )
 
 

@@ -8,7 +8,7 @@ substep of length h:
 
 1. v += h g;  dx = h v                                   (explicit prediction)
 2. per iteration: cloth constraints (stretch, shear, bend), self-collision, grasp anchors,
-   contacts with the rigid world (normal, then position-based Coulomb friction)
+   tethers (if the cloth has them), contacts with the rigid world (normal, then position-based Coulomb friction)
 3. v = dx / h, then linear damping;  x += dx.
 
 The solver works on the substep displacement dx rather than on positions (see ``_project``):
@@ -184,7 +184,7 @@ class Contacts:
       force: (P,) normal force magnitude on the particle, mean lambda_n / h^2 [N].
       friction: (P, 3) friction force on the particle [N].
       geom: (P,) int32 index of the geom touched (-1 if none).
-      anchor_force: (3,) total force of the grasp anchors on the cloth [N] (the gripper feels
+      anchor_force: (3,) total force of the grasp anchors and tethers on the cloth [N] (the gripper feels
         minus this).
       valid: () bool, False when the scene is blown up (its labels must not be used).
     """
@@ -492,6 +492,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             exclusion_radius=config.self_collision_exclusion,
         )
     grasp = model.grasp
+    tethers = model.tethers
     grip0 = state.gripper
     p = model.particle_count
     zeros_p = jnp.zeros(p, dtype)
@@ -508,6 +509,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         lam_a = jnp.zeros(grasp.offset.shape, dtype)
         lam_n = zeros_p
         lam_t = jnp.zeros_like(x)
+        lam_l = zeros_p  # tether multipliers (<= 0) and their force directions summed
+        lam_lv = jnp.zeros_like(x)
         phi = normal = geom = surface = None
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
@@ -534,6 +537,19 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                 dlam = jnp.where(grasp.mask[:, None] & (wp > 0), safe.safe_div(-c, wp), 0.0)
                 lam_a = lam_a + dlam
                 dx = dx.at[grasp.particle].add(wp * dlam)
+            if tethers is not None:
+                with jax.named_scope("tethers"):
+                    # Unilateral C = |x_p - anchor point| - L <= 0, zero compliance; every
+                    # tether has one moving particle, so all are projected at once, exactly.
+                    d = (x - (grip[None] + grasp.offset[tethers.anchor])) + dx
+                    c = safe.safe_norm(d) - tethers.length
+                    n = safe.safe_normalize(d)
+                    lam_new = jnp.where(tethers.mask & (w > 0),
+                                        jnp.minimum(lam_l + safe.safe_div(-c, w), 0.0), 0.0)
+                    step_l = (lam_new - lam_l)[:, None] * n
+                    lam_l = lam_new
+                    lam_lv = lam_lv + step_l
+                    dx = dx + w[:, None] * step_l
             if has_geoms:
                 with jax.named_scope("contacts"):
                     phi, normal, geom = _contact_geometry(colliders, x, dx)
@@ -568,7 +584,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         acc = (
             force + lam_n * alpha_scale,
             friction + lam_t * alpha_scale,
-            anchor + jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0) * alpha_scale,
+            anchor + (jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0)
+                      + jnp.sum(lam_lv, axis=0)) * alpha_scale,
             touching,
             point,
             nrm,
