@@ -9,7 +9,9 @@ of trajectories whose cloth touches the object in at least a quarter of their fr
 asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
 `mean_contact_force_n` (mean normal force per contact particle and frame), then the particle
 count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the deepest
-penetration and the timings. The paper's Table 1 columns come from a second pass over the first
+penetration, the cloth's edge stretch L / L0 - 1 (`max_edge_stretch`, the largest over all
+frames; `mean_edge_stretch`, the mean over frames and trajectories of the mean stretch of the
+edges) and the timings. The paper's Table 1 columns come from a second pass over the first
 ``--observe-trajectories`` scenes (full rollouts, observed through ``sense.scene_view`` every
 ``--observe-stride``-th frame): `mean_cloth_points` (cloth voxels after the filter),
 `mean_object_points` (object points after the crop), `mean_object_points_before_crop`,
@@ -97,6 +99,8 @@ def run_task(task, args):
         "blown_up": int(len(blown)),
         "blown_up_scenes": blown.tolist(),
         "max_penetration_m": float(summary.penetration.max()),
+        "max_edge_stretch": float(summary.stretch_max.max()),
+        "mean_edge_stretch": float(summary.stretch_mean.mean()),
         "particle_substeps_per_s": float(particles * frame_count.sum() * solver.substeps / run_s),
         "compile_s": round(compile_s, 2),
         "run_s": round(run_s, 2),
@@ -220,13 +224,15 @@ def main(argv=None) -> int:
     save_force_plot(Path(args.out) / "contact_force.png", traces)
 
     header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "pen mm",
-              "cloth pts", "object pts", "run s")
+              "stretch max / mean", "cloth pts", "object pts", "run s")
     print(" | ".join(header), file=sys.stderr)
     for r in rows:
         print(" | ".join([r["task"], str(r["trajectories"]), f"{r['mean_frames']:.0f}",
                           f"{r['contact_trajectory_fraction']:.2f}", f"{r['contact_frame_fraction']:.2f}",
                           f"{r['mean_contact_force_n']:.3f}", str(r["particles"]), str(r["blown_up"]),
-                          f"{1e3 * r['max_penetration_m']:.2f}", f"{r.get('mean_cloth_points', float('nan')):.0f}",
+                          f"{1e3 * r['max_penetration_m']:.2f}",
+                          f"{r['max_edge_stretch']:.3f} / {r['mean_edge_stretch']:.4f}",
+                          f"{r.get('mean_cloth_points', float('nan')):.0f}",
                           f"{r.get('mean_object_points', float('nan')):.0f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
     return 0
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vhr_jax import tasks
+from vhr_jax.tasks import registry
 from vhr_jax.tasks import scene as scene_lib
 
 from task_batches import DISTANCES, scene_batches, simulated
@@ -87,3 +88,17 @@ def test_the_streaming_summary_equals_the_rollout_summary():
     np.testing.assert_allclose(streamed.force_sum, one.force_sum, rtol=1e-3)
     np.testing.assert_allclose(streamed.total_force, one.total_force, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(streamed.penetration, one.penetration, atol=1e-7)
+    np.testing.assert_allclose(streamed.stretch_max, one.stretch_max, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(streamed.stretch_mean, one.stretch_mean, rtol=1e-3, atol=1e-7)
+
+
+def test_edge_stretch_equals_a_numpy_reference():
+    cloth = registry.cloth_model(tasks.Task.BATHING, tasks.smoke_config(tasks.Task.BATHING))
+    rng = np.random.default_rng(0)
+    x = np.asarray(cloth.rest_positions) * rng.uniform(0.9, 1.2, (1, 3)) + rng.normal(0, 2e-3, cloth.rest_positions.shape)
+    got_max, got_mean = scene_lib.edge_stretch(cloth, jnp.asarray(x, jnp.float32))
+    idx, rest, mask = (np.asarray(a) for a in (cloth.stretch.idx, cloth.stretch.rest, cloth.stretch.mask))
+    stretch = np.array([np.linalg.norm(x[i] - x[j]) / r - 1 for (i, j), r, m in zip(idx, rest, mask) if m])
+    assert stretch.min() < 0 < stretch.max()  # both stretched and compressed edges
+    np.testing.assert_allclose(float(got_max), stretch.max(), rtol=1e-4)
+    np.testing.assert_allclose(float(got_mean), np.maximum(stretch, 0).mean(), rtol=1e-4)

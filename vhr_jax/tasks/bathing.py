@@ -22,7 +22,7 @@ from vhr_jax.sim.cloth import ClothModel, make_cloth
 from vhr_jax.tasks import body as body_lib
 from vhr_jax.tasks import garments
 from vhr_jax.tasks import trajectories as traj
-from vhr_jax.tasks.scene import UP, Scene, camera_looking_at
+from vhr_jax.tasks.scene import UP, Scene, assemble, camera_looking_at
 from vhr_jax.tasks.splits import Split, held_out
 
 #: The bathing pose: upper arm down and forward, elbow bent, forearm and hand level, palm down.
@@ -185,25 +185,13 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
     # No grasped particle deeper than the press level: the flat grasp patch on curved skin, and
     # the shoulder and torso in the way near the shoulder.
     path = traj.keep_clear(colliders, path, cloth.grasp.offset, cloth.grasp.mask, level)
-    path = traj.hold_after(path, frames)
     start = waypoints[0]
-    return Scene(
-        colliders=colliders,
-        geom_enabled=jnp.ones(colliders.geom_count, bool),
-        cloth=cloth,
-        x0=cloth.rest_positions + start,
-        gripper_start=start,
-        gripper_path=path,
-        gripper_velocity=traj.velocities(start, path, config.solver.frame_dt),
-        frame_count=frames,
-        frame_mask=traj.frame_mask(frames, t_cfg.max_frames),
-        waypoints=waypoints,
-        nominal_waypoints=nominal,
-        perturbed=jnp.array([False, True, True, True, True]),
-        speed=speed,
+    return assemble(
+        colliders=colliders, cloth=cloth, x0=cloth.rest_positions + start, gripper_start=start,
+        gripper_path=path, frame_count=frames, frame_dt=config.solver.frame_dt,
+        waypoints=waypoints, nominal_waypoints=nominal,
+        perturbed=jnp.array([False, True, True, True, True]), speed=speed, variant=variant,
         camera=camera_looking_at(joints.elbow, config.camera_direction, config.camera_distance_m),
-        variant=variant,
-        scale=jnp.ones((), jnp.float32),
     )
 
 

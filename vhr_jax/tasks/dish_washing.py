@@ -26,7 +26,7 @@ from vhr_jax.sim.colliders import Colliders, GeomType, MeshGrids
 from vhr_jax.tasks import garments
 from vhr_jax.tasks import trajectories as traj
 from vhr_jax.tasks.bathing import WipeConfig, press_level, washcloth
-from vhr_jax.tasks.scene import Scene, camera_looking_at
+from vhr_jax.tasks.scene import Scene, assemble, camera_looking_at
 from vhr_jax.tasks.splits import Split, held_out
 
 GEOM_NAMES = ("plate",)
@@ -174,24 +174,11 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
     path = jax.vmap(follow)(guide, wiping)
     # The flat grasp patch in a concave well: no grasped particle deeper than the press level.
     path = traj.keep_clear(colliders, path, cloth.grasp.offset, cloth.grasp.mask, level)
-    path = traj.hold_after(path, frames)
-    return Scene(
-        colliders=colliders,
-        geom_enabled=jnp.ones(1, bool),
-        cloth=cloth,
-        x0=cloth.rest_positions + start,
-        gripper_start=start,
-        gripper_path=path,
-        gripper_velocity=traj.velocities(start, path, config.solver.frame_dt),
-        frame_count=frames,
-        frame_mask=traj.frame_mask(frames, t_cfg.max_frames),
-        waypoints=waypoints,
-        nominal_waypoints=waypoints,
-        perturbed=jnp.zeros(waypoints.shape[0], bool),
-        speed=speed,
+    return assemble(
+        colliders=colliders, cloth=cloth, x0=cloth.rest_positions + start, gripper_start=start,
+        gripper_path=path, frame_count=frames, frame_dt=config.solver.frame_dt,
+        waypoints=waypoints, speed=speed, variant=plate, scale=scale,
         camera=camera_looking_at(pos + 0.02 * up, config.camera_direction, config.camera_distance_m),
-        variant=plate.astype(jnp.int32),
-        scale=scale.astype(jnp.float32),
     )
 
 

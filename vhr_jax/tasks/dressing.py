@@ -25,7 +25,7 @@ from vhr_jax.sim.cloth import ClothModel, make_cloth
 from vhr_jax.tasks import body as body_lib
 from vhr_jax.tasks import garments
 from vhr_jax.tasks import trajectories as traj
-from vhr_jax.tasks.scene import Scene, camera_looking_at, solver_for_cloth
+from vhr_jax.tasks.scene import Scene, assemble, camera_looking_at, solver_for_cloth
 from vhr_jax.tasks.splits import Split, held_out
 
 #: The dressing pose: arm reaching forward and out, elbow slightly bent, hand at chest height.
@@ -130,25 +130,12 @@ def make(key: jax.Array, split: Split, config: DressingConfig) -> Scene:
     start_and_path = traj.keep_clear(colliders, start_and_path, cloth.grasp.offset, cloth.grasp.mask,
                                      config.clearance_m)
     start, path = start_and_path[0], start_and_path[1:]
-    path = traj.hold_after(path, frames)
-    x0 = cloth.rest_positions + (start - lift)
-    return Scene(
-        colliders=colliders,
-        geom_enabled=jnp.ones(colliders.geom_count, bool),
-        cloth=cloth,
-        x0=x0,
-        gripper_start=start,
-        gripper_path=path,
-        gripper_velocity=traj.velocities(start, path, config.solver_config.frame_dt),
-        frame_count=frames,
-        frame_mask=traj.frame_mask(frames, t_cfg.max_frames),
-        waypoints=waypoints,
-        nominal_waypoints=nominal,
-        perturbed=jnp.ones(nominal.shape[0], bool),
-        speed=speed,
+    return assemble(
+        colliders=colliders, cloth=cloth, x0=cloth.rest_positions + (start - lift),
+        gripper_start=start, gripper_path=path, frame_count=frames,
+        frame_dt=config.solver_config.frame_dt, waypoints=waypoints, nominal_waypoints=nominal,
+        perturbed=jnp.ones(nominal.shape[0], bool), speed=speed, variant=variant,
         camera=camera_looking_at(joints.elbow, config.camera_direction, config.camera_distance_m),
-        variant=variant,
-        scale=jnp.ones((), jnp.float32),
     )
 
 

@@ -25,7 +25,7 @@ from vhr_jax.sim.cloth import ClothModel, make_cloth
 from vhr_jax.sim.colliders import Colliders, GeomType
 from vhr_jax.tasks import garments
 from vhr_jax.tasks import trajectories as traj
-from vhr_jax.tasks.scene import PARK_POSITION, UP, Scene, camera_looking_at
+from vhr_jax.tasks.scene import PARK_POSITION, UP, Scene, assemble, camera_looking_at
 from vhr_jax.tasks.splits import Split
 
 MAX_OBJECTS = 3
@@ -209,26 +209,14 @@ def make(key: jax.Array, split: Split, config: PrimitiveShapesConfig) -> Scene:
     path = traj.press_onto(colliders, guide, level, 0.0, up)
     # A tilted face or an edge under the grasp: no grasped particle deeper than the press level.
     path = traj.keep_clear(colliders, path, cloth.grasp.offset, cloth.grasp.mask, level)
-    path = traj.hold_after(path, frames)
     start = waypoints[0]
     look_at = jnp.stack([jnp.zeros(()), jnp.mean(centre[:, 1]), config.table_height_m + 0.5 * (top - config.table_height_m)])
-    return Scene(
-        colliders=colliders,
-        geom_enabled=enabled,
-        cloth=cloth,
+    return assemble(
+        colliders=colliders, geom_enabled=enabled, cloth=cloth,
         x0=cloth.rest_positions + (start - jnp.asarray(grasp_point, jnp.float32)),
-        gripper_start=start,
-        gripper_path=path,
-        gripper_velocity=traj.velocities(start, path, config.solver.frame_dt),
-        frame_count=frames,
-        frame_mask=traj.frame_mask(frames, t_cfg.max_frames),
-        waypoints=waypoints,
-        nominal_waypoints=waypoints,
-        perturbed=jnp.zeros(waypoints.shape[0], bool),
-        speed=speed,
+        gripper_start=start, gripper_path=path, frame_count=frames, frame_dt=config.solver.frame_dt,
+        waypoints=waypoints, speed=speed, variant=count,
         camera=camera_looking_at(look_at, config.camera_direction, config.camera_distance_m),
-        variant=count.astype(jnp.int32),
-        scale=jnp.ones((), jnp.float32),
     )
 
 

@@ -25,6 +25,7 @@ from vhr_jax import safe
 from vhr_jax.sim import xpbd
 from vhr_jax.sim.cloth import ClothModel
 from vhr_jax.sim.colliders import Colliders, GeomType, signed_distance
+from vhr_jax.tasks import trajectories as traj
 
 #: World up axis (z up everywhere in vhr_jax).
 UP = (0.0, 0.0, 1.0)
@@ -111,6 +112,42 @@ class Scene:
         return self.gripper_path.shape[-2]
 
 
+def assemble(*, colliders: Colliders, cloth: ClothModel, x0, gripper_start, gripper_path, frame_count,
+             frame_dt: float, waypoints, speed, camera: Camera, variant, geom_enabled=None,
+             nominal_waypoints=None, perturbed=None, scale=None) -> Scene:
+    """A task's ``Scene`` from its pieces, with the fields that follow from them filled in.
+
+    The gripper path is held still from frame `frame_count` on (``trajectories.hold_after``); the
+    per-frame gripper velocity and the frame mask follow from it and from `frame_dt` [s]. The
+    defaults: every geom enabled, waypoints not perturbed (nominal = `waypoints`), scale 1.
+    """
+    path = traj.hold_after(gripper_path, frame_count)
+    if geom_enabled is None:
+        geom_enabled = jnp.ones(colliders.geom_count, bool)
+    if nominal_waypoints is None:
+        nominal_waypoints = waypoints
+    if perturbed is None:
+        perturbed = jnp.zeros(waypoints.shape[0], bool)
+    return Scene(
+        colliders=colliders,
+        geom_enabled=geom_enabled,
+        cloth=cloth,
+        x0=x0,
+        gripper_start=gripper_start,
+        gripper_path=path,
+        gripper_velocity=traj.velocities(gripper_start, path, frame_dt),
+        frame_count=frame_count,
+        frame_mask=traj.frame_mask(frame_count, path.shape[0]),
+        waypoints=waypoints,
+        nominal_waypoints=nominal_waypoints,
+        perturbed=perturbed,
+        speed=speed,
+        camera=camera,
+        variant=jnp.asarray(variant, jnp.int32),
+        scale=jnp.ones((), jnp.float32) if scale is None else jnp.asarray(scale, jnp.float32),
+    )
+
+
 def stack(scenes) -> Scene:
     """Stacks scenes of one task along a new leading axis B."""
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *scenes)
@@ -169,6 +206,9 @@ class ContactSummary:
       total_force: (T,) summed normal force over particles per frame [N] (0 on masked frames).
       blown_up: () bool, the solver's health check failed.
       penetration: () deepest particle inside a geom over the frames [m].
+      stretch_max: () largest edge stretch L / L0 - 1 over the valid frames [-].
+      stretch_mean: () mean over the valid frames of the mean edge stretch (compressed edges
+        count as 0) [-].
     """
 
     frames: jax.Array
@@ -178,6 +218,8 @@ class ContactSummary:
     total_force: jax.Array
     blown_up: jax.Array
     penetration: jax.Array
+    stretch_max: jax.Array
+    stretch_mean: jax.Array
 
     @property
     def contact_frame_fraction(self) -> jax.Array:
@@ -196,6 +238,17 @@ def _frame_figures(scene: Scene, contacts: xpbd.Contacts, valid_frame: jax.Array
     return touching, jnp.where(touching, contacts.force, 0.0)
 
 
+def edge_stretch(model: ClothModel, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(largest, mean) stretch L / L0 - 1 of the cloth's edges at positions x (P, 3); a
+    compressed edge counts as 0 in the mean."""
+    cs = model.stretch
+    i, j = cs.idx[:, 0], cs.idx[:, 1]
+    stretch = safe.safe_norm(x[i] - x[j]) / jnp.where(cs.mask, cs.rest, 1.0) - 1.0
+    stretch = jnp.where(cs.mask, stretch, 0.0)
+    count = jnp.maximum(jnp.sum(cs.mask), 1)
+    return jnp.max(stretch), jnp.sum(jnp.maximum(stretch, 0.0)) / count
+
+
 def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.ClothState) -> ContactSummary:
     """Contact figures of a rollout of `scene` (its first ``rollout.x.shape[0]`` frames)."""
     contacts = rollout.contacts
@@ -203,6 +256,7 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
     valid = scene.frame_mask[:frames] & contacts.valid
     touching, force = jax.vmap(lambda c, v: _frame_figures(scene, c, v))(contacts, valid)
     depth = penetration_depth(scene.colliders, rollout.x, scene.cloth.mask)
+    s_max, s_mean = jax.vmap(lambda x: edge_stretch(scene.cloth, x))(rollout.x)
     return ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=jnp.sum(jnp.any(touching, axis=1)).astype(jnp.int32),
@@ -211,6 +265,8 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
         total_force=jnp.sum(force, axis=1),
         blown_up=final_state.blown_up,
         penetration=depth,
+        stretch_max=jnp.max(jnp.where(valid, s_max, 0.0)),
+        stretch_mean=safe.safe_div(jnp.sum(jnp.where(valid, s_mean, 0.0)), jnp.sum(valid).astype(jnp.float32)),
     )
 
 
@@ -228,17 +284,22 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
     zero_i = jnp.zeros((), jnp.int32)
 
     def body(carry, inputs):
-        state, contact_frames, particle_frames, force_sum, depth = carry
+        state, contact_frames, particle_frames, force_sum, depth, s_max, s_sum = carry
         target, valid = inputs
         state, contacts = xpbd.step(model, scene.colliders, state, target, config=config)
         touching, force = _frame_figures(scene, contacts, valid)
+        ok = valid & contacts.valid
         depth = jnp.maximum(depth, jnp.where(valid, penetration_depth(scene.colliders, state.x, model.mask), 0.0))
+        frame_max, frame_mean = edge_stretch(model, state.x)
         carry = (state, contact_frames + jnp.any(touching).astype(jnp.int32),
-                 particle_frames + jnp.sum(touching).astype(jnp.int32), force_sum + jnp.sum(force), depth)
-        return carry, (jnp.sum(force), valid & contacts.valid)
+                 particle_frames + jnp.sum(touching).astype(jnp.int32), force_sum + jnp.sum(force), depth,
+                 jnp.maximum(s_max, jnp.where(ok, frame_max, 0.0)), s_sum + jnp.where(ok, frame_mean, 0.0))
+        return carry, (jnp.sum(force), ok)
 
-    init = (state, zero_i, zero_i, jnp.zeros(()), jnp.zeros(()))
-    (final, contact_frames, particle_frames, force_sum, depth), (total, valid) = jax.lax.scan(body, init, (path, mask))
+    zero = jnp.zeros(())
+    init = (state, zero_i, zero_i, zero, zero, zero, zero)
+    (final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum), (total, valid) = jax.lax.scan(
+        body, init, (path, mask))
     return ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=contact_frames,
@@ -247,6 +308,8 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         total_force=total,
         blown_up=final.blown_up,
         penetration=depth,
+        stretch_max=s_max,
+        stretch_mean=safe.safe_div(s_sum, jnp.sum(valid).astype(jnp.float32)),
     )
 
 
