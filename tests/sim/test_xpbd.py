@@ -327,7 +327,7 @@ def test_tethers_keep_a_hanging_sheet_at_rest_length_and_carry_its_weight():
         final, out = val.run(model, None, grip, 90, config)
         anchor = np.asarray(out.contacts.anchor_force)[-val.AVERAGE_FRAMES:].mean(axis=0)
         results[tethers] = (anchor / val._weight(model), val.edge_strain(model, final.x).max())
-    (f_free, s_free), (f_teth, s_teth) = results[False], results[True]
+    (_, s_free), (f_teth, s_teth) = results[False], results[True]
     assert s_free > 0.02  # the edge constraints alone do not hold the length at 10 substeps
     assert s_teth < 1e-3
     assert abs(f_teth[2] - 1.0) <= val.HANG_FORCE_TOL
