@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vhr_jax import config as config_lib
 from vhr_jax import labels as labels_lib
 from vhr_jax.sense import camera, observe, raycast
 from vhr_jax.sim import validation, xpbd
@@ -43,6 +44,9 @@ SCENES = {
     "dressing": (48, 0.9, (2048, 4096, 6144, 49152, 196608)),
     "bathing": (12, 0.2, (1024, 512, 1024, 8192, None)),
 }
+#: Raster window [px]: the dressing sheet's triangles near the camera, jittered, outgrow the
+#: default 16 px (the paper preset's full-size cloths use the same 24).
+RASTER_WINDOW_PX = {"dressing": config_lib.PAPER_RASTER_WINDOW_PX, "bathing": None}
 ARM_RADIUS_M = 0.045
 ARM_HALF_LENGTH_M = 0.3
 ARM_HEIGHT_M = 0.5
@@ -75,7 +79,8 @@ def make_scene(name: str):
     r = ARM_RADIUS_M + 0.005
     y = np.abs(x[:, 1])
     x[:, 2] = ARM_HEIGHT_M + np.where(y < r, np.sqrt(np.maximum(r * r - y * y, 0.0)), -(y - r) * 0.8)
-    config = observe.SenseConfig(camera=camera.CameraConfig(raster_pair_capacity=pair_capacity),
+    window = {} if RASTER_WINDOW_PX[name] is None else {"raster_window_px": RASTER_WINDOW_PX[name]}
+    config = observe.SenseConfig(camera=camera.CameraConfig(raster_pair_capacity=pair_capacity, **window),
                                  object_voxel_capacity=object_capacity,
                                  cloth_voxel_capacity=cloth_capacity, capacity=capacity,
                                  cloth_pixel_capacity=pixel_capacity)
