@@ -133,7 +133,7 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
 
 def throughput_row(n, batch, method, args, info):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
-                               color_unroll=args.color_unroll)
+                               color_unroll=args.color_unroll, color_update=args.color_update)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
     frames = args.frames
@@ -170,7 +170,7 @@ def throughput_row(n, batch, method, args, info):
     row = {
         "kind": "throughput", "size": n, "particles": p, "batch": batch, "method": method,
         "frames": frames, "substeps": config.substeps, "iterations": config.iterations, "color_unroll": config.color_unroll,
-        "model_per_scene": bool(args.model_per_scene),
+        "color_update": config.color_update, "model_per_scene": bool(args.model_per_scene),
         "compile_s": round(compile_s, 3), "first_call_s": round(first_s, 4),
         "steady_s": round(steady, 5), "steady_s_all": [round(t, 5) for t in times],
         "particle_substeps_per_s": round(batch * p * substeps_total / steady, 1),
@@ -349,6 +349,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=1)
     ap.add_argument("--color-unroll", type=int, default=1,
                     help="unroll factor of the Gauss-Seidel colour loop (SolverConfig.color_unroll)")
+    ap.add_argument("--color-update", choices=["scatter", "gather"], default="scatter",
+                    help="how a colour's corrections reach the particles (SolverConfig.color_update)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--max-particles", type=int, default=None,
                     help=f"skip combos with N*N*batch above this (default {CPU_MAX_PARTICLES} on CPU, "

@@ -377,3 +377,33 @@ def test_gradients_through_taut_tethers_match_central_differences():
             e = jnp.zeros_like(delta).at[i, j].set(eps)
             fd = (f(delta + e) - f(delta - e)) / (2 * eps)
             assert abs(float(g[i, j]) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-9, (i, j, g[i, j], fd)
+
+
+def test_gathered_colour_updates_equal_the_scattered_ones():
+    """SolverConfig.color_update: a gather per particle gives the numbers of a scatter per row.
+
+    Up to float32 rounding (XLA fuses the two programs differently: 3e-14 m after one frame),
+    which this grasped, moving cloth amplifies by about 10x per frame; a wrong slot would show
+    at once at the size of a correction (~1e-3 m)."""
+    colliders = val.colliders_of([(GeomType.SPHERE, (0.0, 0.0, 0.3), (0.15, 0.0, 0.0))])
+    mesh = cloth_lib.grid_mesh(0.4, 0.4, 9, 9, z=0.47)
+    model = cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=np.asarray(mesh.vertices)[0])
+    path = jnp.linspace(jnp.asarray(mesh.vertices[0], jnp.float32), jnp.array([-0.1, -0.1, 0.3]), 30)
+    outs = {}
+    for update in ("scatter", "gather"):
+        config = xpbd.SolverConfig(substeps=8, color_update=update)
+        outs[update] = val.run(model, colliders, path[0], 30, config, path=path)[1]
+    x0, x1 = np.asarray(outs["scatter"].x), np.asarray(outs["gather"].x)
+    step = np.abs(np.diff(x0, axis=0)).max()
+    assert step > 1e-3  # the cloth moves by millimetres per frame
+    np.testing.assert_allclose(x1[:3], x0[:3], atol=1e-7)
+    np.testing.assert_allclose(x1, x0, atol=1e-3 * step)
+    f0, f1 = np.asarray(outs["scatter"].contacts.force), np.asarray(outs["gather"].contacts.force)
+    assert f0[-1].sum() > 0.01  # the cloth does press on the sphere
+    np.testing.assert_allclose(f1.sum(-1), f0.sum(-1), rtol=1e-3)
+    # A cloth of padding only (every row masked) is left alone.
+    empty = cloth_lib.empty_cloth(16)
+    final, _ = val.run(empty, colliders, np.zeros(3), 3, xpbd.SolverConfig(substeps=2, color_update="gather"))
+    np.testing.assert_array_equal(np.asarray(final.x), np.asarray(empty.rest_positions))
+    with pytest.raises(ValueError, match="color_update"):
+        xpbd.SolverConfig(color_update="atomic")

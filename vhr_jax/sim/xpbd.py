@@ -97,6 +97,12 @@ class SolverConfig:
       color_unroll: unroll factor of the Gauss-Seidel colour loop (``lax.scan(unroll=...)``);
         on a GPU each loop trip costs kernel launches and a loop-condition round trip, so
         unrolling trades compile time for fewer trips. True unrolls fully.
+      color_update: how a Gauss-Seidel colour's corrections reach the particles (static; the
+        same numbers either way). ``"scatter"``: ``dx.at[idx].add(corr)``, a scatter of the
+        colour's rows. ``"gather"``: every particle gathers its correction from the colour's
+        rows through a per-frame (colours, P) table of which row slot touches it (rows of one
+        colour share no particle), a dense read-add-write of dx with no scatter; under ``vmap``
+        on a GPU a scatter becomes atomics with per-scene index arrays.
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -119,6 +125,7 @@ class SolverConfig:
     blowup_speed: float = 50.0
     remat_frames: bool = False
     color_unroll: int | bool = 1
+    color_update: Literal["scatter", "gather"] = "scatter"
 
     def __post_init__(self):
         errors = []
@@ -138,6 +145,8 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
+        if self.color_update not in ("scatter", "gather"):
+            errors.append(f"color_update must be 'scatter' or 'gather', got {self.color_update!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.self_collision_friction < 0:
@@ -270,6 +279,17 @@ def _color_blocks(cs: ConstraintSet, w: jax.Array) -> _Rows:
     return _Rows(idx, cs.rest[rows], cs.compliance[rows], cs.aux[rows], cs.mask[rows] & valid, w[idx])
 
 
+def _color_slots(rows: _Rows, particle_count: int) -> jax.Array:
+    """(K, P) int32: for colour k and particle p, the flat index s * arity + a of the row slot
+    (row s, position a) of that colour touching p, or S * arity (a zero row) if none does."""
+    k, s, arity = rows.idx.shape
+    flat = jnp.broadcast_to(jnp.arange(s * arity, dtype=jnp.int32).reshape(1, s, arity), (k, s, arity))
+    target = jnp.where(rows.mask[..., None], rows.idx, particle_count)  # masked rows: dropped
+    colour = jnp.broadcast_to(jnp.arange(k)[:, None, None], (k, s, arity))
+    slots = jnp.full((k, particle_count), s * arity, jnp.int32)
+    return slots.at[colour, target].set(flat, mode="drop")
+
+
 def _relative(idx, x0, dx):
     """(R, arity, 3) positions x0 + dx of each row's particles relative to its first particle.
 
@@ -372,19 +392,26 @@ def _sets(model: ClothModel):
     )
 
 
-def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unroll=1):
-    """One Gauss-Seidel sweep over the colours of each kind; lams are in colour layout (K, S, ...)."""
+def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unroll=1, slots=None):
+    """One Gauss-Seidel sweep over the colours of each kind; lams are in colour layout (K, S, ...).
+
+    With `slots` (name -> (K, P) from ``_color_slots``) the corrections are gathered per particle
+    instead of scattered per row."""
     new_lams = {}
     for name, _, project, _ in _sets(model):
 
         def color_step(dx, block, project=project):
-            rows, lam = block
+            rows, lam, slot = block
             corr, dlam = project(rows, x0, dx, w, lam, alpha_scale, 1.0)
-            # Rows of one colour share no particle: the scatter has no conflicts.
-            return dx.at[rows.idx].add(corr), lam + dlam
+            if slot is None:
+                # Rows of one colour share no particle: the scatter has no conflicts.
+                return dx.at[rows.idx].add(corr), lam + dlam
+            flat = jnp.concatenate([corr.reshape(-1, 3), jnp.zeros((1, 3), corr.dtype)])
+            return dx + flat[slot], lam + dlam
 
+        slot = None if slots is None else slots[name]
         dx, new_lams[name] = jax.lax.scan(
-            color_step, dx, (blocks[name], lams[name]), unroll=color_unroll
+            color_step, dx, (blocks[name], lams[name], slot), unroll=color_unroll
         )
     return dx, new_lams
 
@@ -472,12 +499,14 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     if has_geoms:
         mu_s_geom = colliders.friction
         mu_k_geom = colliders.friction * config.kinetic_friction_ratio
-    counts = blocks = None
+    counts = blocks = slots = None
     if config.method == "jacobi":
         counts = _constraint_counts(model)
         lam_shapes = {name: (cs.count,) + shape for name, cs, _, shape in _sets(model)}
     else:
         blocks = {name: _color_blocks(cs, w) for name, cs, _, _ in _sets(model)}
+        if config.color_update == "gather":
+            slots = {name: _color_slots(rows, model.particle_count) for name, rows in blocks.items()}
         lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
     nl = None
     if config.self_collision:
@@ -516,7 +545,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             with jax.named_scope("cloth_constraints"):
                 if config.method == "gauss_seidel":
                     dx, lams = _solve_gauss_seidel(
-                        model, x, dx, w, lams, alpha_scale, blocks, config.color_unroll
+                        model, x, dx, w, lams, alpha_scale, blocks, config.color_unroll, slots
                     )
                 else:
                     dx, lams = _solve_jacobi(
