@@ -187,6 +187,10 @@ def observations(data) -> Observation:
 # --------------------------------------------------------------------------------------------
 # timing
 # --------------------------------------------------------------------------------------------
+#: Set by ``--profile``: every timed program also gets its top ops (``kernel_profile.py``).
+PROFILE = False
+
+
 def compile_and_time(fn, args, warmup, iters, donate=None):
     """Compile (timed apart) then time ``iters`` calls; returns (stats dict, last output)."""
     t0 = time.perf_counter()
@@ -217,6 +221,15 @@ def compile_and_time(fn, args, warmup, iters, donate=None):
         return times[min(len(times) - 1, int(round(p * (len(times) - 1))))]
 
     stats = dict(compile_s=compile_s, median_ms=statistics.median(times), min_ms=times[0], p10_ms=q(0.1), p90_ms=q(0.9), iters=iters)
+    if PROFILE:
+        import kernel_profile  # experiments/, beside this script
+
+        def one():
+            call()
+            return out
+
+        stats["top_ops"] = kernel_profile.top_ops(one, compiled.as_text(), repeats=2)
+        print(kernel_profile.format_rows(stats["top_ops"]), file=sys.stderr, flush=True)
     return stats, out
 
 
@@ -385,8 +398,11 @@ def main():
     p.add_argument("--peer-batches", default="1,8", help="batches the peer dumps and runs")
     p.add_argument("--peer-args", default="", help="extra arguments for the peer, e.g. '--compile on --tf32 on'")
     p.add_argument("--peer-dump-only", action="store_true", help="use the peer's inputs but do not run its benchmark")
+    p.add_argument("--profile", action="store_true", help="add each program's top ops (kernel_profile.py)")
     p.add_argument("--inputs", default=None, help="folder of peer-dumped npz inputs (default: experiments/out/peer_inputs with --peer)")
     args = p.parse_args()
+    global PROFILE
+    PROFILE = args.profile
     args.models = args.models.split(",")
     args.fps_unroll = [int(u) for u in args.fps_unroll.split(",")]
     args.modes = set(args.modes.split(","))
@@ -406,6 +422,9 @@ def main():
         inputs_dir = inputs_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "out", "peer_inputs")
         os.makedirs(inputs_dir, exist_ok=True)
         peer_rows = run_peer(args, sizes, inputs_dir)
+        for r in peer_rows:  # printed now: a time limit later must not lose them
+            r.setdefault("source", "torch_peer")
+            emit(r)
     for name in args.models:
         for size in sizes:
             for batch in batches:
@@ -415,9 +434,6 @@ def main():
                     bench_model(name, size, batch, data, args, base, emit)
                 except Exception as exc:  # report and go on (e.g. out of memory at large batch)
                     emit(dict(base, model=name, size=size, batch=batch, mode="error", error=f"{type(exc).__name__}: {exc}"[:2000]))
-    for r in peer_rows:
-        r.setdefault("source", "torch_peer")
-        emit(r)
     for r in ratios(rows, peer_rows):
         emit(r)
 

@@ -164,6 +164,12 @@ def throughput_row(n, batch, method, args, info):
         times.append(time.perf_counter() - t0)
     steady = statistics.median(times)
     final, roll = out
+    profile = []
+    if args.profile:
+        import kernel_profile  # experiments/, beside this script
+
+        profile = kernel_profile.top_ops(lambda: compiled(*call_args), compiled.as_text(), repeats=2)
+        log(f"  top ops, {n}x{n} B={batch} {method} ({config.color_update}):\n" + kernel_profile.format_rows(profile))
     substeps_total = frames * config.substeps
     per_substep = steady / substeps_total
     one_col = jax.tree.map(lambda a: a[0], colliders)
@@ -189,6 +195,8 @@ def throughput_row(n, batch, method, args, info):
                    floor_fraction=round(floor / per_substep, 6),
                    achieved_gbs=round(row["bytes_per_substep"] / per_substep / 1e9, 3))
     row.update(info)
+    if profile:
+        row["top_ops"] = profile
     if args.device_label:
         row["device_label"] = args.device_label
     return row
@@ -349,6 +357,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=1)
     ap.add_argument("--color-unroll", type=int, default=1,
                     help="unroll factor of the Gauss-Seidel colour loop (SolverConfig.color_unroll)")
+    ap.add_argument("--profile", action="store_true",
+                    help="trace two calls of every throughput program and add its top ops (kernel_profile.py)")
     ap.add_argument("--color-update", choices=["scatter", "gather"], default="scatter",
                     help="how a colour's corrections reach the particles (SolverConfig.color_update)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")

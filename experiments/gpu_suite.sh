@@ -20,12 +20,16 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 $PY -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches 1,64,1024 --methods gauss_seidel --frames 2 --max-particles 0
+# The colour update as a scatter (the default) against the gather, with each program's top ops.
+has gather && step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
+has sim_profile && step sim_profile 120 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --frames 2 --max-particles 0 --profile
 has unroll && step unroll 70 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-unroll 64 --frames 2 --max-particles 0
 has jacobi && step jacobi 40 $PY experiments/bench_sim.py --sizes 100 --batches 1024 --methods jacobi --frames 2 --max-particles 0
 has observe && step observe 70 $PY experiments/bench_observe.py --batches 1,256
 has validate && step validate 90 $PY experiments/validate_physics.py --size 25
-has models_gns && step models_gns 120 $PY experiments/bench_models.py --models gns --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
-has models_pn2 && step models_pn2 100 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+has models_gns && step models_gns 240 $PY experiments/bench_models.py --models gns --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+has gns_profile && step gns_profile 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --profile
+has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 has tasks && step tasks 200 $PY experiments/task_stats.py --trajectories 50 --out "$OUT"
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
