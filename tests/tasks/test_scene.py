@@ -102,3 +102,30 @@ def test_edge_stretch_equals_a_numpy_reference():
     assert stretch.min() < 0 < stretch.max()  # both stretched and compressed edges
     np.testing.assert_allclose(float(got_max), stretch.max(), rtol=1e-4)
     np.testing.assert_allclose(float(got_mean), np.maximum(stretch, 0).mean(), rtol=1e-4)
+
+
+def test_dish_washing_grasp_stays_on_the_upper_side_of_the_plate():
+    """Every grasped particle, on every frame of the path, is at least the press level above the
+    plate's upper surface (plate-local height over the revolved top profile, NumPy): a flat patch
+    on a steep, thin well once reached through the wall and wiped the plate's underside."""
+    from vhr_jax.tasks import dish_washing, garments
+
+    task = tasks.Task.DISH_WASHING
+    config = tasks.default_config(task)
+    cloth = registry.cloth_model(task, config)
+    level = float(dish_washing.press_level(cloth, config.wipe, config.solver))
+    scenes = jax.jit(jax.vmap(tasks.scene_maker(task, tasks.Split.TEST, config)))(
+        tasks.scene_keys(task, tasks.Split.TEST, 24))
+    radii, heights = garments.plate_top_curves()
+    offsets = np.asarray(cloth.grasp.offset)[np.asarray(cloth.grasp.mask)]
+    worst = np.inf
+    for i in range(24):
+        plate, scale = int(scenes.variant[i]), float(scenes.scale[i])
+        pos, rot = np.asarray(scenes.colliders.pos[i, 0]), np.asarray(scenes.colliders.rot[i, 0])
+        frames = int(scenes.frame_count[i])
+        grasped = np.asarray(scenes.gripper_path[i, :frames])[:, None, :] + offsets[None]
+        local = (grasped - pos) @ rot
+        r = np.minimum(np.hypot(local[..., 0], local[..., 1]), garments.PLATES[plate].radius_m * scale)
+        top = np.interp(r / scale, radii[plate], heights[plate]) * scale
+        worst = min(worst, float((local[..., 2] - top).min()))
+    assert worst >= level - 1e-4, (worst, level)

@@ -171,7 +171,18 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
         above = jnp.dot(g - pressed, up) > 0
         return jnp.where(wipe | ~above, pressed, g)
 
-    path = jax.vmap(follow)(guide, wiping)
+    def lift(g):
+        """Raises the gripper along `up` until every grasped particle is `level` above the upper
+        surface (vertically, plate-local). The grasp patch is flat: on a steep, thin well its
+        outer particles would reach through the wall, and ``keep_clear`` would then push them
+        out on the underside, pinning the cloth across the plate."""
+        local = (g[None] + cloth.grasp.offset - pos) @ rot  # rows of rot.T @ (p - pos)
+        r = jnp.minimum(safe.safe_norm(local[:, :2]), edge * scale)
+        top = jnp.interp(r / scale, r_curve, z_curve) * scale
+        deficit = jnp.max(jnp.where(cloth.grasp.mask, level - (local[:, 2] - top), -jnp.inf))
+        return g + jnp.maximum(deficit, 0.0) * up
+
+    path = jax.vmap(lift)(jax.vmap(follow)(guide, wiping))
     # The flat grasp patch in a concave well: no grasped particle deeper than the press level.
     path = traj.keep_clear(colliders, path, cloth.grasp.offset, cloth.grasp.mask, level)
     return assemble(
