@@ -4,9 +4,9 @@ import vhr_jax
 
 
 def test_autotune_flag_is_added_once_and_respects_the_users_choice():
-    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
+    env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
     assert vhr_jax.gpu_xla_flags(env) == vhr_jax.GPU_AUTOTUNE_FLAG
-    assert env["XLA_FLAGS"] == "--xla_dump_to=/tmp/x --xla_gpu_autotune_level=0"
+    assert env["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false --xla_gpu_autotune_level=0"
     assert vhr_jax.gpu_xla_flags(env) is None  # already there: not added twice
     assert env["XLA_FLAGS"].count("autotune") == 1
     mine = {"XLA_FLAGS": "--xla_gpu_autotune_level=4"}
