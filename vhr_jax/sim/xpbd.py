@@ -8,7 +8,8 @@ substep of length h:
 
 1. v += h g;  dx = h v                                   (explicit prediction)
 2. per iteration: cloth constraints (stretch, shear, bend), self-collision, grasp anchors,
-   tethers (if the cloth has them), contacts with the rigid world (normal, then position-based Coulomb friction)
+   tethers (if the cloth has them), contacts with the rigid world (normal, then
+   position-based Coulomb friction)
 3. v = dx / h, then linear damping;  x += dx.
 
 The solver works on the substep displacement dx rather than on positions (see ``_project``):
@@ -98,7 +99,7 @@ class SolverConfig:
         on a GPU each loop trip costs kernel launches and a loop-condition round trip, so
         unrolling trades compile time for fewer trips. True unrolls fully.
       color_update: how a Gauss-Seidel colour's corrections reach the particles (static; the
-        same numbers either way). ``"scatter"``: ``dx.at[idx].add(corr)``, a scatter of the
+        same results up to float32 rounding). ``"scatter"``: ``dx.at[idx].add(corr)``, a scatter of the
         colour's rows. ``"gather"``: every particle gathers its correction from the colour's
         rows through a per-frame (colours, P) table of which row slot touches it (rows of one
         colour share no particle), a dense read-add-write of dx with no scatter; under ``vmap``
@@ -193,8 +194,8 @@ class Contacts:
       force: (P,) normal force magnitude on the particle, mean lambda_n / h^2 [N].
       friction: (P, 3) friction force on the particle [N].
       geom: (P,) int32 index of the geom touched (-1 if none).
-      anchor_force: (3,) total force of the grasp anchors and tethers on the cloth [N] (the gripper feels
-        minus this).
+      anchor_force: (3,) total force of the grasp anchors and tethers on the cloth [N] (the
+        gripper feels minus this).
       valid: () bool, False when the scene is blown up (its labels must not be used).
     """
 
