@@ -29,7 +29,8 @@ projection per iteration and stop a cloth hanging from the gripper from stretchi
 weight, which the edge constraints alone reach only with many substeps (XPBD's iteration-count
 dependence); slack, they do nothing. Their pull is part of the gripper's anchor force.
 
-Limitations: no anisotropy (warp / weft), no strain limiting beyond tethers; the colouring for Gauss-Seidel is
+Limitations: no anisotropy (warp / weft), no strain limiting beyond tethers; the colouring
+for Gauss-Seidel is
 greedy and then balanced (not minimal). With few substeps a stiff bending modulus is not
 reached (XPBD's iteration-count dependence): a clamped strip of B = 0.02 N m sags 3x more at
 40 substeps than at 160.
@@ -438,8 +439,9 @@ def make_grasp(vertices, particles, point) -> Grasp:
 def make_tethers(edges, edge_len, particle_count: int, grasp_particles, slack: float = 1.0) -> Tethers:
     """Tether every particle to its nearest grasp anchor along the mesh edges (host-side).
 
-    The length is the shortest edge path in the rest mesh (multi-source Dijkstra), which is
-    never shorter than the true geodesic, so a tether never pulls a cloth at rest.
+    The length is the shortest edge path in the rest mesh (multi-source Dijkstra), never shorter
+    than the true geodesic: at rest no tether is stretched, and a particle in a straight edge line
+    with its anchor sits exactly at its length (a slack above 1 leaves it room).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
