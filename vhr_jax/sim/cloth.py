@@ -30,8 +30,7 @@ weight, which the edge constraints alone reach only with many substeps (XPBD's i
 dependence); slack, they do nothing. Their pull is part of the gripper's anchor force.
 
 Limitations: no anisotropy (warp / weft), no strain limiting beyond tethers; the colouring
-for Gauss-Seidel is
-greedy and then balanced (not minimal). With few substeps a stiff bending modulus is not
+for Gauss-Seidel is greedy and then balanced (not minimal). With few substeps a stiff bending modulus is not
 reached (XPBD's iteration-count dependence): a clamped strip of B = 0.02 N m sags 3x more at
 40 substeps than at 160.
 """
