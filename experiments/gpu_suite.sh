@@ -46,4 +46,7 @@ if has task_models; then
     cp runs/$task-force/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$task-force/" 2>/dev/null
   done
 fi
+# The device returns at most 8 files: pack every step's output into one archive beside the summary.
+tmp=$(mktemp -d) && tar czf "$tmp/suite.tgz" -C "$OUT" --exclude ./suite.txt --exclude ./gpu.txt . \
+  && find "$OUT" -mindepth 1 ! -name suite.txt ! -name gpu.txt -delete && mv "$tmp/suite.tgz" "$OUT/"
 exit 0
