@@ -133,7 +133,8 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
 
 def throughput_row(n, batch, method, args, info):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
-                               color_unroll=args.color_unroll, color_update=args.color_update)
+                               color_unroll=args.color_unroll, color_update=args.color_update,
+                               kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
     frames = args.frames
@@ -176,7 +177,8 @@ def throughput_row(n, batch, method, args, info):
     row = {
         "kind": "throughput", "size": n, "particles": p, "batch": batch, "method": method,
         "frames": frames, "substeps": config.substeps, "iterations": config.iterations, "color_unroll": config.color_unroll,
-        "color_update": config.color_update, "model_per_scene": bool(args.model_per_scene),
+        "color_update": config.color_update, "kernel_rows": config.kernel_rows,
+        "kernel_warps": config.kernel_warps, "model_per_scene": bool(args.model_per_scene),
         "compile_s": round(compile_s, 3), "first_call_s": round(first_s, 4),
         "steady_s": round(steady, 5), "steady_s_all": [round(t, 5) for t in times],
         "particle_substeps_per_s": round(batch * p * substeps_total / steady, 1),
@@ -359,8 +361,13 @@ def main(argv=None):
                     help="unroll factor of the Gauss-Seidel colour loop (SolverConfig.color_unroll)")
     ap.add_argument("--profile", action="store_true",
                     help="trace two calls of every throughput program and add its top ops (kernel_profile.py)")
-    ap.add_argument("--color-update", choices=["scatter", "gather"], default="scatter",
-                    help="how a colour's corrections reach the particles (SolverConfig.color_update)")
+    ap.add_argument("--color-update", choices=["scatter", "gather", "kernel"], default="scatter",
+                    help="how a colour's corrections reach the particles (SolverConfig.color_update; "
+                         "'kernel': the whole sweep as one Pallas kernel)")
+    ap.add_argument("--kernel-rows", type=int, default=1024,
+                    help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
+    ap.add_argument("--kernel-warps", type=int, default=4,
+                    help="GPU warps of a 'kernel' sweep's program (SolverConfig.kernel_warps)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--max-particles", type=int, default=None,
                     help=f"skip combos with N*N*batch above this (default {CPU_MAX_PARTICLES} on CPU, "

@@ -58,18 +58,29 @@ def make_trainer(task, model, envs, args):
     return train_lib.Trainer(cli.apply_overrides(config_lib.preset(args.preset, task), overrides))
 
 
+def progress(task, model, what, t0=None):
+    """A stderr line per stage, so a run stopped at a time limit shows where its time went."""
+    took = "" if t0 is None else f" ({time.perf_counter() - t0:.1f} s)"
+    print(f"  [{task} {model}] {what}{took}", file=sys.stderr, flush=True)
+
+
 def run_task(task, envs, args):
     """Rows of one task and batch: generation timed once (it does not depend on the model)."""
     rows, buffer, generation = [], None, None
     for model in args.models.split(","):
+        t0 = time.perf_counter()
         trainer = make_trainer(task, model, envs, args)
+        progress(task, model, "trainer built", t0)
         config = trainer.config
         t0 = time.perf_counter()
         carry = jax.jit(trainer.init)(jax.random.PRNGKey(0))
         jax.block_until_ready(carry)
         init_s = time.perf_counter() - t0
+        progress(task, model, "carry initialised", t0)
         if buffer is None:
+            t0 = time.perf_counter()
             carry, info, gen_compile_s, gen_s = timed(trainer.generate, carry, args.repeats)
+            progress(task, model, f"generation compiled in {gen_compile_s:.1f} s, timed", t0)
             info = jax.device_get(info)
             frames = int(info.frames)
             generation = {"gen_frames_per_s": frames / gen_s, "gen_valid_frames_per_s": int(info.valid_frames) / gen_s,
@@ -78,7 +89,9 @@ def run_task(task, envs, args):
             buffer = carry.buffer
         else:
             carry = carry.replace(buffer=buffer)
+        t0 = time.perf_counter()
         carry, _, train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
+        progress(task, model, f"training compiled in {train_compile_s:.1f} s, timed", t0)
         buffer = carry.buffer
         source = trainer.sources[0]
         rows.append({

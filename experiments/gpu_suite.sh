@@ -22,6 +22,10 @@ cat "$OUT/gpu.txt"
 has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches 1,64,1024 --methods gauss_seidel --frames 2 --max-particles 0
 # The colour update as a scatter (the default) against the gather, with each program's top ops.
 has gather && step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
+# The whole Gauss-Seidel sweep as one Pallas (Triton) kernel per scene, two chunk shapes, profiled.
+has kernel && step kernel 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,64,1024 --methods gauss_seidel --color-update kernel --frames 2 --max-particles 0 --profile
+has kernel_w8 && step kernel_w8 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 2048 --kernel-warps 8 --frames 2 --max-particles 0
+has kernel_r256 && step kernel_r256 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 256 --kernel-warps 2 --frames 2 --max-particles 0
 has sim_profile && step sim_profile 120 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --frames 2 --max-particles 0 --profile
 has unroll && step unroll 70 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-unroll 64 --frames 2 --max-particles 0
 has jacobi && step jacobi 40 $PY experiments/bench_sim.py --sizes 100 --batches 1024 --methods jacobi --frames 2 --max-particles 0

@@ -61,6 +61,7 @@ from flax import struct
 
 from vhr_jax import safe
 from vhr_jax.sim import colliders as colliders_lib
+from vhr_jax.sim import gs_kernel
 from vhr_jax.sim import neighbors as neighbors_lib
 from vhr_jax.sim.cloth import ClothModel, ConstraintSet, dihedral_angle
 
@@ -126,7 +127,9 @@ class SolverConfig:
     blowup_speed: float = 50.0
     remat_frames: bool = False
     color_unroll: int | bool = 1
-    color_update: Literal["scatter", "gather"] = "scatter"
+    color_update: Literal["scatter", "gather", "kernel"] = "scatter"
+    kernel_rows: int = 1024
+    kernel_warps: int = 4
 
     def __post_init__(self):
         errors = []
@@ -146,8 +149,12 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
-        if self.color_update not in ("scatter", "gather"):
-            errors.append(f"color_update must be 'scatter' or 'gather', got {self.color_update!r}")
+        if self.color_update not in ("scatter", "gather", "kernel"):
+            errors.append(f"color_update must be 'scatter', 'gather' or 'kernel', got {self.color_update!r}")
+        if self.kernel_rows < 16 or self.kernel_rows & (self.kernel_rows - 1):
+            errors.append(f"kernel_rows must be a power of two >= 16, got {self.kernel_rows}")
+        if self.kernel_warps not in (1, 2, 4, 8, 16, 32):
+            errors.append(f"kernel_warps must be a power of two in [1, 32], got {self.kernel_warps}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.self_collision_friction < 0:
@@ -417,6 +424,52 @@ def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unrol
     return dx, new_lams
 
 
+def _kernel_blocks(blocks: dict, chunk: int) -> tuple[dict, dict]:
+    """Colour blocks (kind -> _Rows) in the Pallas sweep's layout, and each kind's colour count."""
+    packed = {name: gs_kernel.pack(r.idx, r.w, r.rest, r.compliance, r.aux, r.mask, chunk)
+              for name, r in blocks.items()}
+    return packed, {name: r.idx.shape[0] for name, r in blocks.items()}
+
+
+def _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams):
+    """The Pallas sweep's function as the XLA scatter sweep, on the kernel's layout."""
+    blocks, xla_lams = {}, {}
+    for name, _, n_lam in gs_kernel.KINDS:
+        idx, w, rest, comp, aux, mask = gs_kernel.unpack_rows(packed[name], colors[name])
+        if name == "shear":
+            aux = aux.reshape(aux.shape[:2] + (2, 2))
+        blocks[name] = _Rows(idx, rest, comp, aux, mask, w)
+        lam = lams[name].T.reshape(idx.shape[:2] + (n_lam,))
+        xla_lams[name] = lam[..., 0] if name != "bend" else lam
+    dx, xla_lams = _solve_gauss_seidel(model, x0, dx, None, xla_lams, alpha_scale, blocks)
+    out = {}
+    for name, _, n_lam in gs_kernel.KINDS:
+        lam = xla_lams[name]
+        out[name] = lam.reshape(-1, n_lam).T
+    return dx, out
+
+
+def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, dx, lams):
+    """The Pallas sweep, differentiable: its backward pass is the XLA scatter sweep's."""
+
+    def reference(packed, x0, dx, lams):
+        return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)
+
+    @jax.custom_vjp
+    def sweep(packed, x0, dx, lams):
+        return gs_kernel.sweep(packed, colors, x0, dx, lams, alpha_scale,
+                               chunk=config.kernel_rows, num_warps=config.kernel_warps)
+
+    def fwd(packed, x0, dx, lams):
+        return sweep(packed, x0, dx, lams), (packed, x0, dx, lams)
+
+    def bwd(res, ct):
+        return jax.vjp(reference, *res)[1](ct)
+
+    sweep.defvjp(fwd, bwd)
+    return sweep(packed, x0, dx, lams)
+
+
 def _constraint_counts(model: ClothModel) -> jax.Array:
     counts = jnp.zeros(model.particle_count, jnp.float32)
     for _, cs, _, _ in _sets(model):
@@ -506,9 +559,16 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         lam_shapes = {name: (cs.count,) + shape for name, cs, _, shape in _sets(model)}
     else:
         blocks = {name: _color_blocks(cs, w) for name, cs, _, _ in _sets(model)}
+        lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
         if config.color_update == "gather":
             slots = {name: _color_slots(rows, model.particle_count) for name, rows in blocks.items()}
-        lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
+        elif config.color_update == "kernel":
+            if model.bending != "isometric":
+                raise ValueError(f"color_update='kernel' needs isometric bending, the cloth has "
+                                 f"{model.bending!r}")
+            packed, colors = _kernel_blocks(blocks, config.kernel_rows)
+            lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
+                          for name, _, n_lam in gs_kernel.KINDS}
     nl = None
     if config.self_collision:
         nl = neighbors_lib.neighbor_list(
@@ -544,7 +604,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         phi = normal = geom = surface = None
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
-                if config.method == "gauss_seidel":
+                if config.color_update == "kernel" and config.method == "gauss_seidel":
+                    dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams)
+                elif config.method == "gauss_seidel":
                     dx, lams = _solve_gauss_seidel(
                         model, x, dx, w, lams, alpha_scale, blocks, config.color_unroll, slots
                     )

@@ -1,0 +1,167 @@
+"""The Pallas Gauss-Seidel sweep (SolverConfig.color_update="kernel") against the XLA sweep.
+
+On the CPU the kernel runs in Pallas' interpret mode; its Triton lowering (what a GPU runs) is
+checked by lowering for CUDA, which needs no GPU.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from vhr_jax.sim import cloth as cloth_lib
+from vhr_jax.sim import gs_kernel
+from vhr_jax.sim import validation as val
+from vhr_jax.sim import xpbd
+from vhr_jax.sim.colliders import GeomType
+
+H = 1.0 / 60.0 / 8
+
+
+def _irregular_sheet():
+    """A sheet that is no grid: a disc triangulated from random points, one particle pinned."""
+    rng = np.random.default_rng(3)
+    ring = np.linspace(0, 2 * np.pi, 17)[:-1]
+    pts = np.concatenate([0.2 * np.stack([np.cos(ring), np.sin(ring)], 1),
+                          rng.uniform(-0.13, 0.13, (30, 2))])
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(pts).simplices
+    mesh = trimesh.Trimesh(np.concatenate([pts, np.full((len(pts), 1), 0.4)], 1), tri, process=False)
+    return cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=np.asarray(mesh.vertices)[0])
+
+
+def _grid_sheet():
+    mesh = cloth_lib.grid_mesh(0.4, 0.3, 7, 5, z=0.4)
+    return cloth_lib.make_cloth(mesh, grasp_particles=[0, 6], grasp_point=np.asarray(mesh.vertices)[3])
+
+
+@pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet])
+def test_one_kernel_sweep_equals_the_xla_sweep(make):
+    """A sweep from a random displaced state with nonzero multipliers: the kernel's dx and
+    multipliers equal the XLA scatter sweep on the cloth's own (unpadded) colour blocks."""
+    model = make()
+    w = model.inv_mass
+    rng = np.random.default_rng(0)
+    x0 = jnp.asarray(model.rest_positions)
+    dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
+    blocks = {name: xpbd._color_blocks(cs, w) for name, cs, _, _ in xpbd._sets(model)}
+    xla_lams = {name: jnp.asarray(rng.normal(size=cs.colors.shape + shape) * 1e-6, jnp.float32)
+                for name, cs, _, shape in xpbd._sets(model)}
+    want_dx, want_lams = xpbd._solve_gauss_seidel(model, x0, dx, w, xla_lams, 1.0 / H**2, blocks)
+    moved = float(jnp.abs(want_dx - dx).max())
+    assert moved > 1e-3  # the sweep does real work on this state
+    for chunk in (16, 64, 1024):
+        packed, colors = xpbd._kernel_blocks(blocks, chunk)
+        lams = {}
+        for name, _, n_lam in gs_kernel.KINDS:
+            k, s = blocks[name].idx.shape[:2]
+            lam = xla_lams[name].reshape(k, s, n_lam)
+            sp = gs_kernel.padded_rows(s, chunk)
+            lam = jnp.pad(lam, [(0, 0), (0, sp - s), (0, 0)])
+            lams[name] = lam.reshape(k * sp, n_lam).T
+        sweep = jax.jit(functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=1.0 / H**2, chunk=chunk))
+        got_dx, got_lams = sweep(packed, x0=x0, dx=dx, lams=lams)
+        np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), atol=2e-5 * moved)  # float32 rounding through ~20 colours
+        for name, _, n_lam in gs_kernel.KINDS:
+            k, s = blocks[name].idx.shape[:2]
+            sp = gs_kernel.padded_rows(s, chunk)
+            got = np.asarray(got_lams[name]).T.reshape(k, sp, n_lam)
+            np.testing.assert_allclose(got[:, :s].reshape(want_lams[name].shape),
+                                       np.asarray(want_lams[name]), rtol=1e-5,
+                                       atol=1e-5 * float(jnp.abs(want_lams[name]).max()))
+            assert not got[:, s:].any()  # padding rows keep zero multipliers
+
+
+def _grasped_drape():
+    colliders = val.colliders_of([(GeomType.SPHERE, (0.0, 0.0, 0.3), (0.15, 0.0, 0.0))])
+    mesh = cloth_lib.grid_mesh(0.4, 0.4, 9, 9, z=0.47)
+    model = cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=np.asarray(mesh.vertices)[0])
+    path = jnp.linspace(jnp.asarray(mesh.vertices[0], jnp.float32), jnp.array([-0.1, -0.1, 0.3]), 30)
+    return model, colliders, path
+
+
+def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
+    """Ten frames of a grasped cloth pulled over a sphere: positions and contact forces agree
+    with the scatter sweep to float32 rounding (which the moving cloth amplifies, as in the
+    gather test); under vmap (the kernel's grid) each scene equals its own run."""
+    model, colliders, path = _grasped_drape()
+    frames = 10
+    runs = {}
+    for update in ("scatter", "kernel"):
+        config = xpbd.SolverConfig(substeps=8, color_update=update, kernel_rows=32)
+        runs[update] = val.run(model, colliders, path[0], frames, config, path=path[:frames])[1]
+    x0, x1 = np.asarray(runs["scatter"].x), np.asarray(runs["kernel"].x)
+    step = np.abs(np.diff(x0, axis=0)).max()
+    assert step > 1e-3
+    np.testing.assert_allclose(x1[:3], x0[:3], atol=1e-7)
+    np.testing.assert_allclose(x1, x0, atol=1e-3 * step)
+    f0, f1 = np.asarray(runs["scatter"].contacts.force), np.asarray(runs["kernel"].contacts.force)
+    assert f0[-1].sum() > 0.01
+    np.testing.assert_allclose(f1.sum(-1), f0.sum(-1), rtol=1e-3)
+
+    config = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32)
+    state = xpbd.init_state(model, path[0])
+    shifts = jnp.array([[0.0, 0.0, 0.0], [0.03, -0.02, 0.01], [-0.02, 0.04, 0.02]])
+    states = jax.vmap(lambda d: state.replace(x=state.x + d))(shifts)
+    paths = path[None, :4] + shifts[:, None]
+    run = jax.jit(lambda s, p: xpbd.rollout(model, colliders, s, p, config=config))
+    batched = jax.jit(jax.vmap(lambda s, p: xpbd.rollout(model, colliders, s, p, config=config)))(states, paths)
+    for b in range(3):
+        one = run(jax.tree.map(lambda a: a[b], states), paths[b])
+        np.testing.assert_allclose(np.asarray(batched[0].x[b]), np.asarray(one[0].x), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(batched[1].contacts.force[b]),
+                                   np.asarray(one[1].contacts.force), rtol=1e-4, atol=1e-6)
+
+
+def test_kernel_rollout_gradients_equal_the_scatter_gradients():
+    """jax.grad through the kernel sweep (its backward pass is the XLA sweep's) equals jax.grad
+    through the scatter sweep, wrt the stretch compliance and the gripper path."""
+    model, colliders, path = _grasped_drape()
+    frames = 4
+    state = xpbd.init_state(model, path[0])
+
+    def loss(update, log_scale, delta):
+        config = xpbd.SolverConfig(substeps=4, color_update=update, kernel_rows=32)
+        m = model.replace(stretch=model.stretch.replace(
+            compliance=model.stretch.compliance * jnp.exp(log_scale)))
+        final, out = xpbd.rollout(m, colliders, state, path[:frames] + delta, config=config)
+        return jnp.sum(final.x[:, 2] ** 2) + jnp.sum(out.contacts.force)
+
+    delta = jnp.zeros((frames, 3))
+    grads = {u: jax.jit(jax.grad(functools.partial(loss, u), argnums=(0, 1)))(jnp.float32(2.0), delta)
+             for u in ("scatter", "kernel")}
+    g_s, g_k = grads["scatter"], grads["kernel"]
+    assert abs(float(g_s[0])) > 1e-4 and float(jnp.abs(g_s[1]).max()) > 1e-2
+    np.testing.assert_allclose(float(g_k[0]), float(g_s[0]), rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(g_k[1]), np.asarray(g_s[1]), rtol=1e-3,
+                               atol=1e-3 * float(jnp.abs(g_s[1]).max()))
+
+
+def test_kernel_lowers_to_one_triton_call_per_substep_with_scenes_as_grid(monkeypatch):
+    """What a GPU compiles: the sweep lowers (for CUDA, no GPU needed) to Triton custom calls,
+    and under vmap over B scenes its grid is B programs."""
+    monkeypatch.setattr(gs_kernel.jax, "default_backend", lambda: "gpu")
+    model, colliders, path = _grasped_drape()
+    config = xpbd.SolverConfig(substeps=4, color_update="kernel", kernel_rows=64)
+    state = xpbd.init_state(model, path[0])
+    states = jax.tree.map(lambda a: jnp.stack([a] * 5), state)
+    fn = jax.vmap(lambda s, p: xpbd.rollout(model, colliders, s, p, config=config))
+    text = jax.jit(fn).trace(states, jnp.zeros((5, 2, 3))).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1  # one call inside the substep loop
+    assert "grid_x = 5 : i32, grid_y = 1 : i32, grid_z = 1" in text
+
+
+def test_kernel_needs_isometric_bending_and_valid_chunks():
+    mesh = cloth_lib.grid_mesh(0.2, 0.2, 4, 4)
+    model = cloth_lib.make_cloth(mesh, bending="dihedral")
+    state = xpbd.init_state(model, jnp.zeros(3))
+    with pytest.raises(ValueError, match="isometric"):
+        xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="kernel"))
+    with pytest.raises(ValueError, match="kernel_rows"):
+        xpbd.SolverConfig(color_update="kernel", kernel_rows=100)
+    with pytest.raises(ValueError, match="kernel_warps"):
+        xpbd.SolverConfig(color_update="kernel", kernel_warps=3)

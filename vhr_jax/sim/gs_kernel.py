@@ -1,0 +1,239 @@
+"""One coloured Gauss-Seidel sweep of the cloth constraints as a single Pallas kernel.
+
+The XLA form of the sweep (``xpbd._solve_gauss_seidel``) is a loop over colours whose every trip
+is a few kernels: gather the colour's particles, project, scatter the corrections. A cloth has
+dozens of colours, so a substep is hundreds of small kernels, each reading and writing the
+batch's whole displacement array. Here one kernel program per scene runs every colour of
+every kind (stretch, shear, isometric bend) in turn: a colour is projected in chunks of
+at most ``chunk`` constraints (rows of one colour share no particle, so a chunk's stores never
+collide), and a barrier between colours makes one colour's corrections visible to the next.
+A scene's displacements stay in the GPU's caches through the sweep instead of travelling
+through memory once per colour. Under ``jax.vmap`` the scenes become the kernel's grid.
+
+On a GPU the kernel is compiled through Pallas' Triton backend; elsewhere it runs in Pallas'
+interpret mode (the same program as XLA ops), which is what the tests compare with the XLA
+sweep. The sweep is forward only: ``xpbd`` wraps it in a ``jax.custom_vjp`` whose backward pass
+is the XLA sweep's, so rollouts through it stay differentiable.
+
+Layout (``Packed``, built once per frame by ``pack``): each kind's colour blocks (K colours of
+S rows) padded to S' rows (``padded_rows``: whole chunks, or the next power of two for a colour
+smaller than a chunk) and flattened colour-major to R = K S' rows, every
+field stored component-major as (n, R) so a chunk's loads are contiguous. Multipliers use the
+same (n, R) layout: (1, R) for stretch and shear, (3, R) for the bending hinges' vectors.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+from vhr_jax import safe
+
+#: Kinds in sweep order, with the particles per row and the multiplier components per row.
+KINDS = (("stretch", 2, 1), ("shear", 3, 1), ("bend", 4, 3))
+
+
+class Packed(NamedTuple):
+    """One constraint kind's colour blocks in kernel layout (R = colours x padded rows).
+
+    idx and w are (arity, R); rest and compliance (R,); aux (n_aux, R) (shear: the rest-frame
+    inverse's entries a00, a01, a10, a11; bend: the hinge weights K_0..K_3; stretch: none, a
+    (1, R) zero row); mask (R,) int32, 0 for padding rows (whose idx point at particle 0).
+    """
+
+    idx: jax.Array
+    w: jax.Array
+    rest: jax.Array
+    compliance: jax.Array
+    aux: jax.Array
+    mask: jax.Array
+
+
+def padded_rows(rows_per_color: int, chunk: int) -> int:
+    """Rows per colour after padding: whole chunks, or, for a colour of at most one chunk, the
+    next power of two (at least 16), which is then that kind's chunk (`kind_chunk`)."""
+    if rows_per_color > chunk:
+        return -(-rows_per_color // chunk) * chunk
+    return max(16, 1 << max(rows_per_color - 1, 0).bit_length())
+
+
+def kind_chunk(padded: int, chunk: int) -> int:
+    """Rows projected at once for a kind padded to `padded` rows per colour (`padded_rows`)."""
+    return min(padded, chunk)
+
+
+def pack(idx, w, rest, compliance, aux, mask, chunk: int) -> Packed:
+    """Kernel layout of one kind's colour blocks: arrays of shape (K, S, ...) -> `Packed`."""
+    k, s, arity = idx.shape
+    sp = padded_rows(s, chunk)
+    pad = sp - s
+
+    def rows(a, fill=0):
+        a = jnp.pad(a, [(0, 0), (0, pad)] + [(0, 0)] * (a.ndim - 2), constant_values=fill)
+        return a.reshape((k * sp,) + a.shape[2:])
+
+    aux = aux.reshape(k, s, -1) if aux.size else jnp.zeros((k, s, 1), w.dtype)
+    return Packed(
+        idx=rows(idx).T.astype(jnp.int32),
+        w=rows(w).T,
+        rest=rows(rest),
+        compliance=rows(compliance),
+        aux=rows(aux).T,
+        mask=rows(mask.astype(jnp.int32)),
+    )
+
+
+def unpack_rows(packed: Packed, colors: int):
+    """(K, S', ...) arrays (idx, w, rest, compliance, aux, mask) of a `Packed` kind: the XLA
+    sweep's layout, used by the reference and by the backward pass."""
+    r = packed.rest.shape[0]
+    sp = r // colors
+    blk = lambda a: a.reshape((colors, sp) + a.shape[1:])
+    return (blk(packed.idx.T), blk(packed.w.T), blk(packed.rest), blk(packed.compliance),
+            blk(packed.aux.T), blk(packed.mask) != 0)
+
+
+def _norm3(x, y, z):
+    sq = x * x + y * y + z * z
+    nz = sq > safe.TINY_SQ
+    return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
+
+
+def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
+    """The kernel body for `colors` = {kind: K}; refs are ordered as in `sweep`."""
+
+    def kernel(*refs):
+        n_in = 6 * len(KINDS) + 2 + len(KINDS)
+        ins, outs = refs[:n_in], refs[n_in:]
+        sets = {name: ins[6 * i:6 * i + 6] for i, (name, _, _) in enumerate(KINDS)}
+        x0_ref = ins[6 * len(KINDS)]
+        dx_ref, lam_refs = outs[0], dict(zip([k for k, _, _ in KINDS], outs[1:]))
+
+        def gather(i):
+            """Positions x0 + dx of particles i, relative coordinates come from differences."""
+            return ([x0_ref[i, c] for c in range(3)], [dx_ref[i, c] for c in range(3)])
+
+        def rel(a, b):
+            """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a), per component."""
+            return [(b[0][c] - a[0][c]) + (b[1][c] - a[1][c]) for c in range(3)]
+
+        n_particles = x0_ref.shape[0]
+
+        def add(i, d, corr, m):
+            # Padding rows point at particle 0: masked, and also sent out of bounds, where the
+            # interpret mode's scatter (which writes masked lanes' old values) drops them.
+            i = jnp.where(m, i, n_particles)
+            for c in range(3):
+                plt.store(dx_ref.at[i, c], d[c] + corr[c], mask=m)
+
+        for name, arity, n_lam in KINDS:
+            idx_ref, w_ref, rest_ref, comp_ref, aux_ref, mask_ref = sets[name]
+            lam_ref = lam_refs[name]
+            padded = rest_ref.shape[0] // colors[name]
+            rows = kind_chunk(padded, chunk)
+            n_chunks = padded // rows
+
+            def chunk_step(j, carry, rows=rows, name=name, arity=arity, n_lam=n_lam, idx_ref=idx_ref,
+                           w_ref=w_ref, rest_ref=rest_ref, comp_ref=comp_ref, aux_ref=aux_ref,
+                           mask_ref=mask_ref, lam_ref=lam_ref):
+                sl = pl.ds(j * rows, rows)
+                ids = [idx_ref[a, sl] for a in range(arity)]
+                ws = [w_ref[a, sl] for a in range(arity)]
+                m = mask_ref[sl] != 0
+                at = comp_ref[sl] * alpha_scale
+                pts = [gather(i) for i in ids]
+                lams = [lam_ref[c, sl] for c in range(n_lam)]
+                if name == "stretch":
+                    d = rel(pts[0], pts[1])
+                    length = _norm3(*d)
+                    n = [safe.safe_div(dc, length) for dc in d]
+                    dlam = safe.safe_div(-(length - rest_ref[sl]) - at * lams[0], ws[0] + ws[1] + at)
+                    dlam = jnp.where(m, dlam, 0.0)
+                    grads = [[-nc for nc in n], n]
+                    dlams = [dlam]
+                    corr = [[ws[a] * g * dlam for g in grads[a]] for a in range(2)]
+                elif name == "shear":
+                    a00, a01, a10, a11 = (aux_ref[q, sl] for q in range(4))
+                    e1, e2 = rel(pts[0], pts[1]), rel(pts[0], pts[2])
+                    f1 = [e1[c] * a00 + e2[c] * a10 for c in range(3)]
+                    f2 = [e1[c] * a01 + e2[c] * a11 for c in range(3)]
+                    n1, n2 = _norm3(*f1), _norm3(*f2)
+                    inv12 = safe.safe_div(1.0, n1 * n2)
+                    cos = (f1[0] * f2[0] + f1[1] * f2[1] + f1[2] * f2[2]) * inv12
+                    s1, s2 = safe.safe_div(cos, n1 * n1), safe.safe_div(cos, n2 * n2)
+                    g1 = [f2[c] * inv12 - f1[c] * s1 for c in range(3)]
+                    g2 = [f1[c] * inv12 - f2[c] * s2 for c in range(3)]
+                    ge1 = [a00 * g1[c] + a01 * g2[c] for c in range(3)]
+                    ge2 = [a10 * g1[c] + a11 * g2[c] for c in range(3)]
+                    grads = [[-(ge1[c] + ge2[c]) for c in range(3)], ge1, ge2]
+                    sq = [g[0] * g[0] + g[1] * g[1] + g[2] * g[2] for g in grads]
+                    denom = ws[0] * sq[0] + ws[1] * sq[1] + ws[2] * sq[2] + at
+                    dlam = safe.safe_div(-(cos - rest_ref[sl]) - at * lams[0], denom)
+                    dlam = jnp.where(m, dlam, 0.0)
+                    dlams = [dlam]
+                    corr = [[ws[a] * g * dlam for g in grads[a]] for a in range(3)]
+                else:  # isometric bend: c = sum_a K_a x_a, a vector constraint
+                    kw = [aux_ref[a, sl] for a in range(4)]
+                    xs = [rel(pts[0], pts[a]) for a in range(1, 4)]
+                    c = [kw[1] * xs[0][q] + kw[2] * xs[1][q] + kw[3] * xs[2][q] for q in range(3)]
+                    denom = (ws[0] * kw[0] * kw[0] + ws[1] * kw[1] * kw[1] + ws[2] * kw[2] * kw[2]
+                             + ws[3] * kw[3] * kw[3] + at)
+                    dlams = [jnp.where(m, safe.safe_div(-c[q] - at * lams[q], denom), 0.0)
+                             for q in range(3)]
+                    corr = [[ws[a] * kw[a] * dlams[q] for q in range(3)] for a in range(4)]
+                for a in range(arity):
+                    add(ids[a], pts[a][1], corr[a], m)
+                for q in range(n_lam):
+                    lam_ref[q, sl] = lams[q] + dlams[q]
+                return carry
+
+            def color_step(k, carry, n_chunks=n_chunks, chunk_step=chunk_step):
+                jax.lax.fori_loop(k * n_chunks, (k + 1) * n_chunks, chunk_step, 0)
+                if barrier:
+                    plt.debug_barrier()  # this colour's stores before the next colour's loads
+                return carry
+
+            jax.lax.fori_loop(0, colors[name], color_step, 0)
+
+    return kernel
+
+
+def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *, chunk: int,
+          num_warps: int = 4, interpret: bool | None = None):
+    """One Gauss-Seidel sweep over every colour of stretch, shear and bend (in that order).
+
+    Args:
+      packed: kind -> `Packed` (shared by all scenes or batched with them).
+      colors: kind -> number of colours K (static).
+      x0: (P, 3) substep-start positions; dx: (P, 3) displacements so far.
+      lams: kind -> (n, R) accumulated multipliers.
+      alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk).
+      num_warps: warps of a scene's program on the GPU.
+      interpret: run as XLA ops (default: unless the default backend is a GPU).
+
+    Returns (dx, lams) after the sweep.
+    """
+    if chunk & (chunk - 1):
+        raise ValueError(f"chunk must be a power of two, got {chunk}")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    names = [name for name, _, _ in KINDS]
+    args = [a for name in names for a in packed[name]] + [x0, dx] + [lams[n] for n in names]
+    n_lead = len(args) - 1 - len(names)  # index of dx among the inputs
+    out_shape = [jax.ShapeDtypeStruct(dx.shape, dx.dtype)] + [
+        jax.ShapeDtypeStruct(lams[n].shape, lams[n].dtype) for n in names]
+    aliases = {n_lead + i: i for i in range(1 + len(names))}
+    extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
+    out = pl.pallas_call(
+        _kernel(dict(colors), chunk, float(alpha_scale), barrier=not interpret),
+        out_shape=out_shape,
+        input_output_aliases=aliases,
+        interpret=interpret,
+        name="xpbd_gauss_seidel_sweep",
+        **extra,
+    )(*args)
+    return out[0], dict(zip(names, out[1:]))
