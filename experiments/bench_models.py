@@ -187,6 +187,8 @@ def observations(data) -> Observation:
 # --------------------------------------------------------------------------------------------
 # timing
 # --------------------------------------------------------------------------------------------
+#: Set by ``--fps-method``: the FPS of the PointNet++ model rows.
+FPS_METHOD = "loop"
 #: Set by ``--profile``: every timed program also gets its top ops (``kernel_profile.py``).
 PROFILE = False
 
@@ -255,7 +257,7 @@ def model_config(name: str, obs_batch: Observation, graph_method):
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
         return gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method), int(np.max(np.asarray(count)))
     if name == "pointnet2":
-        return pointnet2.PointNet2Config(), None
+        return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
     return None, None
 
 
@@ -310,7 +312,13 @@ def bench_model(name, size, batch, data, args, base, emit):
                 return pointnet2.farthest_point_sampling(p, m, k, unroll=unroll)
 
             stats, _ = compile_and_time(jax.vmap(sample), (obs.points, obs.mask), args.warmup, args.iters)
-            emit(dict(rec, mode="fps", fps_points=k, fps_unroll=unroll, **stats))
+            emit(dict(rec, mode="fps", fps_points=k, fps_unroll=unroll, fps_method="loop", **stats))
+
+        def sample_kernel(p, m):
+            return pointnet2.farthest_point_sampling(p, m, k, method="kernel")
+
+        stats, _ = compile_and_time(jax.vmap(sample_kernel), (obs.points, obs.mask), args.warmup, args.iters)
+        emit(dict(rec, mode="fps", fps_points=k, fps_unroll=0, fps_method="kernel", **stats))
     if "train" in modes:
         tx = optax.adam(LEARNING_RATE)
         step = train_step_fn(model, tx)
@@ -374,7 +382,8 @@ def table_line(r):
     rate = r.get("frames_per_s") or r.get("samples_per_s")
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
     extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else ""
-    extra = f"unroll {r['fps_unroll']}" if r.get("mode") == "fps" else extra
+    if r.get("mode") == "fps":
+        extra = "kernel" if r.get("fps_method") == "kernel" else f"unroll {r['fps_unroll']}"
     src = r.get("source", "torch")
     model = r.get("model", "")
     return (f"{src:8s} {model:13s} {r.get('size', ''):9s} B={r.get('batch', 0):<4d} {r.get('mode', ''):11s} {extra:11s} "
@@ -392,6 +401,8 @@ def main():
     p.add_argument("--train-iters", type=int, default=10)
     p.add_argument("--graph-method", default=gns.GNSConfig().graph_method.value, choices=[m.value for m in graph.GraphMethod])
     p.add_argument("--fps-unroll", default="1,8", help="FPS loop unroll factors timed in the fps rows")
+    p.add_argument("--fps-method", choices=["loop", "kernel"], default="loop",
+                   help="FPS of the PointNet++ model rows (PointNet2Config.fps_method; the fps rows time both)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -401,8 +412,9 @@ def main():
     p.add_argument("--profile", action="store_true", help="add each program's top ops (kernel_profile.py)")
     p.add_argument("--inputs", default=None, help="folder of peer-dumped npz inputs (default: experiments/out/peer_inputs with --peer)")
     args = p.parse_args()
-    global PROFILE
+    global PROFILE, FPS_METHOD
     PROFILE = args.profile
+    FPS_METHOD = args.fps_method
     args.models = args.models.split(",")
     args.fps_unroll = [int(u) for u in args.fps_unroll.split(",")]
     args.modes = set(args.modes.split(","))

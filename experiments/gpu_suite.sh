@@ -5,6 +5,9 @@
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 PY=${PY:-python3}
+# Profiled steps run with XLA's command buffers off: a command buffer is one profiler event for all
+# the kernels it holds, which hides the ops behind it.
+NOCB="--xla_gpu_enable_command_buffer="
 step() {  # name, seconds, command...
   local name=$1 limit=$2; shift 2
   echo "== $name (limit ${limit}s) $(date -u +%H:%M:%S)" | tee -a "$OUT/suite.txt"
@@ -21,20 +24,27 @@ $PY -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&
 cat "$OUT/gpu.txt"
 has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches 1,64,1024 --methods gauss_seidel --frames 2 --max-particles 0
 # The colour update as a scatter (the default) against the gather, with each program's top ops.
-has gather && step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
+has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
 # The whole Gauss-Seidel sweep as one Pallas (Triton) kernel per scene, two chunk shapes, profiled.
-has kernel && step kernel 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,64,1024 --methods gauss_seidel --color-update kernel --frames 2 --max-particles 0 --profile
+has kernel && XLA_FLAGS=$NOCB step kernel 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,64,1024 --methods gauss_seidel --color-update kernel --frames 2 --max-particles 0 --profile
 has kernel_w8 && step kernel_w8 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 2048 --kernel-warps 8 --frames 2 --max-particles 0
 has kernel_r256 && step kernel_r256 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 256 --kernel-warps 2 --frames 2 --max-particles 0
-has sim_profile && step sim_profile 120 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --frames 2 --max-particles 0 --profile
+has sim_profile && XLA_FLAGS=$NOCB step sim_profile 120 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --frames 2 --max-particles 0 --profile
 has unroll && step unroll 70 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-unroll 64 --frames 2 --max-particles 0
 has jacobi && step jacobi 40 $PY experiments/bench_sim.py --sizes 100 --batches 1024 --methods jacobi --frames 2 --max-particles 0
 has observe && step observe 70 $PY experiments/bench_observe.py --batches 1,256
 has validate && step validate 90 $PY experiments/validate_physics.py --size 25
 has models_gns && step models_gns 240 $PY experiments/bench_models.py --models gns --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
-has gns_profile && step gns_profile 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --profile
+has gns_profile && XLA_FLAGS=$NOCB step gns_profile 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --profile
+# PointNet++ with FPS as one kernel per cloud (the fps rows time the loop and the kernel).
+has pn2_kernel && step pn2_kernel 120 $PY experiments/bench_models.py --models pointnet2 --sizes dressing,bathing --batches 1,8 --modes infer,fps,train --fps-method kernel
 has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 has tasks && step tasks 200 $PY experiments/task_stats.py --trajectories 50 --out "$OUT"
+# The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
+# instead of Triton GEMMs (the autotuner off made the GNS 2.6-3x slower than the first lease's).
+has train_kernel && step train_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel
+has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train
+has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
 # to EVAL_TRAJ trajectories, every 5th frame); the run directories stay outside $OUT (the

@@ -73,6 +73,8 @@ class DataConfig:
       max_frames: squeeze every trajectory into at most this many frames (None: the preset's).
       spacing_scale: multiplies the cloth particle spacing (2 gives a quarter of the particles).
       substeps: solver substeps per frame (None: the task's).
+      color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather`` or
+        ``kernel`` (``xpbd.SolverConfig.color_update``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -96,6 +98,7 @@ class DataConfig:
     max_frames: int | None = None
     spacing_scale: float = 1.0
     substeps: int | None = None
+    color_update: str | None = None
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -129,6 +132,8 @@ class DataConfig:
             errors.append(f"data.max_frames must be >= 2 or none, got {self.max_frames}")
         if self.substeps is not None and self.substeps < 1:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
+        if self.color_update not in (None, "scatter", "gather", "kernel"):
+            errors.append(f"data.color_update must be scatter, gather, kernel or none, got {self.color_update!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:
@@ -290,9 +295,10 @@ def task_config(data: DataConfig, task: tasks.Task):
     else:
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
-    if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None:
+    if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and data.color_update is None:
         return base
-    return tasks.scaled_config(base, spacing_scale=data.spacing_scale, max_frames=max_frames, substeps=data.substeps)
+    return tasks.scaled_config(base, spacing_scale=data.spacing_scale, max_frames=max_frames, substeps=data.substeps,
+                               color_update=data.color_update)
 
 
 def check_task_configs(data: DataConfig) -> list[str]:

@@ -22,10 +22,15 @@ from vhr_jax.tasks import scene as scene_lib
 TASK = Task.BATHING
 #: An observation capacity every smoke bathing frame exceeds (they have 70 to 180 points).
 TINY_CAPACITY = 16
-#: Batched against single-scene rollouts: float32 rounding differs under vmap and contacts
-#: amplify it (about 0.2 mm of particle position after 40 frames; see tests/sim/test_xpbd.py,
-#: which checks batching in float64). Discrete fields (kinds, masks, indices, valid) must agree.
-FLOAT_TOLERANCE = {"obs.points": dict(rtol=0, atol=1e-4), "force": dict(rtol=1e-3, atol=1e-4)}
+#: Batched against single-scene rollouts: float32 rounding differs under vmap, and contacts and
+#: friction amplify it: in one of the two smoke trajectories (a wipe squeezed into 40 frames) a
+#: few washcloth points are 1 mm apart at frame 9 and one contact point's force is 4 mN of its
+#: 0.1 N off, while the other trajectory agrees to 1e-6 (see tests/sim/test_xpbd.py, which
+#: checks batching in float64). A wrong trajectory or frame would be centimetres and whole
+#: contact patches off. Discrete fields (kinds, masks, indices, valid) must agree.
+FLOAT_TOLERANCE = {"obs.points": dict(rtol=0, atol=2e-3), "force": dict(rtol=0, atol=1e-2)}
+#: The frame's summed force, relative.
+TOTAL_FORCE_RTOL = 0.05
 #: A blow-up speed every scene exceeds in its first frame [m/s] (the gripper moves > 1 m/s).
 TINY_BLOWUP_SPEED = 1e-3
 
@@ -78,6 +83,8 @@ def test_frames_match_an_unbatched_rollout_of_each_scene(spec, built, reference)
         rows = got["trajectory"] == i
         np.testing.assert_array_equal(got["frame"][rows], spec.frames[inside])
         expect = _arrays(frames_lib.from_labels(obs, labels, i, spec.frames, int(TASK)))
+        np.testing.assert_allclose(got["force"][rows].sum(-1), expect["force"][inside].sum(-1),
+                                   rtol=TOTAL_FORCE_RTOL, atol=1e-4)
         for name in expect:
             if name in FLOAT_TOLERANCE:
                 np.testing.assert_allclose(got[name][rows], expect[name][inside], err_msg=name,

@@ -33,37 +33,42 @@ def reference_fps(points, mask, k, start=None):
     return picks
 
 
-fps = jax.jit(pointnet2.farthest_point_sampling, static_argnames=("count", "unroll"))
+fps = jax.jit(pointnet2.farthest_point_sampling, static_argnames=("count", "unroll", "method"))
+
+#: The loop of XLA ops and the Pallas kernel (interpret mode here) must give the same picks.
+METHODS = pytest.mark.parametrize("method", ["loop", "kernel"])
 
 
 #: All FPS clouds are padded to this capacity (one compile per variant).
 FPS_CAPACITY = 300
 
 
+@METHODS
 @pytest.mark.parametrize("seed,n", [(0, 200), (1, 57), (2, 300)])
-def test_fps_equals_reference(seed, n):
+def test_fps_equals_reference(seed, n, method):
     """k = 64 picks from clouds of 300 slots with n real points, 10 % of them masked."""
     rng = np.random.default_rng(seed)
     k = 64
     points = rng.uniform(-0.3, 0.3, size=(FPS_CAPACITY, 3)).astype(np.float32)
     mask = (rng.uniform(size=FPS_CAPACITY) < 0.9) & (np.arange(FPS_CAPACITY) < n)
-    idx, valid = fps(points, mask, count=k)
+    idx, valid = fps(points, mask, count=k, method=method)
     ref = reference_fps(points, mask, k)
     assert np.asarray(idx)[: len(ref)].tolist() == ref and int(valid.sum()) == len(ref)
-    idx0, _ = fps(points, mask, count=k, start=int(np.flatnonzero(mask)[0]))
+    idx0, _ = fps(points, mask, count=k, start=int(np.flatnonzero(mask)[0]), method=method)
     assert np.asarray(idx0)[: len(ref)].tolist() == reference_fps(points, mask, k, start=int(np.flatnonzero(mask)[0]))
     idx4, _ = fps(points, mask, count=k, unroll=4)
     np.testing.assert_array_equal(np.asarray(idx4), np.asarray(idx))
 
 
+@METHODS
 @pytest.mark.parametrize("n_valid", [0, 1, 15, 16])
-def test_fps_fewer_points_than_picks(n_valid):
+def test_fps_fewer_points_than_picks(n_valid, method):
     """n < k: the n valid points first, then repeats of the first pick marked invalid."""
     rng = np.random.default_rng(3)
     points = rng.uniform(size=(40, 3)).astype(np.float32)
     mask = np.zeros(40, bool)
     mask[rng.permutation(40)[:n_valid]] = True
-    idx, valid = fps(points, mask, count=16 if n_valid < 16 else 16)
+    idx, valid = fps(points, mask, count=16, method=method)
     idx, valid = np.asarray(idx), np.asarray(valid)
     m = min(n_valid, 16)
     assert valid.tolist() == [True] * m + [False] * (16 - m)
@@ -71,9 +76,10 @@ def test_fps_fewer_points_than_picks(n_valid):
     assert np.all(idx[m:] == idx[0]) and np.all((idx >= 0) & (idx < 40))
 
 
-def test_fps_identical_points_are_each_picked_once():
+@METHODS
+def test_fps_identical_points_are_each_picked_once(method):
     points = np.zeros((10, 3), np.float32)
-    idx, valid = fps(points, np.ones(10, bool), count=12)
+    idx, valid = fps(points, np.ones(10, bool), count=12, method=method)
     assert sorted(np.asarray(idx)[:10].tolist()) == list(range(10)) and int(valid.sum()) == 10
 
 
@@ -85,6 +91,21 @@ def test_fps_is_nested():
     sub = points[np.asarray(order)]
     again, _ = fps(sub, np.ones(100, bool), count=30, start=0)
     assert np.asarray(again).tolist() == list(range(30))
+
+
+def test_fps_kernel_vmaps_and_lowers_to_one_triton_program_per_cloud(monkeypatch):
+    """Under vmap the kernel's picks equal the loop's per cloud, and for a GPU (lowered for CUDA
+    here, no GPU needed) the clouds are the grid of one Triton call."""
+    rng = np.random.default_rng(8)
+    points = rng.uniform(size=(3, 150, 3)).astype(np.float32)
+    mask = rng.uniform(size=(3, 150)) < 0.8
+    run = lambda method: jax.jit(jax.vmap(lambda p, m: pointnet2.farthest_point_sampling(p, m, 48, method=method)))
+    np.testing.assert_array_equal(np.asarray(run("kernel")(points, mask)[0]), np.asarray(run("loop")(points, mask)[0]))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    text = run("kernel").trace(points, mask).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1 and "grid_x = 3 : i32" in text
+    with pytest.raises(ValueError, match="fps_method"):
+        pointnet2.PointNet2Config(fps_method="random")
 
 
 @pytest.mark.parametrize("seed,n,radius", [(5, 300, 0.08), (6, 80, 0.3), (7, 10, 1.0)])

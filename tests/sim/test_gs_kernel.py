@@ -54,7 +54,7 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
     want_dx, want_lams = xpbd._solve_gauss_seidel(model, x0, dx, w, xla_lams, 1.0 / H**2, blocks)
     moved = float(jnp.abs(want_dx - dx).max())
     assert moved > 1e-3  # the sweep does real work on this state
-    for chunk in (16, 64, 1024):
+    for chunk in (16, 1024):  # several chunks per colour; one power-of-two chunk
         packed, colors = xpbd._kernel_blocks(blocks, chunk)
         lams = {}
         for name, _, n_lam in gs_kernel.KINDS:

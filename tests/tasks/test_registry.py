@@ -97,7 +97,8 @@ def test_default_configs_have_paper_sized_cloth_and_trajectories():
     # The paper sees about 2,400 gown points after its 1.56 cm voxel filter.
     assert 3000 <= int(gown.mask.sum()) <= 5000
     assert config.solver_config.self_collision
-    assert 150 <= int(bathing.washcloth(tasks.default_config(tasks.Task.BATHING).wipe).mask.sum()) <= 600
+    # An 11 cm washcloth at 1 cm: 144 particles, about Table 1's 76-79 points once voxel filtered.
+    assert 100 <= int(bathing.washcloth(tasks.default_config(tasks.Task.BATHING).wipe).mask.sum()) <= 600
     towel, _ = primitive_shapes.towel(tasks.default_config(tasks.Task.PRIMITIVE_SHAPES))
     assert 500 <= int(towel.mask.sum()) <= 1500
 

@@ -56,6 +56,7 @@ import jax.numpy as jnp
 
 from vhr_jax import safe
 from vhr_jax.models import common
+from vhr_jax.models import fps_kernel
 from vhr_jax.models.common import MLP, Model, Target
 from vhr_jax.sense.observation import Observation
 
@@ -127,6 +128,7 @@ class PointNet2Config:
         features, as in the reference).
       head_width: hidden width of the per-point head.
       fps_unroll: unroll factor of the FPS loop (a speed knob; same result).
+      fps_method: ``"loop"`` or ``"kernel"`` (one Pallas program per cloud; same result).
     """
 
     target: Target = Target.FORCE
@@ -134,6 +136,7 @@ class PointNet2Config:
     propagation_widths: tuple[tuple[int, ...], ...] = MSG_PROPAGATION
     head_width: int = 128
     fps_unroll: int = 1
+    fps_method: str = "loop"
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -152,6 +155,8 @@ class PointNet2Config:
                 raise ValueError(f"propagation widths must be non-empty and positive, got {widths}")
         common.check_positive("head_width", self.head_width)
         common.check_positive("fps_unroll", self.fps_unroll)
+        if self.fps_method not in ("loop", "kernel"):
+            raise ValueError(f"fps_method must be 'loop' or 'kernel', got {self.fps_method!r}")
 
     def level_sizes(self, point_count: int) -> tuple[int, ...]:
         """S_l of every level for observations of capacity N."""
@@ -186,7 +191,7 @@ def _first_argmax(x: jax.Array, index: jax.Array) -> jax.Array:
 
 
 def farthest_point_sampling(
-    points: jax.Array, mask: jax.Array, count: int, *, start=None, unroll: int = 1
+    points: jax.Array, mask: jax.Array, count: int, *, start=None, unroll: int = 1, method: str = "loop"
 ) -> tuple[jax.Array, jax.Array]:
     """Farthest point sampling of the valid points (see the module docstring for the speed).
 
@@ -202,6 +207,8 @@ def farthest_point_sampling(
       count: k, picks (static).
       start: optional index of the first pick.
       unroll: ``fori_loop`` unroll factor (static).
+      method: ``"loop"`` (a ``lax.fori_loop`` of XLA ops) or ``"kernel"`` (one Pallas program
+        per cloud, :mod:`vhr_jax.models.fps_kernel`; the same picks).
 
     Returns:
       idx: (k,) int32 picked indices; slots past the number of valid points n repeat the
@@ -221,6 +228,11 @@ def farthest_point_sampling(
         first = jnp.argmax(jnp.where(mask, d0, -1.0)).astype(jnp.int32)
     else:
         first = jnp.asarray(start, jnp.int32)
+    if method == "kernel":
+        idx = fps_kernel.sample(x, mask, first, count)
+        return jnp.where(valid, idx, idx[0]), valid
+    if method != "loop":
+        raise ValueError(f"FPS method must be 'loop' or 'kernel', got {method!r}")
     min_d = jnp.where(mask, jnp.inf, -jnp.inf).astype(x.dtype)  # -inf: picked or invalid
     point_index = jnp.arange(n, dtype=jnp.int32)
 
@@ -371,7 +383,8 @@ class PointNet2(nn.Module):
         c = self.config
         sizes = c.level_sizes(xyz.shape[0])
         with jax.named_scope("farthest_point_sampling"):
-            order, order_valid = farthest_point_sampling(xyz, mask, sizes[0], unroll=c.fps_unroll)
+            order, order_valid = farthest_point_sampling(xyz, mask, sizes[0], unroll=c.fps_unroll,
+                                                          method=c.fps_method)
         xyzs, feats, masks = [xyz], [jnp.concatenate([xyz, features], axis=-1)], [mask]
         for l, (level, size) in enumerate(zip(c.levels, sizes)):
             if l == 0:

@@ -43,7 +43,7 @@ class WipeConfig:
       approach_m: the gripper starts this far above the first waypoint [m].
     """
 
-    width_m: float = 0.16
+    width_m: float = 0.11
     spacing_m: float = 0.01
     material: garments.ClothMaterial = garments.WASHCLOTH_MATERIAL
     grasp_radius_m: float = 0.012
@@ -196,13 +196,13 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
 
 
 def default() -> BathingConfig:
-    """The paper-sized task: a 16 cm washcloth of 17 x 17 particles, 200 to 800 frames."""
+    """The paper-sized task: an 11 cm washcloth of 12 x 12 particles, 200 to 800 frames."""
     return BathingConfig()
 
 
 def smoke() -> BathingConfig:
     """A CPU-sized task: 9 x 9 particles, 20 substeps."""
-    return BathingConfig(wipe=WipeConfig(spacing_m=0.02), solver=xpbd.SolverConfig(substeps=20))
+    return BathingConfig(wipe=WipeConfig(spacing_m=0.01375), solver=xpbd.SolverConfig(substeps=20))
 
 
 GEOM_NAMES = body_lib.GEOM_NAMES

@@ -194,11 +194,11 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
 
 
 def default() -> DishWashingConfig:
-    """The paper-sized task: a 16 cm washcloth of 17 x 17 particles, 200 to 800 frames."""
+    """The paper-sized task: an 11 cm washcloth of 12 x 12 particles, 200 to 800 frames."""
     return DishWashingConfig()
 
 
 def smoke() -> DishWashingConfig:
     """A CPU-sized task: 9 x 9 particles, 20 substeps, coarser plate grids."""
-    return DishWashingConfig(wipe=WipeConfig(spacing_m=0.02), solver=xpbd.SolverConfig(substeps=20),
+    return DishWashingConfig(wipe=WipeConfig(spacing_m=0.01375), solver=xpbd.SolverConfig(substeps=20),
                              grid_resolution=48)

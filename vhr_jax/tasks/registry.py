@@ -87,7 +87,7 @@ def solver_config(task: Task, config: TaskConfig | None = None) -> xpbd.SolverCo
 
 
 def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames: int | None = None,
-                  substeps: int | None = None) -> TaskConfig:
+                  substeps: int | None = None, color_update: str | None = None) -> TaskConfig:
     """A task config with coarser or finer cloth, shorter trajectories and/or other substeps.
 
     Args:
@@ -97,6 +97,7 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
       max_frames: squeeze every trajectory into at most this many frames (a faster gripper over
         the same paths; see ``TrajectoryConfig.compressed``).
       substeps: solver substeps per frame (the press offsets follow, see ``press_offset_m``).
+      color_update: the solver's colour update (``xpbd.SolverConfig.color_update``).
 
     Returns:
       The new config (validated).
@@ -104,6 +105,8 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
     solver = config.solver_config
     if substeps is not None:
         solver = dataclasses.replace(solver, substeps=substeps)
+    if color_update is not None:
+        solver = dataclasses.replace(solver, color_update=color_update)
     trajectory = config.trajectory if max_frames is None else config.trajectory.compressed(max_frames)
     if isinstance(config, dressing.DressingConfig):
         gown = dataclasses.replace(config.gown, spacing_m=config.gown.spacing_m * spacing_scale)
