@@ -46,6 +46,11 @@ class DressingConfig:
       fingertip_lead_m: first waypoint ahead of the fingertip along the forearm [m].
       clearance_m: smallest distance of a grasped particle from the body [m].
       friction: skin-cloth friction coefficient [-].
+      tether_slack: tethers from the grasp to every gown particle, each as long as its rest
+        geodesic distance times this (None: no tethers). Without them a sleeve caught on the arm
+        stretches (one iteration per substep cannot carry the tension) until it lets go at once:
+        edge stretch 3.7 and 33 N at frame 300 of a full-size trajectory, 6 of 50 blown up on
+        a GPU; with 1.05 the same scene stays below 1.0 and 6 N and slides off (RESULTS.md).
       train_variants, test_variants: body variant table sizes (test variants are held out).
       camera_direction, camera_distance_m: camera placement relative to the elbow.
     """
@@ -58,6 +63,7 @@ class DressingConfig:
     fingertip_lead_m: float = 0.06
     clearance_m: float = 0.012
     friction: float = 0.5
+    tether_slack: float | None = 1.05
     train_variants: int = 100
     test_variants: int = 20
     camera_direction: tuple[float, float, float] = (1.0, -1.0, 0.45)
@@ -74,6 +80,8 @@ class DressingConfig:
             errors.append("train_variants and test_variants must be >= 1")
         if not 0 <= self.friction <= 2:
             errors.append(f"friction must be in [0, 2], got {self.friction}")
+        if self.tether_slack is not None and not 1 <= self.tether_slack <= 2:
+            errors.append(f"tether_slack must be in [1, 2] or None, got {self.tether_slack}")
         if errors:
             raise ValueError("invalid DressingConfig: " + "; ".join(errors))
 
@@ -97,20 +105,23 @@ def _gown_frame(pose: body_lib.ArmPose) -> np.ndarray:
 
 @garments.host_cache
 def gown_cloth(gown: garments.GownConfig, material: garments.ClothMaterial,
-               pose: body_lib.ArmPose = DRESSING_POSE) -> tuple[ClothModel, np.ndarray]:
-    """The gown cloth, oriented along the nominal forearm, and its grasp point (3,) [m]."""
+               pose: body_lib.ArmPose = DRESSING_POSE, tether_slack: float | None = None
+               ) -> tuple[ClothModel, np.ndarray]:
+    """The gown cloth, oriented along the nominal forearm, and its grasp point (3,) [m];
+    with tethers to the grasp if `tether_slack` is given."""
     mesh, grasp, grasp_point = garments.gown_mesh(gown)
     rot = _gown_frame(pose)
     vertices = np.asarray(mesh.vertices) @ rot.T
     oriented = trimesh.Trimesh(vertices, mesh.faces, process=False)
     point = rot @ grasp_point
-    cloth = make_cloth(oriented, **material.kwargs(), grasp_particles=grasp, grasp_point=point)
+    cloth = make_cloth(oriented, **material.kwargs(), grasp_particles=grasp, grasp_point=point,
+                       tethers=tether_slack is not None, tether_slack=tether_slack or 1.0)
     return cloth, point
 
 
 def make(key: jax.Array, split: Split, config: DressingConfig) -> Scene:
     """One dressing scene (traceable in `key`)."""
-    cloth, grasp_point = gown_cloth(config.gown, config.material, config.pose)
+    cloth, grasp_point = gown_cloth(config.gown, config.material, config.pose, config.tether_slack)
     k_variant, k_pose, k_perturb, k_speed = jax.random.split(key, 4)
     variant = body_lib.sample_variant(k_variant, held_out(split), config.train_variants, config.test_variants)
     shape = body_lib.body_shape(variant)

@@ -126,7 +126,7 @@ def cloth_model(task: Task, config: TaskConfig | None = None):
     task = Task(task)
     config = _check(task, config)
     if task == Task.DRESSING:
-        return dressing.gown_cloth(config.gown, config.material, config.pose)[0]
+        return dressing.gown_cloth(config.gown, config.material, config.pose, config.tether_slack)[0]
     if task in (Task.BATHING, Task.DISH_WASHING):
         return bathing.washcloth(config.wipe)
     return primitive_shapes.towel(config)[0]
