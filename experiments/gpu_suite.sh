@@ -25,6 +25,9 @@ cat "$OUT/gpu.txt"
 has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches 1,64,1024 --methods gauss_seidel --frames 2 --max-particles 0
 # The colour update as a scatter (the default) against the gather, with each program's top ops.
 has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
+# The Pallas kernels' equality tests run on the GPU too (compiled by Triton there, against XLA on the
+# same GPU; pytest travels as a wheel in .whl).
+has gpu_tests && step gpu_tests 150 $PY -m pytest -q -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "kernel or fps"
 # The whole Gauss-Seidel sweep as one Pallas (Triton) kernel per scene, two chunk shapes, profiled.
 has kernel && XLA_FLAGS=$NOCB step kernel 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,64,1024 --methods gauss_seidel --color-update kernel --frames 2 --max-particles 0 --profile
 has kernel_w8 && step kernel_w8 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 2048 --kernel-warps 8 --frames 2 --max-particles 0
