@@ -250,7 +250,10 @@ def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eva
         assert f"resumed from step {lost_at}" in log_text(run_dir, "again1")
     # One global program: the numbers do not depend on the device count, up to reduction order
     # (Adam turns last-bit differences of tiny gradients into steps of up to a few learning rates,
-    # so the parameters are compared as a whole; the losses line by line).
+    # so the parameters are compared as a whole; the losses line by line: to 1e-3 up to the
+    # first checkpoint (measured: equal to the printed digits), to 3 % after it, where the runs'
+    # data drift apart: the smoke washcloth's wipes bifurcate under float32 rounding (see
+    # tests/data/test_splits.py) and a frame 1 mm off moves a 4-frame batch's loss by 0.3-1.5 %).
     ours = np.concatenate([a.ravel() for a in params_of(run_dir, config)])
     theirs = np.concatenate([b.ravel() for b in params_of(reference, config)])
     assert np.linalg.norm(ours - theirs) < 3e-3 * np.linalg.norm(theirs)
@@ -258,6 +261,7 @@ def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eva
     assert [(r["step"], sorted(r)) for r in lines] == [(r["step"], sorted(r)) for r in reference_lines]
     for ours_line, their_line in zip(lines, reference_lines):
         name = "loss" if "loss" in ours_line else "val_loss"
-        assert ours_line[name] == pytest.approx(their_line[name], rel=5e-3)
+        rel = 1e-3 if their_line["step"] <= 10 else 3e-2
+        assert ours_line[name] == pytest.approx(their_line[name], rel=rel)
         counts = [k for k, v in their_line.items() if isinstance(v, int)]  # the stream's figures: exact
         assert {k: ours_line[k] for k in counts} == {k: their_line[k] for k in counts}
