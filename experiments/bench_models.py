@@ -58,7 +58,7 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vhr_jax.models import count_params, gns, graph, losses, make_model, pointnet2  # noqa: E402
+from vhr_jax.models import count_params, fps_kernel, gns, graph, losses, make_model, pointnet2  # noqa: E402
 from vhr_jax.models.common import point_inputs  # noqa: E402
 from vhr_jax.sense.observation import Observation, PointKind  # noqa: E402
 
@@ -318,7 +318,19 @@ def bench_model(name, size, batch, data, args, base, emit):
             return pointnet2.farthest_point_sampling(p, m, k, method="kernel")
 
         stats, _ = compile_and_time(jax.vmap(sample_kernel), (obs.points, obs.mask), args.warmup, args.iters)
-        emit(dict(rec, mode="fps", fps_points=k, fps_unroll=0, fps_method="kernel", **stats))
+        emit(dict(rec, mode="fps", fps_points=k, fps_unroll=0, fps_method="kernel", fps_reduction="argmax",
+                  fps_warps=0, **stats))
+        # The kernel's variants: the per-pick reduction and the warps of its program (0: its default).
+        for reduction, warps in [(r, w) for r in fps_kernel.REDUCTIONS for w in args.fps_warps]:
+            if (reduction, warps) == ("argmax", 0):
+                continue
+
+            def sample_variant(p, m, reduction=reduction, warps=warps):
+                return fps_kernel.sample(p.T, m, jnp.int32(0), k, num_warps=warps or None, reduction=reduction)
+
+            stats, _ = compile_and_time(jax.vmap(sample_variant), (obs.points, obs.mask), args.warmup, args.iters)
+            emit(dict(rec, mode="fps", fps_points=k, fps_unroll=0, fps_method="kernel", fps_reduction=reduction,
+                      fps_warps=warps, **stats))
     if "train" in modes:
         tx = optax.adam(LEARNING_RATE)
         step = train_step_fn(model, tx)
@@ -383,7 +395,8 @@ def table_line(r):
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
     extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else ""
     if r.get("mode") == "fps":
-        extra = "kernel" if r.get("fps_method") == "kernel" else f"unroll {r['fps_unroll']}"
+        extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
+                 else f"unroll {r['fps_unroll']}")
     src = r.get("source", "torch")
     model = r.get("model", "")
     return (f"{src:8s} {model:13s} {r.get('size', ''):9s} B={r.get('batch', 0):<4d} {r.get('mode', ''):11s} {extra:11s} "
@@ -401,6 +414,8 @@ def main():
     p.add_argument("--train-iters", type=int, default=10)
     p.add_argument("--graph-method", default=gns.GNSConfig().graph_method.value, choices=[m.value for m in graph.GraphMethod])
     p.add_argument("--fps-unroll", default="1,8", help="FPS loop unroll factors timed in the fps rows")
+    p.add_argument("--fps-warps", default="0,4,8",
+                   help="warps of the FPS kernel timed in the fps rows (0: the kernel's default)")
     p.add_argument("--fps-method", choices=["loop", "kernel"], default="loop",
                    help="FPS of the PointNet++ model rows (PointNet2Config.fps_method; the fps rows time both)")
     p.add_argument("--seed", type=int, default=0)
@@ -417,6 +432,7 @@ def main():
     FPS_METHOD = args.fps_method
     args.models = args.models.split(",")
     args.fps_unroll = [int(u) for u in args.fps_unroll.split(",")]
+    args.fps_warps = [int(w) for w in args.fps_warps.split(",")]
     args.modes = set(args.modes.split(","))
     sizes = args.sizes.split(",")
     batches = [int(b) for b in args.batches.split(",")]

@@ -5,7 +5,7 @@ the scene of ``tasks.scene_keys(task, split, scene + 1)[scene]`` is simulated wi
 default (paper-sized) config, frame by frame, and every ``--every``-th frame is printed as one
 JSON line: `frame`, `max_speed_m_s`, `stretch_max` / `stretch_mean` (L / L0 - 1 of the cloth's
 edges), `penetration_mm`, `contact_force_n` (summed normal force), `anchor_force_n` (the grasp's
-reaction), `blown_up`. ``--tether-slack`` overrides the dressing gown's tethers (``none``: off).
+reaction), `blown_up`. ``--tether-slack`` overrides the tethers of the gown or the towel (``none``: off).
 
     python experiments/scene_trace.py --task dressing --scene 0 --frames 320
     python experiments/scene_trace.py --task dressing --scene 0 --frames 320 --tether-slack none
@@ -39,14 +39,14 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=None, help="simulate this many frames (default: all)")
     ap.add_argument("--every", type=int, default=20, help="print every k-th frame")
-    ap.add_argument("--tether-slack", default=None, help="dressing only: gown tether slack, or 'none'")
+    ap.add_argument("--tether-slack", default=None, help="tether slack (dressing, primitive shapes), or 'none'")
     args = ap.parse_args(argv)
 
     task, split = tasks.Task[args.task.upper()], tasks.Split[args.split.upper()]
     config = tasks.default_config(task)
     if args.tether_slack is not None:
-        if task is not tasks.Task.DRESSING:
-            ap.error("--tether-slack applies to the dressing task only")
+        if not hasattr(config, "tether_slack"):
+            ap.error("--tether-slack applies to the tasks with tethers only (dressing, primitive shapes)")
         slack = None if args.tether_slack == "none" else float(args.tether_slack)
         config = dataclasses.replace(config, tether_slack=slack)
     solver = config.solver_config

@@ -26,6 +26,7 @@ every task goes to ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -47,6 +48,8 @@ CONTACT_FRAME_SHARE = 0.25
 
 def task_config(task, args):
     base = tasks.default_config(task) if args.config == "default" else tasks.smoke_config(task)
+    if args.tether_slack is not None and hasattr(base, "tether_slack"):
+        base = dataclasses.replace(base, tether_slack=None if args.tether_slack == "none" else float(args.tether_slack))
     if args.spacing_scale == 1.0 and args.max_frames is None and args.substeps is None:
         return base
     return tasks.scaled_config(base, spacing_scale=args.spacing_scale, max_frames=args.max_frames,
@@ -199,6 +202,8 @@ def main(argv=None) -> int:
     parser.add_argument("--substeps", type=int, default=None, help="solver substeps per frame")
     parser.add_argument("--batch", type=int, default=50, help="scenes per vmapped call (default 50)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tether-slack", default=None,
+                        help="tether slack of the tasks that have tethers (dressing, primitive shapes), or 'none'")
     parser.add_argument("--observe-trajectories", type=int, default=4,
                         help="scenes observed for the Table 1 point counts (0: skip that pass)")
     parser.add_argument("--observe-stride", type=int, default=20, help="observe every n-th frame (default 20)")
@@ -209,6 +214,11 @@ def main(argv=None) -> int:
     if args.observe_trajectories < 0 or args.observe_stride < 1:
         parser.error("--observe-trajectories must be >= 0 and --observe-stride >= 1")
 
+    if args.tether_slack not in (None, "none"):
+        try:
+            float(args.tether_slack)
+        except ValueError:
+            parser.error(f"--tether-slack must be a number or 'none', got {args.tether_slack!r}")
     rows, traces = [], {}
     for name in args.tasks.split(","):
         task = tasks.Task[name.strip().upper()]

@@ -1,12 +1,13 @@
 """PointNet++: FPS, ball query and interpolation against NumPy / scipy references, the model's invariances."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from model_fixtures import init_params, overfit, padded_observation, random_cloud, random_force, small_pointnet2, stack
 from scipy.spatial import cKDTree
 
-from vhr_jax.models import count_params, pointnet2
+from vhr_jax.models import count_params, fps_kernel, pointnet2
 from vhr_jax.models.common import Target
 
 #: The PyTorch peer's count for pointnet2_sem_seg_msg with 6 input features, no BatchNorm.
@@ -106,6 +107,24 @@ def test_fps_kernel_vmaps_and_lowers_to_one_triton_program_per_cloud(monkeypatch
     assert text.count("xla.gpu.triton") == 1 and "grid_x = 3 : i32" in text
     with pytest.raises(ValueError, match="fps_method"):
         pointnet2.PointNet2Config(fps_method="random")
+
+
+@pytest.mark.parametrize("reduction", fps_kernel.REDUCTIONS)
+def test_fps_kernel_reductions_equal_reference_and_lower_for_cuda(reduction, monkeypatch):
+    """Both per-pick reductions (one argmax pass, or max then lowest index) give the reference's
+    picks, ties included (a grid of equidistant points), and each lowers to one Triton program."""
+    rng = np.random.default_rng(9)
+    grid = np.stack(np.meshgrid(*[np.arange(4.0)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    for points, mask in ((rng.uniform(size=(120, 3)).astype(np.float32), rng.uniform(size=120) < 0.85),
+                         (grid, np.ones(len(grid), bool))):
+        first = int(np.flatnonzero(mask)[0])
+        sample = jax.jit(lambda p, m: fps_kernel.sample(p.T, m, jnp.int32(first), 40, reduction=reduction))
+        assert np.asarray(sample(points, mask)).tolist() == reference_fps(points, mask, 40, start=first)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # a fresh jit: traced for the GPU
+    lowered = jax.jit(lambda p, m: fps_kernel.sample(p.T, m, jnp.int32(0), 40, reduction=reduction))
+    assert lowered.trace(points, mask).lower(lowering_platforms=("cuda",)).as_text().count("xla.gpu.triton") == 1
+    with pytest.raises(ValueError, match="reduction"):
+        fps_kernel.sample(jnp.zeros((3, 4)), jnp.ones(4, bool), jnp.int32(0), 2, reduction="sort")
 
 
 @pytest.mark.parametrize("seed,n,radius", [(5, 300, 0.08), (6, 80, 0.3), (7, 10, 1.0)])

@@ -58,6 +58,8 @@ class PrimitiveShapesConfig:
       trajectory: frame range and speeds.
       solver: solver settings the scenes are built for.
       friction: object-cloth friction coefficient [-].
+      tether_slack: tethers from the grasp to every towel particle, each as long as its rest
+        geodesic distance times this (None: no tethers).
       camera_direction, camera_distance_m: camera placement relative to the objects' centre.
     """
 
@@ -78,6 +80,7 @@ class PrimitiveShapesConfig:
     trajectory: traj.TrajectoryConfig = traj.TrajectoryConfig(speed_range_m_s=(0.06, 0.22))
     solver: xpbd.SolverConfig = xpbd.SolverConfig()
     friction: float = 0.5
+    tether_slack: float | None = None
     camera_direction: tuple[float, float, float] = (-0.35, -1.0, 0.8)
     camera_distance_m: float = 1.2
 
@@ -92,6 +95,8 @@ class PrimitiveShapesConfig:
         if self.probe_m < 2 * max(self.sphere_radius_m[1], self.cylinder_radius_m[1],
                                   self.cylinder_half_height_m[1], np.sqrt(3) * self.cube_half_m[1]):
             errors.append(f"probe_m {self.probe_m} m must exceed the tallest object")
+        if self.tether_slack is not None and not 1 <= self.tether_slack <= 2:
+            errors.append(f"tether_slack must be in [1, 2] or None, got {self.tether_slack}")
         if errors:
             raise ValueError("invalid PrimitiveShapesConfig: " + "; ".join(errors))
 
@@ -109,7 +114,8 @@ def towel(config: PrimitiveShapesConfig) -> tuple[ClothModel, np.ndarray]:
     point = np.array([0.5 * length, 0.0, 0.0])
     d = np.linalg.norm(v - point, axis=1)
     grasp = np.flatnonzero(d <= max(config.grasp_radius_m, d.min() + 1e-9))
-    cloth = make_cloth(mesh, **config.material.kwargs(), grasp_particles=grasp, grasp_point=point)
+    cloth = make_cloth(mesh, **config.material.kwargs(), grasp_particles=grasp, grasp_point=point,
+                       tethers=config.tether_slack is not None, tether_slack=config.tether_slack or 1.0)
     return cloth, point
 
 
