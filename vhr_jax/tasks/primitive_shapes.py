@@ -59,7 +59,11 @@ class PrimitiveShapesConfig:
       solver: solver settings the scenes are built for.
       friction: object-cloth friction coefficient [-].
       tether_slack: tethers from the grasp to every towel particle, each as long as its rest
-        geodesic distance times this (None: no tethers).
+        geodesic distance times this (None: no tethers). A towel dragged over objects against
+        friction stretched its edges by up to 121 % without them (one iteration per substep
+        carries the pull only a few edges); with 1.02, 66 % at most and a mean of 0.28 %
+        (0.34 % before), the mean force per contact particle 4 % lower (10 CPU trajectories,
+        RESULTS.md).
       camera_direction, camera_distance_m: camera placement relative to the objects' centre.
     """
 
@@ -80,7 +84,7 @@ class PrimitiveShapesConfig:
     trajectory: traj.TrajectoryConfig = traj.TrajectoryConfig(speed_range_m_s=(0.06, 0.22))
     solver: xpbd.SolverConfig = xpbd.SolverConfig()
     friction: float = 0.5
-    tether_slack: float | None = None
+    tether_slack: float | None = 1.02
     camera_direction: tuple[float, float, float] = (-0.35, -1.0, 0.8)
     camera_distance_m: float = 1.2
 
