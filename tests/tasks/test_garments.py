@@ -38,8 +38,17 @@ def test_gown_is_one_connected_sheet_with_an_open_armhole_and_sleeve(spacing):
 
 
 def test_default_gown_is_large():
-    mesh, _, _ = garments.gown_mesh(garments.GownConfig())
-    assert 0.7 < mesh.area < 0.9 and 3000 < len(mesh.vertices) < 5000
+    """A real gown's front (0.70 x 1.06 m panel less the armhole, a 45 cm sleeve as a frustum):
+    the mesh area equals that within 2 % (the armhole and sleeve rings are inscribed polygons)."""
+    config = garments.GownConfig()
+    mesh, _, _ = garments.gown_mesh(config)
+    y0, y1, z0, z1 = config.panel_extent_m
+    r0, r1, length = config.armhole_radius_m, config.cuff_radius_m, config.sleeve_length_m
+    panel = (y1 - y0) * (z1 - z0) - np.pi * r0**2
+    sleeve = np.pi * (r0 + r1) * np.hypot(length, r0 - r1)
+    assert (y1 - y0, z1 - z0) == pytest.approx((0.70, 1.06))
+    assert mesh.area == pytest.approx(panel + sleeve, rel=0.02)
+    assert 4000 < len(mesh.vertices) < 5500
 
 
 def test_gown_config_is_validated():

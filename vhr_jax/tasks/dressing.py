@@ -52,7 +52,13 @@ class DressingConfig:
         edge stretch 3.7 and 33 N at frame 300 of a full-size trajectory, 6 of 50 blown up on
         a GPU; with 1.05 the same scene stays below 1.0 and 6 N and slides off (RESULTS.md).
       train_variants, test_variants: body variant table sizes (test variants are held out).
-      camera_direction, camera_distance_m: camera placement relative to the elbow.
+      camera_direction, camera_distance_m: camera placement relative to the elbow. At 2.2 m
+        about 85 % of the gown's particles are inside the 320 x 240 image at the start, when
+        it hangs from the fingertip (at 1.4 m, with the smaller 3,786-particle gown, about
+        55 %: the rest hung below and right of the frame until the grasp passed the elbow); a
+        pixel there is 0.7 cm wide, under the 1.56 cm voxel. Mean cloth points on the CPU
+        (2 trajectories) rose from 1,468-1,483 to 1,902-2,084 with the larger gown (paper:
+        2,361), object points fell from 237-270 to 207-228 (paper: 267; RESULTS.md).
     """
 
     gown: garments.GownConfig = garments.GownConfig()
@@ -67,7 +73,7 @@ class DressingConfig:
     train_variants: int = 100
     test_variants: int = 20
     camera_direction: tuple[float, float, float] = (1.0, -1.0, 0.45)
-    camera_distance_m: float = 1.4
+    camera_distance_m: float = 2.2
 
     def __post_init__(self):
         errors = []
@@ -89,8 +95,8 @@ class DressingConfig:
     def solver_config(self) -> xpbd.SolverConfig:
         if self.solver is not None:
             return self.solver
-        return solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m,
-                                gown_cloth(self.gown, self.material)[0].particle_count, True)
+        cloth = gown_cloth(self.gown, self.material, self.pose, self.tether_slack)[0]  # the scenes' (cached)
+        return solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m, cloth.particle_count, True)
 
 
 def _gown_frame(pose: body_lib.ArmPose) -> np.ndarray:
@@ -151,16 +157,18 @@ def make(key: jax.Array, split: Split, config: DressingConfig) -> Scene:
 
 
 def default() -> DressingConfig:
-    """The paper-sized task: a gown of about 3,800 particles, 200 to 800 frames."""
+    """The paper-sized task: a gown of about 4,600 particles, 200 to 800 frames."""
     return DressingConfig()
 
 
 def smoke() -> DressingConfig:
-    """A CPU-sized task: a coarse gown (about 260 particles), 20 substeps."""
+    """A CPU-sized task: a coarse gown (about 320 particles), 20 substeps, the camera at 1.4 m
+    (the smoke camera's 64 x 48 pixels are 2.3 cm wide there already)."""
     gown = garments.GownConfig(spacing_m=0.06)
-    cloth = gown_cloth(gown, garments.GOWN_MATERIAL)[0]
+    base = DressingConfig(gown=gown, camera_distance_m=1.4)
+    cloth = gown_cloth(gown, base.material, base.pose, base.tether_slack)[0]
     solver = solver_for_cloth(xpbd.SolverConfig(substeps=20), gown.spacing_m, cloth.particle_count, True)
-    return DressingConfig(gown=gown, solver=solver)
+    return dataclasses.replace(base, solver=solver)
 
 
 GEOM_NAMES = body_lib.GEOM_NAMES

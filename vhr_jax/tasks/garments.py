@@ -91,11 +91,13 @@ class GownConfig:
     """A hospital gown's front panel and right sleeve [m] (canonical frame: see module doc).
 
     Attributes:
-      spacing_m: target edge length (the resolution; 0.015 gives about 3,400 particles).
+      spacing_m: target edge length (the resolution; 0.015 gives 4,638 particles).
       armhole_radius_m: radius of the armhole, the opening the hand enters.
       cuff_radius_m: radius of the sleeve's far end.
       sleeve_length_m: armhole to cuff.
-      panel_extent_m: (y_min, y_max, z_min, z_max) of the panel around the armhole centre.
+      panel_extent_m: (y_min, y_max, z_min, z_max) of the panel around the armhole centre. The
+        default is 0.70 m across and 1.06 m from its top edge down, the size of a real gown's
+        front (about 0.6-0.7 m wide per side, 1.0-1.1 m long from the shoulder).
       grasp_half_angle_deg: the grasp holds the armhole particles within this angle of its top.
     """
 
@@ -103,7 +105,7 @@ class GownConfig:
     armhole_radius_m: float = 0.10
     cuff_radius_m: float = 0.075
     sleeve_length_m: float = 0.45
-    panel_extent_m: tuple[float, float, float, float] = (-0.16, 0.45, -0.75, 0.16)
+    panel_extent_m: tuple[float, float, float, float] = (-0.2, 0.5, -0.9, 0.16)
     grasp_half_angle_deg: float = 40.0
 
     def __post_init__(self):
