@@ -250,12 +250,13 @@ def env_info():
 # --------------------------------------------------------------------------------------------
 # rows
 # --------------------------------------------------------------------------------------------
-def model_config(name: str, obs_batch: Observation, graph_method):
+def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32"):
     if name == "gns":
         counting = gns.GNSConfig(edge_capacity=1, graph_method=graph.GraphMethod.BRUTE_FORCE)
         count = jax.jit(lambda o: jax.lax.map(lambda f: gns.count_edges(counting, f).count, o))(obs_batch)
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
-        return gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method), int(np.max(np.asarray(count)))
+        config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype)
+        return config, int(np.max(np.asarray(count)))
     if name == "pointnet2":
         return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
     return None, None
@@ -274,16 +275,17 @@ def train_step_fn(model, tx):
     return step
 
 
-def bench_model(name, size, batch, data, args, base, emit):
+def bench_model(name, size, batch, data, args, base, emit, dtype="float32"):
     obs = observations(data)
     n = obs.points.shape[1]
-    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method))
+    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype)
     model = make_model(name, config)
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
     params = jax.jit(model.init)(jax.random.key(args.seed), first)
     rec = dict(base, model=name, size=size, batch=batch, n_points=n, params=count_params(params), inputs=data["source"])
     if name == "gns":
-        rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value)
+        rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
+                   dtype=config.dtype)
     modes = args.modes
     if "infer" in modes:
         stats, out = compile_and_time(model.apply_batch, (params, obs), args.warmup, args.iters)
@@ -368,19 +370,20 @@ def run_peer(args, sizes, inputs_dir):
 def ratios(ours, peer):
     """Speedup rows for matching (model, size, batch, mode), per peer variant (eager / compiled)."""
     name_map = {"pointnet2_msg": "pointnet2", "gns": "gns"}
-    index = {(r["model"], r["size"], r["batch"], r["mode"]): r for r in ours
-             if r.get("source") == "vhr_jax" and "median_ms" in r and r.get("mode") not in ("graph_build", "fps")}
+    index = {}
+    for r in ours:
+        if r.get("source") == "vhr_jax" and "median_ms" in r and r.get("mode") not in ("graph_build", "fps"):
+            index.setdefault((r["model"], r["size"], r["batch"], r["mode"]), []).append(r)
     out = []
     for p in peer:
         if "median_ms" not in p:
             continue
         key = (name_map.get(p.get("model"), p.get("model")), p.get("size"), p.get("batch"), p.get("mode"))
-        mine = index.get(key)
-        if mine is None:
-            continue
-        out.append(dict(source="ratio", model=key[0], size=key[1], batch=key[2], mode=key[3], peer_compiled=p.get("compiled", False),
-                        peer_median_ms=p["median_ms"], jax_median_ms=mine["median_ms"], speedup=p["median_ms"] / mine["median_ms"],
-                        jax_device=mine["device_name"], peer_device=p.get("device_name"), peer_tf32=p.get("matmul_tf32")))
+        for mine in index.get(key, []):  # one ratio per GNS dtype
+            out.append(dict(source="ratio", model=key[0], size=key[1], batch=key[2], mode=key[3], peer_compiled=p.get("compiled", False),
+                            peer_median_ms=p["median_ms"], jax_median_ms=mine["median_ms"], speedup=p["median_ms"] / mine["median_ms"],
+                            jax_dtype=mine.get("dtype", "float32"), jax_device=mine["device_name"],
+                            peer_device=p.get("device_name"), peer_tf32=p.get("matmul_tf32")))
     return out
 
 
@@ -388,12 +391,13 @@ def ratios(ours, peer):
 def table_line(r):
     if r.get("source") == "ratio":
         tag = "compiled" if r["peer_compiled"] else "eager"
-        return f"ratio  {r['model']:9s} {r['size']:9s} B={r['batch']:<4d} {r['mode']:11s} peer({tag}) {r['peer_median_ms']:10.2f} ms / jax {r['jax_median_ms']:10.2f} ms = {r['speedup']:7.2f}x"
+        return (f"ratio  {r['model']:9s} {r['size']:9s} B={r['batch']:<4d} {r['mode']:11s} peer({tag}) {r['peer_median_ms']:10.2f} ms"
+                f" / jax {r['jax_dtype']} {r['jax_median_ms']:10.2f} ms = {r['speedup']:7.2f}x")
     if r.get("mode") == "error":
         return f"{r.get('source', ''):8s} {r.get('model', ''):9s} {r.get('size', ''):9s} B={r.get('batch', '')} ERROR {r.get('error', '')[:120]}"
     rate = r.get("frames_per_s") or r.get("samples_per_s")
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
-    extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else ""
+    extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else r.get("dtype", "")
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -418,6 +422,8 @@ def main():
                    help="warps of the FPS kernel timed in the fps rows (0: the kernel's default)")
     p.add_argument("--fps-method", choices=["loop", "kernel"], default="loop",
                    help="FPS of the PointNet++ model rows (PointNet2Config.fps_method; the fps rows time both)")
+    p.add_argument("--gns-dtype", default="float32",
+                   help="comma list of the GNS computation dtypes timed, each a row set (float32, bfloat16)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -434,6 +440,10 @@ def main():
     args.fps_unroll = [int(u) for u in args.fps_unroll.split(",")]
     args.fps_warps = [int(w) for w in args.fps_warps.split(",")]
     args.modes = set(args.modes.split(","))
+    args.gns_dtype = args.gns_dtype.split(",")
+    for dtype in args.gns_dtype:
+        if dtype not in gns.DTYPES:
+            p.error(f"--gns-dtype: {dtype!r} is not one of {sorted(gns.DTYPES)}")
     sizes = args.sizes.split(",")
     batches = [int(b) for b in args.batches.split(",")]
     base = env_info()
@@ -458,10 +468,12 @@ def main():
             for batch in batches:
                 data = peer_batch(inputs_dir, size, batch) if inputs_dir else None
                 data = data or synthetic_batch(size, batch, args.seed)
-                try:
-                    bench_model(name, size, batch, data, args, base, emit)
-                except Exception as exc:  # report and go on (e.g. out of memory at large batch)
-                    emit(dict(base, model=name, size=size, batch=batch, mode="error", error=f"{type(exc).__name__}: {exc}"[:2000]))
+                for dtype in (args.gns_dtype if name == "gns" else ["float32"]):
+                    try:
+                        bench_model(name, size, batch, data, args, base, emit, dtype)
+                    except Exception as exc:  # report and go on (e.g. out of memory at large batch)
+                        emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype,
+                                  error=f"{type(exc).__name__}: {exc}"[:2000]))
     for r in ratios(rows, peer_rows):
         emit(r)
 

@@ -48,8 +48,10 @@ has tasks_other && step tasks_other 200 $PY experiments/task_stats.py --tasks ba
 # The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
 # instead of Triton GEMMs (the autotuner off made the GNS 2.6-3x slower than the first lease's).
 has train_kernel && step train_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel
-has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train
-has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train
+# Each in float32 and bfloat16 (GNSConfig.dtype), the float32 rows the baseline of the same process.
+has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 180 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
+has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
+has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model (TASK_MODEL: gnn, pointnet2, mlp; TASK_ARGS: more overrides) per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
 # to EVAL_TRAJ trajectories, every 5th frame); the run directories stay outside $OUT (the

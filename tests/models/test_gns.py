@@ -1,6 +1,9 @@
 """GNS: the architecture against a NumPy reference, the invariances, jraph batching, overflow, overfitting."""
 
+import dataclasses
+
 import jax
+import jax.numpy as jnp
 import jraph
 import numpy as np
 import pytest
@@ -154,5 +157,49 @@ def test_overfits_a_small_batch():
     obs = stack([padded_observation(p, k, capacity=48) for p, k in clouds])
     force = np.stack([np.pad(random_force(rng, p, k), (0, 48 - len(k))) for p, k in clouds])
     model = gns.make_gns(small_gns(target))
+    first, last = overfit(model, target, obs, force, steps=300)
+    assert last < first / 100, (first, last)
+
+
+def test_bfloat16_computes_in_bfloat16_with_float32_parameters(cloud):
+    """``dtype="bfloat16"``: same parameters (float32, one checkpoint for both), bf16 matmuls,
+    and outputs within bf16's rounding of the float32 model's (8-bit mantissa: ~0.4 % per op)."""
+    obs = padded_observation(*cloud)
+    f32 = gns.make_gns(small_gns())
+    bf16 = gns.make_gns(dataclasses.replace(small_gns(), dtype="bfloat16"))
+    params = init_params(f32)
+    params_bf16 = jax.jit(bf16.init)(jax.random.key(0), obs)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(params_bf16)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(params_bf16)} == {jnp.dtype(jnp.float32)}
+
+    def dot_dtypes(model):
+        text = jax.jit(model.apply).lower(params, obs).as_text()
+        return [line.rsplit("->", 1)[-1].strip() for line in text.splitlines() if "dot_general" in line]
+
+    assert dot_dtypes(f32) and all("f32" in d for d in dot_dtypes(f32))
+    bf16_dots = dot_dtypes(bf16)
+    # Every processor and encoder matmul in bf16; only the decoder's three in f32.
+    assert sum("bf16" in d for d in bf16_dots) == len(bf16_dots) - 3, bf16_dots
+
+    ref = np.asarray(jax.jit(f32.apply)(params, obs).value)
+    out = jax.jit(bf16.apply)(params, obs)
+    assert out.value.dtype == jnp.float32
+    valid = np.asarray(out.valid)
+    err = np.linalg.norm(np.asarray(out.value)[valid] - ref[valid]) / np.linalg.norm(ref[valid])
+    assert 1e-5 < err < 3e-2, err  # differs (it really is bf16), but only by rounding
+
+    grad = jax.grad(lambda p: jnp.sum(bf16.apply(params, obs.replace(points=p)).value))(obs.points)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
+    with pytest.raises(ValueError, match="dtype"):
+        gns.GNSConfig(dtype="float16")
+
+
+def test_bfloat16_overfits_a_small_batch():
+    target = Target.FORCE
+    rng = np.random.default_rng(7)
+    clouds = [random_cloud(rng, 30, 14) for _ in range(2)]
+    obs = stack([padded_observation(p, k, capacity=48) for p, k in clouds])
+    force = np.stack([np.pad(random_force(rng, p, k), (0, 48 - len(k))) for p, k in clouds])
+    model = gns.make_gns(dataclasses.replace(small_gns(target), dtype="bfloat16"))
     first, last = overfit(model, target, obs, force, steps=300)
     assert last < first / 100, (first, last)

@@ -175,21 +175,24 @@ class MLP(nn.Module):
       layer_norm: LayerNorm after the last layer (GNS, Sanchez-Gonzalez et al. 2020).
       activate_final: ReLU after the last layer too (PointNet++'s shared MLPs).
       kernel_init: initialiser of every kernel.
+      dtype: the computation's dtype (None: that of the inputs and float32 parameters). The
+        parameters stay float32 whatever it is; LayerNorm statistics are taken in float32.
     """
 
     widths: Sequence[int]
     layer_norm: bool = False
     activate_final: bool = False
     kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i, width in enumerate(self.widths):
-            x = nn.Dense(width, kernel_init=self.kernel_init, name=f"dense_{i}")(x)
+            x = nn.Dense(width, kernel_init=self.kernel_init, dtype=self.dtype, name=f"dense_{i}")(x)
             if i < len(self.widths) - 1 or self.activate_final:
                 x = nn.relu(x)
         if self.layer_norm:
-            x = nn.LayerNorm(name="layer_norm")(x)
+            x = nn.LayerNorm(dtype=self.dtype, name="layer_norm")(x)
         return x
 
 

@@ -22,6 +22,11 @@ blocks are applied once per node before the gather instead of once per edge. Wit
 at dressing size this removes a third of the processor's multiply-adds. Parameter shapes and
 counts are those of the concatenated layer (1,588,609 at the defaults).
 
+Precision: ``GNSConfig.dtype="bfloat16"`` runs the encoder and processor (matmuls, latents,
+residual stream) in bfloat16 with float32 parameters, float32 LayerNorm statistics, float32
+message sums and a float32 decoder: half the bytes of every edge-sized tensor, which dominate a
+frame's memory traffic (E x 128 per tensor, E about 13.5 N). Off by default.
+
 Batches: ``jax.vmap(model.apply)`` works; ``model.apply_batch`` gives the same values from one
 flat graph of all frames (:func:`vhr_jax.models.graph.concatenate_frames`), whose plain
 gathers and scatters ran about 2x faster than vmapped ones on CPU (bathing size, B = 8).
@@ -51,6 +56,9 @@ from vhr_jax.sense.observation import Observation
 EDGES_PER_POINT = 16
 PAPER_EDGES_PER_POINT = 24
 
+#: ``GNSConfig.dtype`` names and the JAX dtypes they compute in.
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
 
 @dataclasses.dataclass(frozen=True)
 class GNSConfig:
@@ -72,6 +80,9 @@ class GNSConfig:
       cell_capacity: points read per hash bucket (cell-list graphs only). A 3.75 cm cell of
         1.56 cm voxels holds about 6 points per surface layer; a full-size primitive-shapes
         frame (a cube corner under the towel) overflowed 16, so the default reads 32.
+      dtype: ``"float32"`` or ``"bfloat16"``, the encoder's and processor's computation
+        dtype (module docstring: Precision). Parameters are float32 either way, so one
+        checkpoint serves both.
     """
 
     target: Target = Target.FORCE
@@ -85,9 +96,12 @@ class GNSConfig:
     edges_per_point: int = EDGES_PER_POINT
     graph_method: graph_lib.GraphMethod = graph_lib.GraphMethod.AUTO
     cell_capacity: int = 32
+    dtype: str = "float32"
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         object.__setattr__(self, "graph_method", graph_lib.GraphMethod(self.graph_method))
         for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point"):
             common.check_positive(name, getattr(self, name))
@@ -107,21 +121,25 @@ class InteractionStep(nn.Module):
     hidden_size: int
     hidden_layers: int
     layer_norm: bool
+    dtype: object = jnp.float32
 
     @nn.compact
     def __call__(self, graph: jraph.GraphsTuple) -> jraph.GraphsTuple:
+        dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
-        edge_in = nn.Dense(self.hidden_size, name="edge_in_edge")
-        from_sender = nn.Dense(self.hidden_size, use_bias=False, name="edge_in_sender")(graph.nodes)
-        from_receiver = nn.Dense(self.hidden_size, use_bias=False, name="edge_in_receiver")(graph.nodes)
+        edge_in = nn.Dense(self.hidden_size, dtype=dtype, name="edge_in_edge")
+        from_sender = nn.Dense(self.hidden_size, use_bias=False, dtype=dtype, name="edge_in_sender")(graph.nodes)
+        from_receiver = nn.Dense(self.hidden_size, use_bias=False, dtype=dtype, name="edge_in_receiver")(graph.nodes)
         edge_rest = MLP(
             (self.hidden_size,) * (self.hidden_layers - 1) + (self.latent_size,),
             layer_norm=self.layer_norm,
+            dtype=dtype,
             name="edge_mlp",
         )
         node_mlp = MLP(
             (self.hidden_size,) * self.hidden_layers + (self.latent_size,),
             layer_norm=self.layer_norm,
+            dtype=dtype,
             name="node_mlp",
         )
 
@@ -129,12 +147,19 @@ class InteractionStep(nn.Module):
             return edge_rest(nn.relu(edge_in(edges) + sent["sender"] + received["receiver"]))
 
         def update_node_fn(nodes, received_edges):
+            received_edges = received_edges.astype(dtype)
             return node_mlp(jnp.concatenate([nodes["latent"], received_edges], axis=-1))
 
-        network = jraph.InteractionNetwork(update_edge_fn, update_node_fn)
+        def aggregate(messages, segment_ids, num_segments):
+            # Sums of up to ~50 messages per node in float32, whatever the latents' dtype.
+            return jax.ops.segment_sum(messages.astype(jnp.float32), segment_ids, num_segments)
+
+        network = jraph.InteractionNetwork(update_edge_fn, update_node_fn, aggregate_edges_for_nodes_fn=aggregate)
         split = graph._replace(nodes={"latent": graph.nodes, "sender": from_sender, "receiver": from_receiver})
         update = network(split)
-        return graph._replace(nodes=graph.nodes + update.nodes, edges=graph.edges + update.edges)
+        nodes = graph.nodes + update.nodes.astype(graph.nodes.dtype)
+        edges = graph.edges + update.edges.astype(graph.edges.dtype)
+        return graph._replace(nodes=nodes, edges=edges)
 
 
 class EncodeProcessDecode(nn.Module):
@@ -149,20 +174,25 @@ class EncodeProcessDecode(nn.Module):
     @nn.compact
     def __call__(self, graph: jraph.GraphsTuple) -> jax.Array:
         c = self.config
+        dtype = DTYPES[c.dtype]
         widths = (c.hidden_size,) * c.hidden_layers
         encode = jraph.GraphMapFeatures(
-            embed_edge_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, name="edge_encoder"),
-            embed_node_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, name="node_encoder"),
+            embed_edge_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, dtype=dtype, name="edge_encoder"),
+            embed_node_fn=MLP(widths + (c.latent_size,), layer_norm=c.layer_norm, dtype=dtype, name="node_encoder"),
         )
         with jax.named_scope("encode"):
             latent_graph = encode(graph)
+            # LayerNorm returns float32 statistics' dtype; the latents live in `dtype`.
+            latent_graph = latent_graph._replace(
+                nodes=latent_graph.nodes.astype(dtype), edges=latent_graph.edges.astype(dtype)
+            )
         with jax.named_scope("process"):
             for k in range(c.message_passing_steps):
                 latent_graph = InteractionStep(
-                    c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, name=f"processor_{k}"
+                    c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype, name=f"processor_{k}"
                 )(latent_graph)
         with jax.named_scope("decode"):
-            return MLP(widths + (1,), name="decoder")(latent_graph.nodes)
+            return MLP(widths + (1,), dtype=jnp.float32, name="decoder")(latent_graph.nodes.astype(jnp.float32))
 
 
 def frame_graph(config: GNSConfig, inputs: common.PointInputs) -> tuple[jraph.GraphsTuple, graph_lib.RadiusEdges]:
