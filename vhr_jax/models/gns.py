@@ -114,6 +114,16 @@ class GNSConfig:
         return self.edge_capacity if self.edge_capacity is not None else self.edges_per_point * point_count
 
 
+class _Kernel(nn.Module):
+    """A bias-free Dense layer's kernel alone (same name, shape and initialiser as ``nn.Dense``'s)."""
+
+    shape: tuple[int, int]
+
+    @nn.compact
+    def __call__(self) -> jax.Array:
+        return self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
+
+
 class InteractionStep(nn.Module):
     """One processor step: an interaction network with residual node and edge updates."""
 
@@ -128,8 +138,11 @@ class InteractionStep(nn.Module):
         dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
         edge_in = nn.Dense(self.hidden_size, dtype=dtype, name="edge_in_edge")
-        from_sender = nn.Dense(self.hidden_size, use_bias=False, dtype=dtype, name="edge_in_sender")(graph.nodes)
-        from_receiver = nn.Dense(self.hidden_size, use_bias=False, dtype=dtype, name="edge_in_receiver")(graph.nodes)
+        # The sender and receiver blocks as one (N, 2 H) matmul (one kernel instead of two).
+        width = graph.nodes.shape[-1]
+        blocks = [_Kernel((width, self.hidden_size), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
+        projected = jnp.dot(graph.nodes.astype(dtype), jnp.concatenate(blocks, axis=1).astype(dtype))
+        from_sender, from_receiver = jnp.split(projected, 2, axis=-1)
         edge_rest = MLP(
             (self.hidden_size,) * (self.hidden_layers - 1) + (self.latent_size,),
             layer_norm=self.layer_norm,
