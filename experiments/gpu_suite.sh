@@ -40,11 +40,11 @@ has validate && step validate 90 $PY experiments/validate_physics.py --size 25
 has models_gns && step models_gns 240 $PY experiments/bench_models.py --models gns --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 has gns_profile && XLA_FLAGS=$NOCB step gns_profile 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --profile
 # PointNet++ with FPS as one kernel per cloud (the fps rows time the loop and the kernel).
-has pn2_kernel && step pn2_kernel 120 $PY experiments/bench_models.py --models pointnet2 --sizes dressing,bathing --batches 1,8 --modes infer,fps,train --fps-method kernel
+has pn2_kernel && step pn2_kernel ${PN2_LIMIT:-120} $PY experiments/bench_models.py --models pointnet2 --sizes dressing,bathing --batches 1,8 --modes infer,fps,train --fps-method kernel
 has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
-# task_stats in two steps (dressing alone took 79 s of simulation plus compiling and observing).
-has tasks && step tasks 200 $PY experiments/task_stats.py --tasks dressing --trajectories 50 --out "$OUT"
-has tasks_other && step tasks_other 200 $PY experiments/task_stats.py --tasks bathing,dish_washing,primitive_shapes --trajectories 50 --out "$OUT"
+# task_stats in two steps (on a GPU every trajectory is observed inside the statistics pass).
+has tasks && step tasks 220 $PY experiments/task_stats.py --tasks dressing --trajectories 50 --out "$OUT"
+has tasks_other && step tasks_other 220 $PY experiments/task_stats.py --tasks bathing,dish_washing,primitive_shapes --trajectories 50 --out "$OUT"
 # The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
 # instead of Triton GEMMs (the autotuner off made the GNS 2.6-3x slower than the first lease's).
 has train_kernel && step train_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel

@@ -11,9 +11,11 @@ asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
 count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the deepest
 penetration, the cloth's edge stretch L / L0 - 1 (`max_edge_stretch`, the largest over all
 frames; `mean_edge_stretch`, the mean over frames and trajectories of the mean stretch of the
-edges) and the timings. The paper's Table 1 columns come from a second pass over the first
-``--observe-trajectories`` scenes (full rollouts, observed through ``sense.scene_view`` every
-``--observe-stride``-th frame): `mean_cloth_points` (cloth voxels after the filter),
+edges) and the timings. The paper's Table 1 columns come from frames 0, s, 2 s, ... (s =
+``--observe-stride``) observed through ``sense.scene_view``: with ``--observe-pass same`` (the
+default on a GPU) every trajectory is observed inside the statistics pass, nothing simulated
+twice; with ``separate`` (the default elsewhere, where observing is the slow part) a second pass
+rolls out the first ``--observe-trajectories`` scenes. Columns: `mean_cloth_points` (cloth voxels after the filter),
 `mean_object_points` (object points after the crop), `mean_object_points_before_crop`,
 `observed_frames`, `observe_overflow_frames` (frames past a capacity), `label_force_fraction`
 (share of the contact force the labels put on observed points) and the camera size. A plot of the total contact force over time of trajectory 0 of
@@ -56,16 +58,57 @@ def task_config(task, args):
                                substeps=args.substeps)
 
 
+def frame_counts(sense, scene, view, x, contacts, frame):
+    """The Table 1 figures of one observed frame (the scalars ``table1_columns`` reads)."""
+    _, info, labels = scene_view.observe_frame(sense, scene, view, x, contacts, frame)
+    overflow = (info.object_overflow | info.cloth_overflow | info.cloth_pixel_overflow
+                | info.raster_pair_overflow | (info.dropped > 0) | (info.raster_overflow > 0))
+    return {"cloth": info.cloth_count, "object": info.object_kept, "object_before_crop": info.object_count,
+            "overflow": overflow, "label_force": labels.total_force - labels.unassigned_force,
+            "total_force": labels.total_force, "in_trajectory": scene.frame_mask[frame]}
+
+
+def table1_columns(counts, used, trajectories, sense, args) -> dict:
+    """Table 1 columns from ``frame_counts`` of the observed frames and their (..., K) `used` mask."""
+    intr = sense.camera.intrinsics
+    return {
+        "mean_cloth_points": float(counts["cloth"][used].mean()),
+        "mean_object_points": float(counts["object"][used].mean()),
+        "mean_object_points_before_crop": float(counts["object_before_crop"][used].mean()),
+        "observed_frames": int(used.sum()),
+        "observe_trajectories": int(trajectories),
+        "observe_stride": int(args.observe_stride),
+        "observe_overflow_frames": int((counts["overflow"] & used).sum()),
+        "label_force_fraction": float(counts["label_force"][used].sum()
+                                      / max(float(counts["total_force"][used].sum()), 1e-12)),
+        "camera_px": [intr.width, intr.height],
+    }
+
+
+def observe_in_pass(args) -> bool:
+    """Whether the Table 1 frames are observed inside the statistics pass (``--observe-pass``)."""
+    if args.observe_trajectories == 0:
+        return False
+    return args.observe_pass == "same" or (args.observe_pass == "auto" and jax.default_backend() == "gpu")
+
+
 def run_task(task, args):
     config = task_config(task, args)
     solver = config.solver_config
     make = tasks.scene_maker(task, tasks.Split[args.split.upper()], config)
     cloth = registry.cloth_model(task, config)  # the same in every scene: shared, not batched
+    in_pass = observe_in_pass(args)
+    sense = sense_config(args)
 
     def one(key):
         scene = make(key)
-        summary = scene_lib.simulate_summary(scene, config=solver, cloth=cloth)
-        return summary, scene.frame_count
+        if not in_pass:
+            return scene_lib.simulate_summary(scene, config=solver, cloth=cloth), scene.frame_count
+        view = scene_view.view_scene(sense, scene, scene_view.task_meshes(task, scene))
+        summary, counts, valid = scene_lib.simulate_summary(
+            scene, config=solver, cloth=cloth, observe_stride=args.observe_stride,
+            observe=lambda x, contacts, frame: frame_counts(sense, scene, view, x, contacts, frame))
+        return (summary, counts, valid), scene.frame_count
 
     run = jax.jit(jax.vmap(one))
     keys = tasks.scene_keys(task, tasks.Split[args.split.upper()], args.trajectories, seed=args.seed)
@@ -80,7 +123,12 @@ def run_task(task, args):
     for c in range(chunks):
         outputs.append(jax.device_get(compiled(padded[c * batch:(c + 1) * batch])))
     run_s = time.perf_counter() - t0
-    summary, frame_count = jax.tree.map(lambda *a: np.concatenate(a)[: args.trajectories], *outputs)
+    result, frame_count = jax.tree.map(lambda *a: np.concatenate(a)[: args.trajectories], *outputs)
+    summary, table1 = result, None
+    if in_pass:
+        summary, counts, valid = result
+        table1 = table1_columns(counts, valid & counts["in_trajectory"], args.trajectories, sense, args)
+        table1["observe_pass"] = "same"
 
     frames = summary.frames.astype(np.float64)
     share = summary.contact_frames / np.maximum(frames, 1)
@@ -109,6 +157,8 @@ def run_task(task, args):
         "run_s": round(run_s, 2),
         "device": jax.devices()[0].device_kind,
     }
+    if table1 is not None:
+        row.update(table1)
     for i in blown:
         print(f"warning: {task.name.lower()} scene {i} of split {args.split} (seed {args.seed}) blew up; "
               f"reproduce with tasks.scene_keys({int(task)}, Split.{args.split.upper()}, {i + 1}, seed={args.seed})[{i}]",
@@ -135,29 +185,16 @@ def observe_task(task, args):
         scene = make(key)
         _, rollout = scene_lib.simulate(scene, config=solver)
         view = scene_view.view_scene(sense, scene, scene_view.task_meshes(task, scene))
-        _, info, labels = scene_view.observe_rollout(sense, scene, view, rollout, frames)
-        return info, labels, scene.frame_mask[frames] & rollout.contacts.valid[frames]
+        contacts = jax.tree.map(lambda leaf: leaf[frames], rollout.contacts)
+        counts = jax.vmap(lambda x, c, f: frame_counts(sense, scene, view, x, c, f))(
+            rollout.x[frames], contacts, jnp.asarray(frames, jnp.int32))
+        return counts, counts["in_trajectory"] & contacts.valid
 
     keys = tasks.scene_keys(task, split, count, seed=args.seed)
     t0 = time.perf_counter()
-    info, labels, used = jax.device_get(jax.jit(jax.vmap(one))(keys))
+    counts, used = jax.device_get(jax.jit(jax.vmap(one))(keys))
     observe_s = time.perf_counter() - t0
-    overflow = (info.object_overflow | info.cloth_overflow | info.cloth_pixel_overflow
-                | info.raster_pair_overflow | (info.dropped > 0) | (info.raster_overflow > 0))
-    label_force = labels.total_force - labels.unassigned_force
-    intr = sense.camera.intrinsics
-    return {
-        "mean_cloth_points": float(info.cloth_count[used].mean()),
-        "mean_object_points": float(info.object_kept[used].mean()),
-        "mean_object_points_before_crop": float(info.object_count[used].mean()),
-        "observed_frames": int(used.sum()),
-        "observe_trajectories": int(count),
-        "observe_stride": int(args.observe_stride),
-        "observe_overflow_frames": int((overflow & used).sum()),
-        "label_force_fraction": float(label_force[used].sum() / max(float(labels.total_force[used].sum()), 1e-12)),
-        "camera_px": [intr.width, intr.height],
-        "observe_s": round(observe_s, 2),
-    }
+    return dict(table1_columns(counts, used, count, sense, args), observe_pass="separate", observe_s=round(observe_s, 2))
 
 
 def save_force_plot(path: Path, traces) -> None:
@@ -207,6 +244,9 @@ def main(argv=None) -> int:
     parser.add_argument("--observe-trajectories", type=int, default=4,
                         help="scenes observed for the Table 1 point counts (0: skip that pass)")
     parser.add_argument("--observe-stride", type=int, default=20, help="observe every n-th frame (default 20)")
+    parser.add_argument("--observe-pass", choices=["auto", "same", "separate"], default="auto",
+                        help="observe every trajectory inside the statistics pass (same), or the first "
+                             "--observe-trajectories in a second pass (separate); auto: same on a GPU")
     parser.add_argument("--out", default="experiments/out/task_stats", help="directory of the force plot")
     args = parser.parse_args(argv)
     if args.trajectories < 1 or args.batch < 1:
@@ -223,11 +263,11 @@ def main(argv=None) -> int:
     for name in args.tasks.split(","):
         task = tasks.Task[name.strip().upper()]
         row, force, dt = run_task(task, args)
-        if args.observe_trajectories > 0:
+        if args.observe_trajectories > 0 and not observe_in_pass(args):
             row.update(observe_task(task, args))
-            if row["observe_overflow_frames"]:
-                print(f"warning: {row['task']}: {row['observe_overflow_frames']} observed frames exceeded a "
-                      "capacity of the observation settings", file=sys.stderr)
+        if row.get("observe_overflow_frames"):
+            print(f"warning: {row['task']}: {row['observe_overflow_frames']} observed frames exceeded a "
+                  "capacity of the observation settings", file=sys.stderr)
         print(json.dumps(row), flush=True)
         rows.append(row)
         traces[row["task"]] = (force, dt)

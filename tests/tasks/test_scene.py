@@ -92,6 +92,36 @@ def test_the_streaming_summary_equals_the_rollout_summary():
     np.testing.assert_allclose(streamed.stretch_mean, one.stretch_mean, rtol=1e-3, atol=1e-7)
 
 
+def test_observing_inside_the_summary_pass_sees_the_rollouts_frames():
+    """``simulate_summary(observe=...)`` hands `observe` frames 0, s, 2 s, ... of the same
+    simulation as ``simulate``'s rollout (45 frames, s = 7: the last chunk padded), and the
+    summary itself is unchanged by the chunked scan."""
+    task = tasks.Task.DISH_WASHING
+    scene = scene_lib.unstack(scene_batches(task)[0], 1)
+    solver = tasks.smoke_config(task).solver_config
+    stride, frames = 7, 45
+
+    def observe(x, contacts, frame):
+        return {"x": x, "force": contacts.force, "frame": frame}
+
+    plain = jax.jit(lambda s: scene_lib.simulate_summary(s, config=solver, frames=frames))(scene)
+    summary, seen, seen_valid = jax.jit(lambda s: scene_lib.simulate_summary(
+        s, config=solver, frames=frames, observe=observe, observe_stride=stride))(scene)
+    _, rollout = jax.jit(lambda s: scene_lib.simulate(s, config=solver, frames=frames))(scene)
+    picked = np.arange(0, frames, stride)
+    np.testing.assert_array_equal(np.asarray(seen["frame"]), picked)
+    np.testing.assert_allclose(np.asarray(seen["x"]), np.asarray(rollout.x)[picked], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(seen["force"]), np.asarray(rollout.contacts.force)[picked], atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(seen_valid), np.asarray(rollout.contacts.valid)[picked])
+    assert np.asarray(seen["force"]).sum() > 0  # the washcloth touches the plate in these frames
+    for name in ("frames", "contact_frames", "contact_particle_frames"):
+        assert int(getattr(summary, name)) == int(getattr(plain, name)), name
+    for name in ("force_sum", "total_force", "penetration", "stretch_max", "stretch_mean"):
+        np.testing.assert_allclose(getattr(summary, name), getattr(plain, name), rtol=1e-5, atol=1e-7, err_msg=name)
+    with pytest.raises(ValueError, match="observe_stride"):
+        scene_lib.simulate_summary(scene, config=solver, frames=frames, observe=observe, observe_stride=0)
+
+
 def test_edge_stretch_equals_a_numpy_reference():
     cloth = registry.cloth_model(tasks.Task.BATHING, tasks.smoke_config(tasks.Task.BATHING))
     rng = np.random.default_rng(0)

@@ -271,15 +271,29 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
 
 
 def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | None = None,
-                     cloth: ClothModel | None = None) -> ContactSummary:
+                     cloth: ClothModel | None = None, observe=None, observe_stride: int = 1):
     """Simulates `scene` and returns only its contact figures (pure; jit and vmap at the call site).
 
     Frame by frame (``xpbd.step`` in a ``lax.scan``), reducing as it goes, so memory does not
     grow with T x P: the form for large batches on an accelerator.
+
+    Args:
+      observe: optional ``observe(x, contacts, frame) -> pytree`` called on frames 0, s, 2 s, ...
+        (s = `observe_stride`) with the cloth positions (P, 3) and contacts after that frame:
+        e.g. an observation's point counts, so that a statistics pass need not store or re-run
+        the rollout. Frames are scanned in chunks of s (the trajectory padded with masked frames
+        to a multiple of s), so `observe` runs once per chunk, not masked on every frame.
+      observe_stride: s, static.
+
+    Returns:
+      the ``ContactSummary``; with `observe`, ``(summary, observed, observed_valid)``: the
+      pytree stacked over the K = ceil(T / s) observed frames and (K,) bool, the frame is in
+      the trajectory and the solver reported it valid.
     """
     model = scene.cloth if cloth is None else cloth
     path = scene.gripper_path if frames is None else scene.gripper_path[:frames]
     mask = scene.frame_mask[: path.shape[0]]
+    t = path.shape[0]
     state = xpbd.init_state(model, scene.gripper_start, x=scene.x0)
     zero_i = jnp.zeros((), jnp.int32)
 
@@ -294,13 +308,36 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         carry = (state, contact_frames + jnp.any(touching).astype(jnp.int32),
                  particle_frames + jnp.sum(touching).astype(jnp.int32), force_sum + jnp.sum(force), depth,
                  jnp.maximum(s_max, jnp.where(ok, frame_max, 0.0)), s_sum + jnp.where(ok, frame_mean, 0.0))
-        return carry, (jnp.sum(force), ok)
+        return carry, (jnp.sum(force), ok), contacts
 
     zero = jnp.zeros(())
     init = (state, zero_i, zero_i, zero, zero, zero, zero)
-    (final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum), (total, valid) = jax.lax.scan(
-        body, init, (path, mask))
-    return ContactSummary(
+    if observe is None:
+        carry, (total, valid) = jax.lax.scan(lambda c, i: body(c, i)[:2], init, (path, mask))
+        observed = None
+    else:
+        stride = int(observe_stride)
+        if stride < 1:
+            raise ValueError(f"observe_stride must be >= 1, got {observe_stride}")
+        chunks = -(-t // stride)
+        pad = chunks * stride - t
+        padded_path = jnp.concatenate([path, jnp.repeat(path[-1:], pad, axis=0)]).reshape(chunks, stride, 3)
+        padded_mask = jnp.concatenate([mask, jnp.zeros((pad,), bool)]).reshape(chunks, stride)
+
+        def chunk(carry, inputs):
+            (c_path, c_mask), index = inputs
+            carry, (first_total, first_ok), contacts = body(carry, (c_path[0], c_mask[0]))
+            seen = observe(carry[0].x, contacts, index * stride)
+            carry, (rest_total, rest_ok) = jax.lax.scan(lambda c, i: body(c, i)[:2], carry, (c_path[1:], c_mask[1:]))
+            total = jnp.concatenate([first_total[None], rest_total])
+            ok = jnp.concatenate([first_ok[None], rest_ok])
+            return carry, ((total, ok), (seen, first_ok))
+
+        carry, ((total, valid), observed) = jax.lax.scan(
+            chunk, init, ((padded_path, padded_mask), jnp.arange(chunks, dtype=jnp.int32)))
+        total, valid = total.reshape(-1)[:t], valid.reshape(-1)[:t]
+    final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum = carry
+    summary = ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=contact_frames,
         contact_particle_frames=particle_frames,
@@ -311,6 +348,7 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         stretch_max=s_max,
         stretch_mean=safe.safe_div(s_sum, jnp.sum(valid).astype(jnp.float32)),
     )
+    return summary if observed is None else (summary, *observed)
 
 
 def distances(colliders: Colliders, x: jax.Array) -> jax.Array:
