@@ -48,6 +48,9 @@ class PrimitiveShapesConfig:
         middle [m].
       press_force_n: force the grasp presses with at the contour points [N].
       sphere_radius_m, cube_half_m, cylinder_radius_m, cylinder_half_height_m: size ranges [m].
+        Chosen against the paper's Table 1 (it gives no sizes): 0.8x these gave 201 object
+        points after the crop (all 50 CPU trajectories observed; the paper 370, outside the 1.5x
+        aim); these gave 269 on 10 (RESULTS.md).
       gap_m: range of the gap between neighbouring objects' bounding boxes (negative: they
         overlap) [m].
       lateral_jitter_m: objects are moved sideways (y) within +- this [m].
@@ -72,10 +75,10 @@ class PrimitiveShapesConfig:
     material: garments.ClothMaterial = garments.TOWEL_MATERIAL
     grasp_radius_m: float = 0.02
     press_force_n: float = 3.0
-    sphere_radius_m: tuple[float, float] = (0.04, 0.10)
-    cube_half_m: tuple[float, float] = (0.035, 0.08)
-    cylinder_radius_m: tuple[float, float] = (0.03, 0.08)
-    cylinder_half_height_m: tuple[float, float] = (0.04, 0.12)
+    sphere_radius_m: tuple[float, float] = (0.05, 0.125)
+    cube_half_m: tuple[float, float] = (0.04375, 0.10)
+    cylinder_radius_m: tuple[float, float] = (0.0375, 0.10)
+    cylinder_half_height_m: tuple[float, float] = (0.05, 0.15)
     gap_m: tuple[float, float] = (-0.02, 0.06)
     lateral_jitter_m: float = 0.04
     table_height_m: float = 0.75
