@@ -150,13 +150,14 @@ def test_config_validation():
     assert gns.GNSConfig().edge_capacity_for(100) == gns.EDGES_PER_POINT * 100
 
 
-def test_overfits_a_small_batch():
+@pytest.mark.parametrize("dtype", sorted(gns.DTYPES))
+def test_overfits_a_small_batch(dtype):
     target = Target.FORCE
     rng = np.random.default_rng(7)
     clouds = [random_cloud(rng, 30, 14) for _ in range(2)]
     obs = stack([padded_observation(p, k, capacity=48) for p, k in clouds])
     force = np.stack([np.pad(random_force(rng, p, k), (0, 48 - len(k))) for p, k in clouds])
-    model = gns.make_gns(small_gns(target))
+    model = gns.make_gns(dataclasses.replace(small_gns(target), dtype=dtype))
     first, last = overfit(model, target, obs, force, steps=300)
     assert last < first / 100, (first, last)
 
@@ -193,13 +194,3 @@ def test_bfloat16_computes_in_bfloat16_with_float32_parameters(cloud):
     with pytest.raises(ValueError, match="dtype"):
         gns.GNSConfig(dtype="float16")
 
-
-def test_bfloat16_overfits_a_small_batch():
-    target = Target.FORCE
-    rng = np.random.default_rng(7)
-    clouds = [random_cloud(rng, 30, 14) for _ in range(2)]
-    obs = stack([padded_observation(p, k, capacity=48) for p, k in clouds])
-    force = np.stack([np.pad(random_force(rng, p, k), (0, 48 - len(k))) for p, k in clouds])
-    model = gns.make_gns(dataclasses.replace(small_gns(target), dtype="bfloat16"))
-    first, last = overfit(model, target, obs, force, steps=300)
-    assert last < first / 100, (first, last)
