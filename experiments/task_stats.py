@@ -8,10 +8,13 @@ Keys of each line: `task`, `trajectories`, `mean_frames`, `contact_trajectory_fr
 of trajectories whose cloth touches the object in at least a quarter of their frames; the issue
 asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
 `mean_contact_force_n` (mean normal force per contact particle and frame), then the particle
-count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the deepest
+count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the robot's force
+limit (`grasp_force_limit_n`; dressing) with the scenes it stopped (`force_stops`,
+`force_stop_scenes`, `mean_valid_frames`) and the grasp force (`max_grasp_force_n`, the largest
+over all trajectories, `median_max_grasp_force_n`, the median of each trajectory's largest), the deepest
 penetration, the cloth's edge stretch L / L0 - 1 (`max_edge_stretch`, the largest over all
 frames; `mean_edge_stretch`, the mean over frames and trajectories of the mean stretch of the
-edges) and the timings. The paper's Table 1 columns come from frames 0, s, 2 s, ... (s =
+edges; `stretch_over_1_scenes`, the scenes with an edge at more than twice its length) and the timings. The paper's Table 1 columns come from frames 0, s, 2 s, ... (s =
 ``--observe-stride``) observed through ``sense.scene_view``: with ``--observe-pass same`` (the
 default on a GPU) every trajectory is observed inside the statistics pass, nothing simulated
 twice; with ``separate`` (the default elsewhere, where observing is the slow part) a second pass
@@ -133,6 +136,7 @@ def run_task(task, args):
     frames = summary.frames.astype(np.float64)
     share = summary.contact_frames / np.maximum(frames, 1)
     blown = np.flatnonzero(summary.blown_up)
+    stops = np.flatnonzero(summary.stopped)
     particle_frames = float(summary.contact_particle_frames.sum())
     particles = int(np.asarray(cloth.mask).sum())
     row = {
@@ -149,6 +153,14 @@ def run_task(task, args):
         "split": args.split,
         "blown_up": int(len(blown)),
         "blown_up_scenes": blown.tolist(),
+        "grasp_force_limit_n": solver.grasp_force_limit,
+        "force_stops": int(len(stops)),
+        "force_stop_scenes": stops.tolist(),
+        "force_stop_frames": summary.stop_frame[stops].tolist(),
+        "mean_valid_frames": float(frames.mean()),
+        "max_grasp_force_n": float(summary.grasp_force_max.max()),
+        "median_max_grasp_force_n": float(np.median(summary.grasp_force_max)),
+        "stretch_over_1_scenes": np.flatnonzero(summary.stretch_max > 1.0).tolist(),
         "max_penetration_m": float(summary.penetration.max()),
         "max_edge_stretch": float(summary.stretch_max.max()),
         "mean_edge_stretch": float(summary.stretch_mean.mean()),
@@ -273,13 +285,15 @@ def main(argv=None) -> int:
         traces[row["task"]] = (force, dt)
     save_force_plot(Path(args.out) / "contact_force.png", traces)
 
-    header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "pen mm",
+    header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "stopped",
+              "grasp N max", "pen mm",
               "stretch max / mean", "cloth pts", "object pts", "run s")
     print(" | ".join(header), file=sys.stderr)
     for r in rows:
         print(" | ".join([r["task"], str(r["trajectories"]), f"{r['mean_frames']:.0f}",
                           f"{r['contact_trajectory_fraction']:.2f}", f"{r['contact_frame_fraction']:.2f}",
                           f"{r['mean_contact_force_n']:.3f}", str(r["particles"]), str(r["blown_up"]),
+                          str(r["force_stops"]), f"{r['max_grasp_force_n']:.1f}",
                           f"{1e3 * r['max_penetration_m']:.2f}",
                           f"{r['max_edge_stretch']:.3f} / {r['mean_edge_stretch']:.4f}",
                           f"{r.get('mean_cloth_points', float('nan')):.0f}",

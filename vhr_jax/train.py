@@ -112,6 +112,7 @@ class ChunkMetrics:
     valid_frames: jax.Array
     resets: jax.Array
     blown_up: jax.Array
+    force_stops: jax.Array
     buffer_size: jax.Array
 
 
@@ -271,6 +272,7 @@ class Trainer:
             notfinite_in_a_row=train.opt_state.notfinite_count,
             notfinite_total=train.opt_state.total_notfinite,
             frames=info.frames, valid_frames=info.valid_frames, resets=info.resets, blown_up=info.blown_up,
+            force_stops=info.force_stops,
             buffer_size=buffer.size,
         )
         return Carry(train=train, envs=envs, buffer=buffer), metrics
@@ -572,7 +574,7 @@ def train_and_evaluate(config: config_lib.Config, run_dir, *, allow_config_chang
             record = {"step": step, "loss": float(m.loss), "finite_steps": int(m.finite_steps),
                       "notfinite_total": int(m.notfinite_total), "frames": int(m.frames),
                       "valid_frames": int(m.valid_frames), "scenes_replaced": int(m.resets),
-                      "blown_up": int(m.blown_up), "buffer_frames": int(m.buffer_size),
+                      "blown_up": int(m.blown_up), "force_stops": int(m.force_stops), "buffer_frames": int(m.buffer_size),
                       "steps_per_s": chunk_steps / elapsed, "frames_per_s": int(m.frames) / elapsed}
             if writer:
                 metrics_log.write(record)

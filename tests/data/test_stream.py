@@ -175,11 +175,16 @@ OBSERVED = np.arange(FRAME_STRIDE - 1, REFERENCE_FRAMES, FRAME_STRIDE)
 #: scene are compared, and discrete fields (kinds, masks, indices, valid) must agree exactly.
 FLOAT_FIELDS = ("obs.points", "obs.gripper_velocity", "force")
 FLOAT_TOLERANCE = dict(rtol=0, atol=5e-5)
+#: The robot's force limit of the test source [N] (``SolverConfig.grasp_force_limit``): the smoke
+#: washcloth's grasp force is 0.1-3.1 N, so with seed 0 scene 0 never passes it (at most 2.46 N
+#: in its 21 frames), scene 1 does at frame 4 (2.75 N) and scene 2 at frame 5 (2.69 N).
+FORCE_LIMIT_N = 2.6
 
 
 @pytest.fixture(scope="module")
 def source():
     config = tasks.scaled_config(tasks.smoke_config(TASK), max_frames=MAX_FRAMES)
+    config = dataclasses.replace(config, solver=dataclasses.replace(config.solver, grasp_force_limit=FORCE_LIMIT_N))
     return stream_lib.Source(TASK, config, scene_view.smoke_config())
 
 
@@ -216,14 +221,15 @@ def run(source):
 
 @pytest.fixture(scope="module")
 def reference(source):
-    """Scene index -> (frame count, Frames of the OBSERVED frames), made, simulated and observed
-    one scene at a time: ``make_scene`` of the split's key, the scene's own cloth, a rollout."""
+    """Scene index -> (frame count, Frames of the OBSERVED frames, the frame the force limit
+    stopped it at or -1), made, simulated and observed one scene at a time: ``make_scene`` of the
+    split's key, the scene's own cloth, a rollout of every frame."""
     config = source.task_config
 
     @jax.jit
     def one(key):
         scene = tasks.make_scene(key, TASK, Split.TRAIN, config)
-        _, rollout = scene_lib.simulate(scene, config=config.solver_config, frames=REFERENCE_FRAMES)
+        final, rollout = scene_lib.simulate(scene, config=config.solver_config)
         view = scene_view.view_scene(source.sense, scene, scene_view.task_meshes(TASK, scene))
 
         def observe(frame):
@@ -233,15 +239,16 @@ def reference(source):
             return obs, labels
 
         obs, labels = jax.lax.map(observe, jnp.asarray(OBSERVED, jnp.int32))
-        return scene.frame_count, obs, labels
+        return scene.frame_count, obs, labels, final.stop_frame
 
     cache = {}
 
     def get(index, seed=SEED):
         if (index, seed) not in cache:
             key = tasks.scene_keys(TASK, Split.TRAIN, index + 1, seed)[index]
-            frame_count, obs, labels = jax.device_get(one(key))
-            cache[index, seed] = int(frame_count), frames_lib.from_labels(obs, labels, index, OBSERVED, int(TASK))
+            frame_count, obs, labels, stop = jax.device_get(one(key))
+            cache[index, seed] = (int(frame_count), frames_lib.from_labels(obs, labels, index, OBSERVED, int(TASK)),
+                                  int(stop))
         return cache[index, seed]
 
     return get
@@ -267,36 +274,42 @@ def test_first_frames_of_every_scene_match_an_unbatched_rollout(run, reference):
             else:
                 np.testing.assert_array_equal(row[name], expect[name], err_msg=what)
         compared.setdefault(index, []).append(frame)
-    # Both initial scenes, and the fresh scenes that replaced them inside the jitted step.
-    assert {i: sorted(f) for i, f in compared.items()} == {i: list(OBSERVED) for i in range(ENVS + 2)}
+    # Both initial scenes, and the fresh scenes that replaced them inside the jitted step (a
+    # scene started near the end of the run may have been observed once only).
+    assert set(range(ENVS + 2)) <= compared.keys()
+    for i, f in compared.items():
+        assert sorted(f) == list(OBSERVED[: len(f)]) and (len(f) == len(OBSERVED) or i >= ENVS + 2), (i, f)
     assert any(np.asarray(reference(i)[1].force).max() > 0 for i in compared)  # contact forces compared too
 
 
-def _host_schedule(frame_count, steps):
+def _host_schedule(frame_count, stop_frame, steps):
     """What the stream's docstring promises, played out in plain Python for B envs.
 
-    Each step: scenes at or past their frame count are replaced, R at most and in env order, by
-    the next fresh scene indices (starting at B); then every scene advances `frame_stride` frames
-    and its last frame is observed (valid while inside the trajectory).
+    Each step: scenes at or past their frame count, or stopped by the force limit in an earlier
+    frame, are replaced, R at most and in env order, by the next fresh scene indices (starting at
+    B); then every scene advances `frame_stride` frames and its last frame is observed (valid
+    while inside the trajectory and not after the stop).
     """
     index, frame, next_index, completed = list(range(ENVS)), [0] * ENVS, ENVS, 0
+    stopped = lambda e, f: 0 <= stop_frame(index[e]) < f  # noqa: E731 (stopped within frames 0..f-1)
     schedule = []
     for _ in range(steps):
-        ended = [e for e in range(ENVS) if frame[e] >= frame_count(index[e])]
+        ended = [e for e in range(ENVS) if frame[e] >= frame_count(index[e]) or stopped(e, frame[e])]
         for e in ended[:RESETS_PER_STEP]:
             index[e], frame[e], next_index = next_index, 0, next_index + 1
         resets = min(len(ended), RESETS_PER_STEP)
         completed += resets
+        stops = sum(stopped(e, f + FRAME_STRIDE) and not stopped(e, f) for e, f in enumerate(frame))
         frame = [f + FRAME_STRIDE for f in frame]
         schedule.append(dict(
             trajectory=list(index), frame=[min(f - 1, MAX_FRAMES - 1) for f in frame],
-            valid=[f <= frame_count(i) for f, i in zip(frame, index)],
-            resets=resets, next_index=next_index, completed=completed))
+            valid=[f <= frame_count(index[e]) and not stopped(e, f - 1) for e, f in enumerate(frame)],
+            resets=resets, next_index=next_index, completed=completed, force_stops=stops))
     return schedule
 
 
 def test_resets_and_counters_follow_the_host_schedule(run, reference):
-    schedule = _host_schedule(lambda index: reference(index)[0], STEPS)
+    schedule = _host_schedule(lambda index: reference(index)[0], lambda index: reference(index)[2], STEPS)
     for step, (expect, envs, frames, info) in enumerate(zip(schedule, run.envs, run.frames, run.infos)):
         (envs,) = envs
         np.testing.assert_array_equal(frames.trajectory, expect["trajectory"], err_msg=f"step {step}")
@@ -310,12 +323,20 @@ def test_resets_and_counters_follow_the_host_schedule(run, reference):
         np.testing.assert_array_equal(info.valid_frames, [sum(expect["valid"])])
         np.testing.assert_array_equal(info.resets, [expect["resets"]])
         np.testing.assert_array_equal(info.blown_up, [0])
+        np.testing.assert_array_equal(info.force_stops, [expect["force_stops"]], err_msg=f"step {step}")
     # The run covers what it is meant to: both first scenes ended, the first replacement is scene
-    # B (the next fresh index), and a frame past a trajectory's end was observed and not valid.
+    # B (the next fresh index), a frame past a trajectory's end was observed and not valid, and
+    # the force limit stopped some scenes mid-trajectory (their frames after it not valid) but
+    # not all.
     assert schedule[-1]["completed"] >= ENVS
     first_new = next(t for s in schedule for t in s["trajectory"] if t >= ENVS)
     assert first_new == ENVS
     assert not all(v for s in schedule for v in s["valid"])
+    seen = {t for s in schedule for t in s["trajectory"]}
+    stops = [reference(i)[2] for i in sorted(seen)]
+    assert sum(s["force_stops"] for s in schedule) >= 2
+    assert any(0 < f < reference(i)[0] - FRAME_STRIDE for i, f in zip(sorted(seen), stops))
+    assert any(f == -1 for f in stops)
 
 
 def test_step_compiles_once_and_a_resumed_stream_continues_bit_for_bit(run):

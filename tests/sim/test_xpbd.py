@@ -1,5 +1,7 @@
 """Physics, transformation and gradient tests of the XPBD solver (CI sizes)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,6 +115,54 @@ def test_a_blown_up_scene_is_frozen_and_the_others_are_untouched():
     for i in (0, 1, 3):
         assert jnp.array_equal(out.x[i], clean.x[i])
         assert jnp.array_equal(out.contacts.force[i], clean.contacts.force[i])
+
+
+def test_the_force_limit_ends_a_trajectory_at_the_first_frame_past_it():
+    """A sheet hanging from the gripper, lifted at a growing acceleration: the grasp force climbs
+    from m g towards m (g + a). With the robot's force limit the rollout is the unlimited one up
+    to and including the first frame whose grasp force passes the limit; after it nothing is
+    valid, the cloth and the gripper stay where that frame left them, and it is not a blow-up.
+    A scene held still never reaches the limit and is the unlimited rollout bit for bit."""
+    model, grip = val.hanging_cloth(5, 0.2, 0.5)
+    weight = val._weight(model)
+    free = xpbd.SolverConfig(substeps=8, damping=2.0)
+    limited = dataclasses.replace(free, grasp_force_limit=1.5 * weight)
+    frames = 60
+    t = (jnp.arange(frames) + 1.0) * free.frame_dt
+    lift = jnp.stack([jnp.zeros(frames), jnp.zeros(frames), 2.0 * t**3], axis=1)  # a = 12 t m/s^2
+    paths = jnp.stack([jnp.zeros((frames, 3)), lift]) + jnp.asarray(grip)
+
+    def run(config):
+        def one(path):
+            state = xpbd.init_state(model, jnp.asarray(grip))
+            return xpbd.rollout(model, None, state, path, config=config)
+        return jax.jit(jax.vmap(one))(paths)
+
+    (free_final, free_out), (final, out) = run(free), run(limited)
+    grasp = np.linalg.norm(np.asarray(free_out.contacts.anchor_force), axis=-1)
+    assert grasp[0, 10:].max() < 1.1 * weight  # held still: about m g once settled
+    first = int(np.argmax(grasp[1] > limited.grasp_force_limit))
+    assert grasp[1, first] > limited.grasp_force_limit and 10 <= first < frames - 10, (first, grasp[1])
+    assert not bool(free_final.stopped[1]) and int(free_final.stop_frame[1]) == -1
+    # Held still: never stopped, the same bits.
+    assert not bool(final.stopped[0])
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda leaf: leaf[0], out)),
+                    jax.tree.leaves(jax.tree.map(lambda leaf: leaf[0], free_out)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Lifted: the unlimited rollout up to the stop, frozen and not valid after it.
+    assert bool(final.stopped[1]) and int(final.stop_frame[1]) == first
+    assert not bool(final.blown_up[1]) and int(final.blowup_frame[1]) == -1
+    valid = np.asarray(out.contacts.valid[1])
+    np.testing.assert_array_equal(valid, np.arange(frames) <= first)
+    np.testing.assert_allclose(out.x[1, : first + 1], free_out.x[1, : first + 1], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out.contacts.anchor_force[1, : first + 1],
+                               free_out.contacts.anchor_force[1, : first + 1], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out.x[1, first + 1:], np.broadcast_to(out.x[1, first], out.x[1, first + 1:].shape))
+    assert not np.any(np.asarray(out.contacts.anchor_force[1, first + 1:]))
+    np.testing.assert_array_equal(final.gripper[1], paths[1, first])  # the gripper stopped there
+    assert float(free_final.gripper[1, 2] - final.gripper[1, 2]) > 0.01  # and did not go on
+    with pytest.raises(ValueError, match="grasp_force_limit must be > 0 N"):
+        xpbd.SolverConfig(grasp_force_limit=0.0)
 
 
 def test_empty_cloth_is_a_no_op():

@@ -1,5 +1,7 @@
 """Tests of vhr_jax.tasks.scene: camera transform, host checks, contact summary."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,6 +92,31 @@ def test_the_streaming_summary_equals_the_rollout_summary():
     np.testing.assert_allclose(streamed.penetration, one.penetration, atol=1e-7)
     np.testing.assert_allclose(streamed.stretch_max, one.stretch_max, rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(streamed.stretch_mean, one.stretch_mean, rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(streamed.grasp_force_max, one.grasp_force_max, rtol=1e-3)
+    assert not bool(streamed.stopped) and int(streamed.stop_frame) == -1
+
+
+def test_the_summary_of_a_force_limited_scene_ends_at_its_stop():
+    """With the robot's force limit between two of a rollout's grasp forces, the summary counts
+    the frames up to the first that passes it, and its largest grasp force is that frame's."""
+    task = tasks.Task.DISH_WASHING
+    scene = scene_lib.unstack(scene_batches(task)[0], 1)
+    solver = tasks.smoke_config(task).solver_config
+    frames = 20
+    _, rollout = jax.jit(lambda s: scene_lib.simulate(s, config=solver, frames=frames))(scene)
+    grasp = np.linalg.norm(np.asarray(rollout.contacts.anchor_force), axis=-1)
+    # The first frame whose grasp force clearly exceeds every earlier one's; the limit halfway.
+    first = next(k for k in range(3, frames) if grasp[k] > 1.05 * grasp[:k].max())
+    limit = 0.5 * (grasp[first] + grasp[:first].max())
+    limited = dataclasses.replace(solver, grasp_force_limit=float(limit))
+    summary = jax.jit(lambda s: scene_lib.simulate_summary(s, config=limited, frames=frames))(scene)
+    free = jax.jit(lambda s: scene_lib.simulate_summary(s, config=solver, frames=frames))(scene)
+    assert bool(summary.stopped) and int(summary.stop_frame) == first
+    assert int(summary.frames) == first + 1 < int(free.frames)
+    np.testing.assert_allclose(summary.grasp_force_max, grasp[first], rtol=1e-4)
+    np.testing.assert_allclose(free.grasp_force_max, grasp.max(), rtol=1e-4)
+    np.testing.assert_allclose(summary.total_force[: first + 1], free.total_force[: first + 1], rtol=1e-5, atol=1e-6)
+    assert not np.any(np.asarray(summary.total_force[first + 1:]))
 
 
 def test_observing_inside_the_summary_pass_sees_the_rollouts_frames():

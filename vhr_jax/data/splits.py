@@ -11,7 +11,8 @@ its last key and the padding dropped), observes frames stride-1, 2*stride-1, ...
 ``scene_view.observe_rollout`` and keeps the frames inside each trajectory
 (``frame < scene.frame_count``), scene-major, in frame order.
 
-Invalid frames are kept, flagged: a blown-up scene's frames from its blow-up on, and (with
+Invalid frames are kept, flagged: a blown-up scene's frames from its blow-up on, a scene's
+frames after the robot's force limit stopped it (``SolverConfig.grasp_force_limit``), and (with
 ``on_overflow="record"``) frames past an observation capacity, have ``valid`` False, and
 evaluation skips them. Errors, checked on the host after each batch:
 
@@ -290,7 +291,7 @@ def build(spec: EvalSetSpec, *, log: Callable[[str], None] | None = None) -> Fra
                                         on_overflow="raise"))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    parts, blown, overflow_frames = [], [], 0
+    parts, blown, stopped, overflow_frames = [], [], [], 0
     for c in range(chunks):
         real = min(batch, count - c * batch)  # rows past it repeat the last key: padding
         out = jax.device_get(run(padded[c * batch:(c + 1) * batch], indices[c * batch:(c + 1) * batch]))
@@ -301,6 +302,7 @@ def build(spec: EvalSetSpec, *, log: Callable[[str], None] | None = None) -> Fra
         seeds = np.arange(c * batch, c * batch + real)
         report = xpbd.check_rollout(out["state"], overflow_only, solver, seeds=seeds)
         blown += report["blown_up_scenes"]
+        stopped += [(int(seeds[i]), int(out["state"].stop_frame[i])) for i in np.flatnonzero(out["state"].stopped)]
         inside = spec.frames[None, :] < np.asarray(out["frame_count"])[:, None]  # (B, K)
         checked = inside & np.asarray(out["healthy"])
         overflowed = _overflowed(out["info"]) & checked
@@ -316,7 +318,8 @@ def build(spec: EvalSetSpec, *, log: Callable[[str], None] | None = None) -> Fra
     result = frames_lib.from_numpy(flat)
     valid = int(np.sum(flat["valid"]))
     log(f"{spec.name}: {result.count} frames of {count} trajectories, {valid} valid; "
-        f"{len(blown)} scenes blew up {blown}; {overflow_frames} frames overflowed; "
+        f"{len(blown)} scenes blew up {blown}; {len(stopped)} stopped by the force limit (scene, frame) "
+        f"{stopped}; {overflow_frames} frames overflowed; "
         f"compile {compile_s:.1f} s, run {run_s:.1f} s")
     return result
 

@@ -7,7 +7,7 @@ particles, N observation points, C buffer capacity in frames, S frames of a trai
 A *source* is one task (with its configs) whose B scenes advance together: each generation step
 simulates ``frame_stride`` frames of every scene (XPBD, ``vhr_jax.sim.xpbd.step``), renders and
 labels the last of them (``vhr_jax.sense.scene_view.observe_frame``), and replaces scenes whose
-trajectory ended (or that blew up) by fresh random ones. The task-agnostic mix is several
+trajectory ended (or that blew up, or that the robot's force limit stopped) by fresh random ones. The task-agnostic mix is several
 sources writing into one buffer (their observation capacities must agree).
 
 Which scenes come: fresh scene number ``i`` of a source has the key
@@ -151,12 +151,15 @@ class StepInfo:
       valid_frames: () int32 of those, frames with usable labels.
       resets: () int32 scenes replaced.
       blown_up: () int32 scenes that blew up in this step.
+      force_stops: () int32 scenes the robot's force limit stopped in this step
+        (``SolverConfig.grasp_force_limit``; their trajectories end there).
     """
 
     frames: jax.Array
     valid_frames: jax.Array
     resets: jax.Array
     blown_up: jax.Array
+    force_stops: jax.Array
 
 
 class Stream:
@@ -209,7 +212,7 @@ class Stream:
 
     def _reset(self, source: Source, envs: Envs) -> tuple[Envs, jax.Array]:
         """Replaces up to R ended scenes by the next fresh ones."""
-        ended = (envs.state.frame >= envs.scenes.frame_count) | envs.state.blown_up
+        ended = (envs.state.frame >= envs.scenes.frame_count) | envs.state.blown_up | envs.state.stopped
         r = self.config.resets_per_step
 
         def replace(envs):
@@ -251,11 +254,12 @@ class Stream:
             labels = labels.replace(valid=labels.valid & in_trajectory)
             return state, obs, labels, index
 
-        was_blown = envs.state.blown_up
+        was_blown, was_stopped = envs.state.blown_up, envs.state.stopped
         state, obs, labels, index = jax.vmap(one)(envs.scenes, envs.state, envs.view)
         frames = frames_lib.from_labels(obs, labels, envs.scene_index, index, int(source.task))
         blown = jnp.sum(state.blown_up & ~was_blown).astype(jnp.int32)
-        return envs.replace(state=state), frames, blown
+        stops = jnp.sum(state.stopped & ~was_stopped).astype(jnp.int32)
+        return envs.replace(state=state), frames, (blown, stops)
 
     # --- the stream ---------------------------------------------------------------------------------
 
@@ -275,12 +279,12 @@ class Stream:
             with jax.named_scope(f"reset_{source.task.name.lower()}"):
                 e, resets = self._reset(source, e)
             with jax.named_scope(f"simulate_observe_{source.task.name.lower()}"):
-                e, frames, blown = self._advance(source, e)
+                e, frames, (blown, stops) = self._advance(source, e)
             out_envs.append(e)
             out_frames.append(frames)
             infos.append(StepInfo(frames=jnp.asarray(frames.count, jnp.int32),
                                   valid_frames=jnp.sum(frames.valid).astype(jnp.int32),
-                                  resets=resets, blown_up=blown))
+                                  resets=resets, blown_up=blown, force_stops=stops))
         frames = out_frames[0] if len(out_frames) == 1 else frames_lib.concatenate(out_frames)
         info = jax.tree.map(lambda *leaves: jnp.stack(leaves), *infos)
         return tuple(out_envs), frames, info

@@ -95,6 +95,12 @@ class SolverConfig:
         distance + margin, so a pair may close in by up to the margin within a frame [m].
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
       blowup_speed: a particle faster than this marks the scene as blown up [m/s].
+      grasp_force_limit: the robot's force limit [N] (None: none). A frame whose grasp force
+        (``|Contacts.anchor_force|``, what a wrist force sensor reads) passes it is the
+        trajectory's last: the gripper stops for good (``ClothState.stopped``), later frames
+        are not valid and the state is frozen, the way an assistive robot's safety stop ends a
+        motion. The cloth cannot tear: a snag pulled on past what the fabric would bear only
+        stretches edges many times their length (RESULTS.md, dressing scene 49).
       remat_frames: recompute each frame in the backward pass (memory ~ T, not T x substeps).
       color_unroll: unroll factor of the Gauss-Seidel colour loop (``lax.scan(unroll=...)``);
         on a GPU each loop trip costs kernel launches and a loop-condition round trip, so
@@ -125,6 +131,7 @@ class SolverConfig:
     cell_capacity: int = 16
     hash_table_size: int = 4096
     blowup_speed: float = 50.0
+    grasp_force_limit: float | None = None
     remat_frames: bool = False
     color_unroll: int | bool = 1
     color_update: Literal["scatter", "gather", "kernel"] = "scatter"
@@ -157,6 +164,8 @@ class SolverConfig:
             errors.append(f"kernel_warps must be a power of two in [1, 32], got {self.kernel_warps}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
+        if self.grasp_force_limit is not None and not self.grasp_force_limit > 0:
+            errors.append(f"grasp_force_limit must be > 0 N or None, got {self.grasp_force_limit}")
         if self.self_collision_friction < 0:
             errors.append(f"self_collision_friction must be >= 0, got {self.self_collision_friction}")
         if len(self.gravity) != 3:
@@ -180,6 +189,9 @@ class ClothState:
       frame: () int32 frames simulated.
       blown_up: () bool, the scene failed its health check and is frozen since.
       blowup_frame: () int32 frame of the failure, -1 if none.
+      stopped: () bool, the grasp force passed ``SolverConfig.grasp_force_limit``: the robot
+        stopped, the trajectory ended and the state is frozen since (not a failure).
+      stop_frame: () int32 the frame that passed the limit (its labels are valid), -1 if none.
     """
 
     x: jax.Array
@@ -188,6 +200,8 @@ class ClothState:
     frame: jax.Array
     blown_up: jax.Array
     blowup_frame: jax.Array
+    stopped: jax.Array
+    stop_frame: jax.Array
 
 
 @struct.dataclass
@@ -203,7 +217,8 @@ class Contacts:
       geom: (P,) int32 index of the geom touched (-1 if none).
       anchor_force: (3,) total force of the grasp anchors and tethers on the cloth [N] (the
         gripper feels minus this).
-      valid: () bool, False when the scene is blown up (its labels must not be used).
+      valid: () bool, False when the scene is blown up or was stopped by the force limit in
+        an earlier frame (its labels must not be used).
     """
 
     touching: jax.Array
@@ -226,6 +241,8 @@ def init_state(model: ClothModel, gripper: jax.Array, x: jax.Array | None = None
         frame=jnp.zeros((), jnp.int32),
         blown_up=jnp.zeros((), bool),
         blowup_frame=jnp.full((), -1, jnp.int32),
+        stopped=jnp.zeros((), bool),
+        stop_frame=jnp.full((), -1, jnp.int32),
     )
 
 
@@ -702,14 +719,22 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     # Health check: freeze a scene whose particles went non-finite or faster than blowup_speed.
     speed = jnp.max(jnp.where(mask, safe.safe_norm(v), 0.0))
     healthy = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(v)) & (speed < config.blowup_speed)
-    ok = healthy & ~state.blown_up
+    # A stopped scene is frozen like a blown-up one, but it is not a failure.
+    live = ~state.blown_up & ~state.stopped
+    ok = healthy & live
+    failed = live & ~healthy
+    stop = jnp.zeros((), bool)
+    if config.grasp_force_limit is not None:
+        stop = ok & (safe.safe_norm(anchor * inv_s) > config.grasp_force_limit)
     new_state = ClothState(
         x=jnp.where(ok, x, state.x),
         v=jnp.where(ok, v, state.v),
         gripper=jnp.where(ok, gripper_target, state.gripper),
         frame=state.frame + 1,
-        blown_up=~ok,
-        blowup_frame=jnp.where(~ok & ~state.blown_up, state.frame, state.blowup_frame),
+        blown_up=state.blown_up | failed,
+        blowup_frame=jnp.where(failed, state.frame, state.blowup_frame),
+        stopped=state.stopped | stop,
+        stop_frame=jnp.where(stop, state.frame, state.stop_frame),
     )
     contacts = Contacts(
         touching=touching & ok,

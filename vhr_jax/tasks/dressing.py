@@ -46,6 +46,15 @@ class DressingConfig:
       fingertip_lead_m: first waypoint ahead of the fingertip along the forearm [m].
       clearance_m: smallest distance of a grasped particle from the body [m].
       friction: skin-cloth friction coefficient [-].
+      grasp_force_limit_n: the robot's force limit (``SolverConfig.grasp_force_limit``; None:
+        none), set on the solver config whichever way that is given. A sleeve caught on the arm
+        while the gripper pulls on is a snag a real gown would tear out of or a real robot would
+        stop at; the cloth model cannot tear, so past some tens of newtons its edges stretch
+        many times their length and it pushes into the arm (scene 49 of the training split:
+        45 N, edges at 4-8x their length, 13.6 mm inside the arm). The five other snags of the
+        blown-up six (RESULTS.md) peaked at 3.7-12.6 N in the printed frames; 15 N stops scene 49
+        at frame 231 (15.5 N, largest edge stretch 2.1, as the others' 0.3-1.95), 130 frames
+        before it first penetrates.
       tether_slack: tethers from the grasp to every gown particle, each as long as its rest
         geodesic distance times this (None: no tethers). Without them a sleeve caught on the arm
         stretches (one iteration per substep cannot carry the tension) until it lets go at once:
@@ -69,6 +78,7 @@ class DressingConfig:
     fingertip_lead_m: float = 0.06
     clearance_m: float = 0.012
     friction: float = 0.5
+    grasp_force_limit_n: float | None = 15.0
     tether_slack: float | None = 1.05
     train_variants: int = 100
     test_variants: int = 20
@@ -86,6 +96,8 @@ class DressingConfig:
             errors.append("train_variants and test_variants must be >= 1")
         if not 0 <= self.friction <= 2:
             errors.append(f"friction must be in [0, 2], got {self.friction}")
+        if self.grasp_force_limit_n is not None and not 0 < self.grasp_force_limit_n <= 1000:
+            errors.append(f"grasp_force_limit_n must be in (0, 1000] N or None, got {self.grasp_force_limit_n}")
         if self.tether_slack is not None and not 1 <= self.tether_slack <= 2:
             errors.append(f"tether_slack must be in [1, 2] or None, got {self.tether_slack}")
         if errors:
@@ -93,10 +105,11 @@ class DressingConfig:
 
     @property
     def solver_config(self) -> xpbd.SolverConfig:
-        if self.solver is not None:
-            return self.solver
-        cloth = gown_cloth(self.gown, self.material, self.pose, self.tether_slack)[0]  # the scenes' (cached)
-        return solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m, cloth.particle_count, True)
+        solver = self.solver
+        if solver is None:
+            cloth = gown_cloth(self.gown, self.material, self.pose, self.tether_slack)[0]  # the scenes' (cached)
+            solver = solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m, cloth.particle_count, True)
+        return dataclasses.replace(solver, grasp_force_limit=self.grasp_force_limit_n)
 
 
 def _gown_frame(pose: body_lib.ArmPose) -> np.ndarray:
@@ -163,9 +176,11 @@ def default() -> DressingConfig:
 
 def smoke() -> DressingConfig:
     """A CPU-sized task: a coarse gown (about 320 particles), 20 substeps, the camera at 1.4 m
-    (the smoke camera's 64 x 48 pixels are 2.3 cm wide there already)."""
+    (the smoke camera's 64 x 48 pixels are 2.3 cm wide there already), no force limit (the
+    coarse gown, pulled 6-7x faster in the smoke preset's 120 frames, reads 10-23 N on most
+    trajectories: 15 N ended 5 of 6 early)."""
     gown = garments.GownConfig(spacing_m=0.06)
-    base = DressingConfig(gown=gown, camera_distance_m=1.4)
+    base = DressingConfig(gown=gown, camera_distance_m=1.4, grasp_force_limit_n=None)
     cloth = gown_cloth(gown, base.material, base.pose, base.tether_slack)[0]
     solver = solver_for_cloth(xpbd.SolverConfig(substeps=20), gown.spacing_m, cloth.particle_count, True)
     return dataclasses.replace(base, solver=solver)

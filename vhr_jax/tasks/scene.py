@@ -199,12 +199,16 @@ class ContactSummary:
     """Contact figures of one rolled-out scene (the issue's acceptance measures).
 
     Attributes:
-      frames: () int32 valid frames counted (in the trajectory and not blown up).
+      frames: () int32 valid frames counted (in the trajectory, not blown up, not after a stop
+        by the robot's force limit).
       contact_frames: () int32 of those, frames where some particle touches an enabled geom.
       contact_particle_frames: () int32 sum over frames of the particles in contact.
       force_sum: () sum over frames and particles of the contact normal force [N].
       total_force: (T,) summed normal force over particles per frame [N] (0 on masked frames).
       blown_up: () bool, the solver's health check failed.
+      stopped: () bool, the grasp force passed ``SolverConfig.grasp_force_limit`` and the
+        trajectory ended there (at ``stop_frame``, -1 if not).
+      grasp_force_max: () largest grasp force ``|anchor_force|`` over the valid frames [N].
       penetration: () deepest particle inside a geom over the frames [m].
       stretch_max: () largest edge stretch L / L0 - 1 over the valid frames [-].
       stretch_mean: () mean over the valid frames of the mean edge stretch (compressed edges
@@ -217,6 +221,9 @@ class ContactSummary:
     force_sum: jax.Array
     total_force: jax.Array
     blown_up: jax.Array
+    stopped: jax.Array
+    stop_frame: jax.Array
+    grasp_force_max: jax.Array
     penetration: jax.Array
     stretch_max: jax.Array
     stretch_mean: jax.Array
@@ -257,6 +264,7 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
     touching, force = jax.vmap(lambda c, v: _frame_figures(scene, c, v))(contacts, valid)
     depth = penetration_depth(scene.colliders, rollout.x, scene.cloth.mask)
     s_max, s_mean = jax.vmap(lambda x: edge_stretch(scene.cloth, x))(rollout.x)
+    grasp = jnp.where(valid, safe.safe_norm(contacts.anchor_force), 0.0)
     return ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=jnp.sum(jnp.any(touching, axis=1)).astype(jnp.int32),
@@ -264,6 +272,9 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
         force_sum=jnp.sum(force),
         total_force=jnp.sum(force, axis=1),
         blown_up=final_state.blown_up,
+        stopped=final_state.stopped,
+        stop_frame=final_state.stop_frame,
+        grasp_force_max=jnp.max(grasp),
         penetration=depth,
         stretch_max=jnp.max(jnp.where(valid, s_max, 0.0)),
         stretch_mean=safe.safe_div(jnp.sum(jnp.where(valid, s_mean, 0.0)), jnp.sum(valid).astype(jnp.float32)),
@@ -298,7 +309,7 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
     zero_i = jnp.zeros((), jnp.int32)
 
     def body(carry, inputs):
-        state, contact_frames, particle_frames, force_sum, depth, s_max, s_sum = carry
+        state, contact_frames, particle_frames, force_sum, depth, s_max, s_sum, grasp_max = carry
         target, valid = inputs
         state, contacts = xpbd.step(model, scene.colliders, state, target, config=config)
         touching, force = _frame_figures(scene, contacts, valid)
@@ -307,11 +318,12 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         frame_max, frame_mean = edge_stretch(model, state.x)
         carry = (state, contact_frames + jnp.any(touching).astype(jnp.int32),
                  particle_frames + jnp.sum(touching).astype(jnp.int32), force_sum + jnp.sum(force), depth,
-                 jnp.maximum(s_max, jnp.where(ok, frame_max, 0.0)), s_sum + jnp.where(ok, frame_mean, 0.0))
+                 jnp.maximum(s_max, jnp.where(ok, frame_max, 0.0)), s_sum + jnp.where(ok, frame_mean, 0.0),
+                 jnp.maximum(grasp_max, jnp.where(ok, safe.safe_norm(contacts.anchor_force), 0.0)))
         return carry, (jnp.sum(force), ok), contacts
 
     zero = jnp.zeros(())
-    init = (state, zero_i, zero_i, zero, zero, zero, zero)
+    init = (state, zero_i, zero_i, zero, zero, zero, zero, zero)
     if observe is None:
         carry, (total, valid) = jax.lax.scan(lambda c, i: body(c, i)[:2], init, (path, mask))
         observed = None
@@ -336,7 +348,7 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         carry, ((total, valid), observed) = jax.lax.scan(
             chunk, init, ((padded_path, padded_mask), jnp.arange(chunks, dtype=jnp.int32)))
         total, valid = total.reshape(-1)[:t], valid.reshape(-1)[:t]
-    final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum = carry
+    final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum, grasp_max = carry
     summary = ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=contact_frames,
@@ -344,6 +356,9 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
         force_sum=force_sum,
         total_force=total,
         blown_up=final.blown_up,
+        stopped=final.stopped,
+        stop_frame=final.stop_frame,
+        grasp_force_max=grasp_max,
         penetration=depth,
         stretch_max=s_max,
         stretch_mean=safe.safe_div(s_sum, jnp.sum(valid).astype(jnp.float32)),
