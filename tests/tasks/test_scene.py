@@ -117,6 +117,11 @@ def test_the_summary_of_a_force_limited_scene_ends_at_its_stop():
     np.testing.assert_allclose(free.grasp_force_max, grasp.max(), rtol=1e-4)
     np.testing.assert_allclose(summary.total_force[: first + 1], free.total_force[: first + 1], rtol=1e-5, atol=1e-6)
     assert not np.any(np.asarray(summary.total_force[first + 1:]))
+    # A stop after the trajectory's end (there the gripper is held still) is not the trajectory's.
+    short = scene.replace(frame_count=jnp.asarray(first, jnp.int32),
+                          frame_mask=jnp.arange(scene.frame_mask.shape[0]) < first)
+    after = jax.jit(lambda s: scene_lib.simulate_summary(s, config=limited, frames=frames))(short)
+    assert not bool(after.stopped) and int(after.stop_frame) == -1 and int(after.frames) == first
 
 
 def test_observing_inside_the_summary_pass_sees_the_rollouts_frames():

@@ -205,9 +205,10 @@ class ContactSummary:
       contact_particle_frames: () int32 sum over frames of the particles in contact.
       force_sum: () sum over frames and particles of the contact normal force [N].
       total_force: (T,) summed normal force over particles per frame [N] (0 on masked frames).
-      blown_up: () bool, the solver's health check failed.
-      stopped: () bool, the grasp force passed ``SolverConfig.grasp_force_limit`` and the
-        trajectory ended there (at ``stop_frame``, -1 if not).
+      blown_up: () bool, the solver's health check failed in a frame of the trajectory.
+      stopped: () bool, the grasp force passed ``SolverConfig.grasp_force_limit`` in a frame
+        of the trajectory, which ended there (at ``stop_frame``, -1 if not). Frames simulated
+        past the trajectory's end (the gripper held still) do not count for either.
       grasp_force_max: () largest grasp force ``|anchor_force|`` over the valid frames [N].
       penetration: () deepest particle inside a geom over the frames [m].
       stretch_max: () largest edge stretch L / L0 - 1 over the valid frames [-].
@@ -256,6 +257,14 @@ def edge_stretch(model: ClothModel, x: jax.Array) -> tuple[jax.Array, jax.Array]
     return jnp.max(stretch), jnp.sum(jnp.maximum(stretch, 0.0)) / count
 
 
+def _events(scene: Scene, final: xpbd.ClothState, frames: int):
+    """(blown_up, stopped, stop_frame) of the first `frames` frames of the trajectory only."""
+    end = jnp.minimum(scene.frame_count, frames)
+    blown = final.blown_up & (final.blowup_frame < end)
+    stopped = final.stopped & (final.stop_frame < end)
+    return blown, stopped, jnp.where(stopped, final.stop_frame, -1)
+
+
 def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.ClothState) -> ContactSummary:
     """Contact figures of a rollout of `scene` (its first ``rollout.x.shape[0]`` frames)."""
     contacts = rollout.contacts
@@ -265,15 +274,16 @@ def contact_summary(scene: Scene, rollout: xpbd.Rollout, final_state: xpbd.Cloth
     depth = penetration_depth(scene.colliders, rollout.x, scene.cloth.mask)
     s_max, s_mean = jax.vmap(lambda x: edge_stretch(scene.cloth, x))(rollout.x)
     grasp = jnp.where(valid, safe.safe_norm(contacts.anchor_force), 0.0)
+    blown, stopped, stop_frame = _events(scene, final_state, frames)
     return ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=jnp.sum(jnp.any(touching, axis=1)).astype(jnp.int32),
         contact_particle_frames=jnp.sum(touching).astype(jnp.int32),
         force_sum=jnp.sum(force),
         total_force=jnp.sum(force, axis=1),
-        blown_up=final_state.blown_up,
-        stopped=final_state.stopped,
-        stop_frame=final_state.stop_frame,
+        blown_up=blown,
+        stopped=stopped,
+        stop_frame=stop_frame,
         grasp_force_max=jnp.max(grasp),
         penetration=depth,
         stretch_max=jnp.max(jnp.where(valid, s_max, 0.0)),
@@ -349,15 +359,16 @@ def simulate_summary(scene: Scene, *, config: xpbd.SolverConfig, frames: int | N
             chunk, init, ((padded_path, padded_mask), jnp.arange(chunks, dtype=jnp.int32)))
         total, valid = total.reshape(-1)[:t], valid.reshape(-1)[:t]
     final, contact_frames, particle_frames, force_sum, depth, s_max, s_sum, grasp_max = carry
+    blown, stopped, stop_frame = _events(scene, final, t)
     summary = ContactSummary(
         frames=jnp.sum(valid).astype(jnp.int32),
         contact_frames=contact_frames,
         contact_particle_frames=particle_frames,
         force_sum=force_sum,
         total_force=total,
-        blown_up=final.blown_up,
-        stopped=final.stopped,
-        stop_frame=final.stop_frame,
+        blown_up=blown,
+        stopped=stopped,
+        stop_frame=stop_frame,
         grasp_force_max=grasp_max,
         penetration=depth,
         stretch_max=s_max,
