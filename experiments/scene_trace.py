@@ -6,8 +6,9 @@ default (paper-sized) config, frame by frame, and every ``--every``-th frame is 
 JSON line: `frame`, `max_speed_m_s`, `stretch_max` / `stretch_mean` (L / L0 - 1 of the cloth's
 edges), `penetration_mm`, `contact_force_n` (summed normal force), `anchor_force_n` (the grasp's
 reaction), `blown_up`, `stopped` (the robot's force limit, ``SolverConfig.grasp_force_limit``); a
-last line per scene gives the largest grasp force over all frames and its frame, and the stop
-frame. ``--tether-slack`` overrides the tethers of the gown or the towel (``none``: off),
+last line per scene gives the largest grasp force over all frames and its frame, the stop
+frame and, with self-collision, the most distinct self-collision pairs of a frame (`max_pairs`,
+against `pair_capacity`; per frame `pairs`). ``--tether-slack`` overrides the tethers of the gown or the towel (``none``: off),
 ``--grasp-force-limit`` the dressing robot's force limit (``none``: off).
 
     python experiments/scene_trace.py --task dressing --scene 0 --frames 320
@@ -29,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vhr_jax import tasks
-from vhr_jax.sim import xpbd
+from vhr_jax.sim import neighbors, xpbd
 from vhr_jax.tasks import registry
 from vhr_jax.tasks import scene as scene_lib
 
@@ -65,17 +66,28 @@ def main(argv=None):
     frames = int(scene.frame_count) if args.frames is None else min(args.frames, int(scene.frame_count))
     state = xpbd.init_state(cloth, scene.gripper_start, x=scene.x0)
 
+    def pair_count(x):
+        if not solver.self_collision:
+            return jnp.zeros((), jnp.int32)
+        nl = neighbors.neighbor_list(
+            x, cloth.mask, radius=solver.self_collision_distance + solver.self_collision_margin,
+            capacity=solver.neighbor_capacity, cell_capacity=solver.cell_capacity,
+            table_size=solver.hash_table_size, rest_positions=cloth.rest_positions,
+            exclusion_radius=solver.self_collision_exclusion)
+        return xpbd.pair_list(nl, 1)[2]  # the count, whatever the capacity
+
     def body(st, target):
+        pairs = pair_count(st.x)  # the frame's list is built from its start
         st, contacts = xpbd.step(cloth, scene.colliders, st, target, config=solver)
         speed = jnp.max(jnp.where(cloth.mask, jnp.linalg.norm(st.v, axis=-1), 0.0))
         stretch_max, stretch_mean = scene_lib.edge_stretch(cloth, st.x)
         depth = scene_lib.penetration_depth(scene.colliders, st.x, cloth.mask)
         return st, (speed, stretch_max, stretch_mean, depth, jnp.sum(contacts.force),
-                    jnp.linalg.norm(contacts.anchor_force), st.blown_up, st.stopped)
+                    jnp.linalg.norm(contacts.anchor_force), st.blown_up, st.stopped, pairs)
 
     t0 = time.perf_counter()
     final, out = jax.jit(lambda s, p: jax.lax.scan(body, s, p))(state, scene.gripper_path[:frames])
-    speed, s_max, s_mean, depth, force, anchor, blown, stopped = map(np.asarray, out)
+    speed, s_max, s_mean, depth, force, anchor, blown, stopped, pairs = map(np.asarray, out)
     run_s = time.perf_counter() - t0
     print(f"{args.task} {args.split} scene {args.scene}: {frames} frames, {int(np.asarray(cloth.mask).sum())} "
           f"particles, {run_s:.0f} s (compile included)", file=sys.stderr)
@@ -87,14 +99,16 @@ def main(argv=None):
                           "stretch_max": round(float(s_max[f]), 4), "stretch_mean": round(float(s_mean[f]), 5),
                           "penetration_mm": round(float(depth[f]) * 1e3, 3), "contact_force_n": round(float(force[f]), 4),
                           "anchor_force_n": round(float(anchor[f]), 4), "blown_up": bool(blown[f]),
-                          "stopped": bool(stopped[f])}), flush=True)
+                          "stopped": bool(stopped[f]), "pairs": int(pairs[f])}), flush=True)
     live = ~(blown | np.concatenate([[False], stopped[:-1]]))  # the frames with valid labels
     peak = int(np.argmax(np.where(live, anchor, -1.0)))
     print(json.dumps({**base, "summary": True, "frames": frames, "valid_frames": int(live.sum()),
                       "max_anchor_force_n": round(float(anchor[peak]), 4), "max_anchor_frame": peak,
                       "max_stretch": round(float(np.where(live, s_max, 0.0).max()), 4),
                       "max_penetration_mm": round(float(np.where(live, depth, 0.0).max()) * 1e3, 3),
-                      "stop_frame": int(final.stop_frame), "blowup_frame": int(final.blowup_frame)}), flush=True)
+                      "stop_frame": int(final.stop_frame), "blowup_frame": int(final.blowup_frame),
+                      "max_pairs": int(pairs.max()), "mean_pairs": round(float(pairs.mean()), 1),
+                      "pair_capacity": solver.pair_capacity}), flush=True)
 
 
 if __name__ == "__main__":

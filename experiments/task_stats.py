@@ -21,7 +21,10 @@ twice; with ``separate`` (the default elsewhere, where observing is the slow par
 rolls out the first ``--observe-trajectories`` scenes. Columns: `mean_cloth_points` (cloth voxels after the filter),
 `mean_object_points` (object points after the crop), `mean_object_points_before_crop`,
 `observed_frames`, `observe_overflow_frames` (frames past a capacity), `label_force_fraction`
-(share of the contact force the labels put on observed points) and the camera size. A plot of the total contact force over time of trajectory 0 of
+(share of the contact force the labels put on observed points), `mean_label_force_n` (mean force
+label of the observed object points in contact: the paper's "mean ground-truth force", implied
+0.57 / 0.08 / 0.15 / 1.4 N for dressing / bathing / dish washing / primitive shapes),
+`mean_contact_points` (observed object points in contact per frame) and the camera size. A plot of the total contact force over time of trajectory 0 of
 every task goes to ``--out``.
 
     python experiments/task_stats.py                                  # paper sizes (GPU)
@@ -68,7 +71,8 @@ def frame_counts(sense, scene, view, x, contacts, frame):
                 | info.raster_pair_overflow | (info.dropped > 0) | (info.raster_overflow > 0))
     return {"cloth": info.cloth_count, "object": info.object_kept, "object_before_crop": info.object_count,
             "overflow": overflow, "label_force": labels.total_force - labels.unassigned_force,
-            "total_force": labels.total_force, "in_trajectory": scene.frame_mask[frame]}
+            "total_force": labels.total_force, "contact_points": jnp.sum(labels.contact & labels.mask),
+            "in_trajectory": scene.frame_mask[frame]}
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
@@ -84,6 +88,9 @@ def table1_columns(counts, used, trajectories, sense, args) -> dict:
         "observe_overflow_frames": int((counts["overflow"] & used).sum()),
         "label_force_fraction": float(counts["label_force"][used].sum()
                                       / max(float(counts["total_force"][used].sum()), 1e-12)),
+        "mean_label_force_n": float(counts["label_force"][used].sum()
+                                    / max(float(counts["contact_points"][used].sum()), 1.0)),
+        "mean_contact_points": float(counts["contact_points"][used].mean()),
         "camera_px": [intr.width, intr.height],
     }
 
@@ -287,7 +294,7 @@ def main(argv=None) -> int:
 
     header = ("task", "traj", "frames", "contact traj", "contact frames", "N/particle", "particles", "blown", "stopped",
               "grasp N max", "pen mm",
-              "stretch max / mean", "cloth pts", "object pts", "run s")
+              "stretch max / mean", "cloth pts", "object pts", "label N/pt", "run s")
     print(" | ".join(header), file=sys.stderr)
     for r in rows:
         print(" | ".join([r["task"], str(r["trajectories"]), f"{r['mean_frames']:.0f}",
@@ -297,7 +304,8 @@ def main(argv=None) -> int:
                           f"{1e3 * r['max_penetration_m']:.2f}",
                           f"{r['max_edge_stretch']:.3f} / {r['mean_edge_stretch']:.4f}",
                           f"{r.get('mean_cloth_points', float('nan')):.0f}",
-                          f"{r.get('mean_object_points', float('nan')):.0f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
+                          f"{r.get('mean_object_points', float('nan')):.0f}",
+                          f"{r.get('mean_label_force_n', float('nan')):.3f}", f"{r['run_s']:.1f}"]), file=sys.stderr)
     return 0
 
 

@@ -280,6 +280,68 @@ def test_a_truncated_neighbour_list_is_reported_and_check_rollout_raises():
         xpbd.check_rollout(final, crowded, crowded_config)
 
 
+def _crumpled(seed, n=9, spacing=0.02):
+    """A sheet folded onto itself at random: positions in a slab, rest positions on the grid."""
+    model = val.flat_cloth(n, spacing * (n - 1), 0.0)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform([-0.05, -0.05, -0.01], [0.05, 0.05, 0.01], size=(n * n, 3)).astype(np.float32)
+    return model, jnp.asarray(x)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_pair_list_solve_equals_the_neighbour_table_solve(seed):
+    """One self-collision iteration over the packed distinct pairs against the (P, K) table form,
+    on a crumpled sheet where most particles touch several others: the same displacement and
+    shift (up to the order of the sums), and the pair list holds each table pair once."""
+    from vhr_jax.sim import neighbors
+    model, x = _crumpled(seed)
+    p = model.particle_count
+    rng = np.random.default_rng(seed + 10)
+    dx = jnp.asarray(rng.normal(scale=2e-3, size=(p, 3)), jnp.float32)
+    w = model.inv_mass.at[3].set(0.0)  # a pinned particle among them
+    nl = neighbors.neighbor_list_brute_force(x, model.mask, 0.03, 48, rest_positions=model.rest_positions,
+                                             exclusion_radius=0.025)
+    assert not bool(nl.overflow) and int(nl.count.max()) >= 4
+    table = np.asarray(nl.idx)
+    expect = {(i, int(j)) for i in range(p) for j in table[i] if j < p and i < j}
+    pi, pj, count, overflow = xpbd.pair_list(nl, len(expect) + 5)
+    got = {(int(i), int(j)) for i, j in zip(np.asarray(pi), np.asarray(pj)) if j < p}
+    assert got == expect and int(count) == len(expect) and not bool(overflow)
+    assert np.all(np.asarray(pj)[len(expect):] == p)  # padding
+    args = (0.0125, 0.5, 0.4)
+    dense = xpbd._solve_self_collision(x, dx, w, nl, *args)
+    packed = xpbd._solve_self_collision_pairs(x, dx, w, pi, pj, *args)
+    for a, b in zip(dense, packed):
+        assert float(jnp.abs(a - dx).max() if a is dense[0] else jnp.abs(a).max()) > 1e-4  # it moves things
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=2e-7)
+    assert float(jnp.abs(packed[0][3] - dx[3]).max()) == 0.0 and float(jnp.abs(packed[1][3]).max()) == 0.0
+    *_, small_overflow = xpbd.pair_list(nl, len(expect) - 1)
+    assert bool(small_overflow)
+
+
+def test_a_rollout_with_the_pair_list_equals_the_table_one_and_reports_its_overflow():
+    """Two sheets stacked on a box, self-collision through the pair list (room for every pair),
+    against the table form: the same rollout up to float rounding. A pair list one too small
+    for the frames' pairs is an overflow that ``check_rollout`` names."""
+    base = xpbd.SolverConfig(damping=2.0, self_collision=True, substeps=10)
+    runs = {}
+    for name, config in (("table", base), ("pairs", dataclasses.replace(base, pair_capacity=2048))):
+        gap, force = val.stacked_layers(n=8, seconds=0.5, config=config)
+        runs[name] = (gap, force)
+        assert not gap.details["neighbor_overflow"], name
+    np.testing.assert_allclose(runs["pairs"][0].figure, runs["table"][0].figure, rtol=1e-3)
+    np.testing.assert_allclose(runs["pairs"][1].figure, runs["table"][1].figure, rtol=1e-3)
+    tight = dataclasses.replace(base, pair_capacity=1)
+    gap, _ = val.stacked_layers(n=8, seconds=0.5, config=tight)
+    assert gap.details["neighbor_overflow"]
+    model, x = _crumpled(0)
+    state = xpbd.init_state(model, jnp.zeros(3), x=x)
+    final, out = jax.jit(lambda s: xpbd.rollout(model, None, s, jnp.zeros((2, 3)), config=tight))(state)
+    assert bool(jnp.all(out.neighbor_overflow)) and not bool(jnp.any(out.contacts.valid))  # labels suspect
+    with pytest.raises(xpbd.SimulationError, match=r"pair_capacity=1 pairs"):
+        xpbd.check_rollout(final, out, tight)
+
+
 def test_written_out_projections_equal_autodiff_of_the_constraint_functions():
     """Stretch and shear projections with hand-written gradients vs jax.grad of C (float64)."""
     with jax.enable_x64(True):

@@ -94,6 +94,13 @@ class SolverConfig:
       self_collision_margin: the neighbour list is built once per frame with radius
         distance + margin, so a pair may close in by up to the margin within a frame [m].
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
+      pair_capacity: None: the self-collision solve runs over the (P, neighbor_capacity)
+        neighbour table, every slot, each pair twice (once from each end). An int M: the
+        frame's distinct pairs are packed once into a list of M (i < j) and the solve runs over
+        it, scattering each pair's correction to both ends: the same result up to float
+        rounding, and M / (P K / 2) of the pair work where the table is mostly empty (a gown
+        that folds onto itself here and there); more than M pairs in a frame is an overflow
+        (``check_rollout`` raises), as a full neighbour table is.
       blowup_speed: a particle faster than this marks the scene as blown up [m/s].
       grasp_force_limit: the robot's force limit [N] (None: none). A frame whose grasp force
         (``|Contacts.anchor_force|``, what a wrist force sensor reads) passes it is the
@@ -128,6 +135,7 @@ class SolverConfig:
     self_collision_friction: float = 0.5
     self_collision_margin: float = 0.015
     neighbor_capacity: int = 16
+    pair_capacity: int | None = None
     cell_capacity: int = 16
     hash_table_size: int = 4096
     blowup_speed: float = 50.0
@@ -166,6 +174,8 @@ class SolverConfig:
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.grasp_force_limit is not None and not self.grasp_force_limit > 0:
             errors.append(f"grasp_force_limit must be > 0 N or None, got {self.grasp_force_limit}")
+        if self.pair_capacity is not None and self.pair_capacity < 1:
+            errors.append(f"pair_capacity must be >= 1 or None, got {self.pair_capacity}")
         if self.self_collision_friction < 0:
             errors.append(f"self_collision_friction must be >= 0, got {self.self_collision_friction}")
         if len(self.gravity) != 3:
@@ -217,8 +227,9 @@ class Contacts:
       geom: (P,) int32 index of the geom touched (-1 if none).
       anchor_force: (3,) total force of the grasp anchors and tethers on the cloth [N] (the
         gripper feels minus this).
-      valid: () bool, False when the scene is blown up or was stopped by the force limit in
-        an earlier frame (its labels must not be used).
+      valid: () bool, False when the scene is blown up, was stopped by the force limit in
+        an earlier frame, or the frame's self-collision pairs overflowed a capacity (its labels
+        must not be used).
     """
 
     touching: jax.Array
@@ -506,6 +517,21 @@ def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
     return dx + total, new_lams
 
 
+def _pair_response(d, rel, c, c0, active, mu_s, mu_k):
+    """What a colliding pair does, from the separation d = x_i - x_j at the substep's end, the
+    relative displacement rel, the gaps c (end) and c0 (start): (push along n, its stale part
+    already there at the start, the unit normal n towards i, the friction displacement of i
+    relative to j)."""
+    push = jnp.where(active, -c, 0.0)
+    stale = jnp.minimum(jnp.maximum(-c0, 0.0), push)
+    n = safe.safe_normalize(d)
+    slip = rel - jnp.sum(rel * n, axis=-1, keepdims=True) * n
+    slip_len = safe.safe_norm(slip)
+    cancel = jnp.where(slip_len < mu_s * push, slip_len, jnp.minimum(mu_k * push, slip_len))
+    friction = -safe.safe_div(cancel, slip_len)[..., None] * slip
+    return push, stale, n, friction
+
+
 def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     """Push apart particle pairs closer than `distance` (Jacobi, pair-scaled, momentum conserving).
 
@@ -536,15 +562,54 @@ def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     wi = w[:, None]
     share = jnp.where(active, safe.safe_div(wi, wi + w[jc]) * scale, 0.0)
     # Particle i moves by its share w_i / (w_i + w_j) of the gap; pair (j, i) moves j.
-    push = jnp.where(active, -c, 0.0)
-    stale = jnp.minimum(jnp.maximum(-c0, 0.0), push)
-    n = safe.safe_normalize(d)
-    slip = rel - jnp.sum(rel * n, axis=-1, keepdims=True) * n
-    slip_len = safe.safe_norm(slip)
-    cancel = jnp.where(slip_len < mu_s * push, slip_len, jnp.minimum(mu_k * push, slip_len))
-    friction = -safe.safe_div(cancel, slip_len)[..., None] * slip
+    push, stale, n, friction = _pair_response(d, rel, c, c0, active, mu_s, mu_k)
     vel = jnp.sum(share[..., None] * ((push - stale)[..., None] * n + friction), axis=1)
     shift = jnp.sum((stale * share)[..., None] * n, axis=1)
+    return dx + vel, shift
+
+
+def pair_list(nl, capacity: int):
+    """The distinct pairs (i < j) of a symmetric neighbour table, packed into `capacity` slots.
+
+    Returns:
+      (i (M,), j (M,) int32, padded with the sentinel P; count () int32 of pairs, may exceed M;
+      overflow () bool, count > M: the pairs past M are dropped).
+    """
+    p, k = nl.idx.shape
+    first = jnp.broadcast_to(jnp.arange(p, dtype=jnp.int32)[:, None], (p, k)).reshape(-1)
+    second = nl.idx.reshape(-1)
+    keep = (second < p) & (first < second)
+    count = jnp.sum(keep, dtype=jnp.int32)
+    slot = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, capacity)
+    pack = lambda v: jnp.full((capacity,), p, jnp.int32).at[slot].set(v, mode="drop")  # noqa: E731
+    return pack(first), pack(second), count, count > capacity
+
+
+def _solve_self_collision_pairs(x0, dx, w, pi, pj, distance, mu_s, mu_k):
+    """``_solve_self_collision`` over a list of distinct pairs (``pair_list``): each pair's
+    correction is computed once and scattered to both ends (i by its share along n, j by its
+    share against it); the same sums as the table form, in another order."""
+    p = x0.shape[0]
+    valid = pj < p
+    a = jnp.where(valid, pi, 0)
+    b = jnp.where(valid, pj, 0)
+    d0 = x0[a] - x0[b]
+    rel = dx[a] - dx[b]  # (M, 3) relative displacement of this substep
+    d = d0 + rel
+    c = safe.safe_norm(d) - distance
+    c0 = safe.safe_norm(d0) - distance
+    active = valid & (c < 0)
+    ones = active.astype(dx.dtype)
+    n_active = jnp.zeros(p, dx.dtype).at[a].add(ones).at[b].add(ones)
+    scale = 1.0 / jnp.maximum(jnp.maximum(n_active[a], n_active[b]), 1.0)
+    wa, wb = w[a], w[b]
+    share_a = jnp.where(active, safe.safe_div(wa, wa + wb) * scale, 0.0)
+    share_b = jnp.where(active, safe.safe_div(wb, wa + wb) * scale, 0.0)
+    push, stale, n, friction = _pair_response(d, rel, c, c0, active, mu_s, mu_k)
+    corr = (push - stale)[:, None] * n + friction
+    zeros = jnp.zeros_like(dx)
+    vel = zeros.at[a].add(share_a[:, None] * corr).at[b].add(-share_b[:, None] * corr)
+    shift = zeros.at[a].add((stale * share_a)[:, None] * n).at[b].add(-(stale * share_b)[:, None] * n)
     return dx + vel, shift
 
 
@@ -598,6 +663,11 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             rest_positions=model.rest_positions,
             exclusion_radius=config.self_collision_exclusion,
         )
+    pairs, pair_overflow = None, jnp.zeros((), bool)
+    if nl is not None and config.pair_capacity is not None:
+        pi, pj, _, pair_overflow = pair_list(nl, config.pair_capacity)
+        pairs = (pi, pj)
+    overflow = jnp.zeros((), bool) if nl is None else nl.overflow | pair_overflow
     grasp = model.grasp
     tethers = model.tethers
     grip0 = state.gripper
@@ -633,11 +703,12 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     )
             if nl is not None:
                 with jax.named_scope("self_collision"):
-                    dx, shift = _solve_self_collision(
-                        x, dx, w, nl, config.self_collision_distance,
-                        config.self_collision_friction,
-                        config.self_collision_friction * config.kinetic_friction_ratio,
-                    )
+                    mu = (config.self_collision_friction,
+                          config.self_collision_friction * config.kinetic_friction_ratio)
+                    if pairs is None:
+                        dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance, *mu)
+                    else:
+                        dx, shift = _solve_self_collision_pairs(x, dx, w, *pairs, config.self_collision_distance, *mu)
                     x = x + shift
             with jax.named_scope("grasp"):
                 # Rigid anchor: C = x_p - target (vector), zero compliance.
@@ -744,9 +815,10 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         friction=jnp.where(ok, friction * inv_s, 0.0),
         geom=jnp.where(ok, gidx, -1),
         anchor_force=jnp.where(ok, anchor * inv_s, 0.0),
-        valid=ok,
+        # A frame whose self-collision pairs were truncated missed some: its labels are suspect
+        # wherever they are used (``check_rollout`` raises on it; a stream drops the frame).
+        valid=ok & ~overflow,
     )
-    overflow = jnp.zeros((), bool) if nl is None else nl.overflow
     return new_state, contacts, overflow
 
 
@@ -776,8 +848,9 @@ class Rollout:
       max_speed: (T,) fastest valid particle at each frame end [m/s].
       contacts: Contacts with a leading T axis.
       neighbor_overflow: (T,) bool, the frame's self-collision neighbour list was truncated
-        (some particle had more than ``neighbor_capacity`` candidates, or a hash bucket more
-        than ``cell_capacity``): pairs were missed; raise the capacities. Always False
+        (some particle had more than ``neighbor_capacity`` candidates, a hash bucket more
+        than ``cell_capacity``, or the cloth more than ``pair_capacity`` distinct pairs):
+        pairs were missed; raise the capacities. Always False
         without self-collision. ``check_rollout`` turns it into an error on the host.
     """
 
@@ -840,8 +913,10 @@ def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seed
             f"self-collision neighbour list overflowed in {frames_hit} frame(s): more than "
             f"neighbor_capacity={config.neighbor_capacity} candidates within "
             f"{config.self_collision_distance + config.self_collision_margin:.4g} m of a particle "
-            f"or more than cell_capacity={config.cell_capacity} particles in a hash bucket; "
-            "raise neighbor_capacity / cell_capacity (or lower self_collision_margin)"
+            f"or more than cell_capacity={config.cell_capacity} particles in a hash bucket"
+            + ("" if config.pair_capacity is None else
+               f", or more than pair_capacity={config.pair_capacity} pairs in the cloth")
+            + "; raise neighbor_capacity / cell_capacity / pair_capacity (or lower self_collision_margin)"
         )
     bad = [(names[i].item(), int(frames[i])) for i in np.flatnonzero(blown)]
     return {"scenes": int(blown.size), "blown_up": len(bad), "blown_up_scenes": bad}

@@ -468,7 +468,9 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
     about pi (R / s)^2 particles within R and (R / s)^2 per grid cell, and a gown bunched at
     the elbow stacks several layers (the full-size gown, R / s = 1.75, reached 56 neighbours
     and 23 per cell with the old fixed budgets of 16), so ``NEIGHBOR_LAYERS`` and
-    ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8.
+    ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8. The solve runs
+    over a list of ``PAIRS_PER_PARTICLE`` distinct pairs per particle (``pair_capacity``, in
+    multiples of 1024), not over the neighbour table's P K slots.
     """
     if not self_collision:
         return dataclasses.replace(base, self_collision=False)
@@ -484,6 +486,7 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
         hash_table_size=table,
         neighbor_capacity=budget(NEIGHBOR_LAYERS * np.pi * ratio**2),
         cell_capacity=budget(CELL_LAYERS * ratio**2),
+        pair_capacity=int(1024 * np.ceil(PAIRS_PER_PARTICLE * particle_count / 1024)),
     )
 
 
@@ -493,3 +496,9 @@ SELF_COLLISION_EXCLUSION_SPACINGS = 2.2
 #: Sheet layers budgeted in a self-collision neighbourhood and in one grid cell [-].
 NEIGHBOR_LAYERS = 6.5
 CELL_LAYERS = 10.0
+#: Distinct self-collision pairs budgeted per particle [-]. The full-size gown (4,638 particles,
+#: neighbour table of 64) held at most 7,130 and 7,845 pairs (1.54 and 1.69 per particle) in the
+#: first 400 frames of dressing scenes 13 (the one that snags longest) and 0; 3.5 leaves 2.1x of
+#: that, and is 1/9 of the table's 148,000 pair slots (each pair sits in it twice). On the 2-core CPU a paper-sized
+#: dressing frame took 1.85 s with the table, 0.58 s with 8,192 pairs and 0.78 s with 32,768.
+PAIRS_PER_PARTICLE = 3.5
