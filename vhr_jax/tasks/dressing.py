@@ -54,7 +54,9 @@ class DressingConfig:
         45 N, edges at 4-8x their length, 13.6 mm inside the arm). The five other snags of the
         blown-up six (RESULTS.md) peaked at 3.7-12.6 N in the printed frames; 15 N stops scene 49
         at frame 231 (15.5 N, largest edge stretch 2.1, as the others' 0.3-1.95), 130 frames
-        before it first penetrates.
+        before it first penetrates. On an H100 it stopped 14 of 50 training trajectories (at
+        frames 92-277; median of the per-trajectory largest grasp force 7.3 N): the value is
+        not settled (RESULTS.md).
       tether_slack: tethers from the grasp to every gown particle, each as long as its rest
         geodesic distance times this (None: no tethers). Without them a sleeve caught on the arm
         stretches (one iteration per substep cannot carry the tension) until it lets go at once:
