@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vhr_jax import tasks
-from vhr_jax.sim import neighbors, xpbd
+from vhr_jax.sim import xpbd
 from vhr_jax.tasks import registry
 from vhr_jax.tasks import scene as scene_lib
 
@@ -69,12 +69,7 @@ def main(argv=None):
     def pair_count(x):
         if not solver.self_collision:
             return jnp.zeros((), jnp.int32)
-        nl = neighbors.neighbor_list(
-            x, cloth.mask, radius=solver.self_collision_distance + solver.self_collision_margin,
-            capacity=solver.neighbor_capacity, cell_capacity=solver.cell_capacity,
-            table_size=solver.hash_table_size, rest_positions=cloth.rest_positions,
-            exclusion_radius=solver.self_collision_exclusion)
-        return xpbd.pair_list(nl, 1)[2]  # the count, whatever the capacity
+        return xpbd.pair_list(xpbd.self_collision_neighbors(cloth, solver, x), 1)[2]  # the count, any capacity
 
     def body(st, target):
         pairs = pair_count(st.x)  # the frame's list is built from its start
@@ -83,11 +78,12 @@ def main(argv=None):
         stretch_max, stretch_mean = scene_lib.edge_stretch(cloth, st.x)
         depth = scene_lib.penetration_depth(scene.colliders, st.x, cloth.mask)
         return st, (speed, stretch_max, stretch_mean, depth, jnp.sum(contacts.force),
-                    jnp.linalg.norm(contacts.anchor_force), st.blown_up, st.stopped, pairs)
+                    jnp.linalg.norm(contacts.anchor_force), st.blown_up, st.stopped, pairs,
+                    contacts.valid)
 
     t0 = time.perf_counter()
     final, out = jax.jit(lambda s, p: jax.lax.scan(body, s, p))(state, scene.gripper_path[:frames])
-    speed, s_max, s_mean, depth, force, anchor, blown, stopped, pairs = map(np.asarray, out)
+    speed, s_max, s_mean, depth, force, anchor, blown, stopped, pairs, live = map(np.asarray, out)
     run_s = time.perf_counter() - t0
     print(f"{args.task} {args.split} scene {args.scene}: {frames} frames, {int(np.asarray(cloth.mask).sum())} "
           f"particles, {run_s:.0f} s (compile included)", file=sys.stderr)
@@ -100,7 +96,6 @@ def main(argv=None):
                           "penetration_mm": round(float(depth[f]) * 1e3, 3), "contact_force_n": round(float(force[f]), 4),
                           "anchor_force_n": round(float(anchor[f]), 4), "blown_up": bool(blown[f]),
                           "stopped": bool(stopped[f]), "pairs": int(pairs[f])}), flush=True)
-    live = ~(blown | np.concatenate([[False], stopped[:-1]]))  # the frames with valid labels
     peak = int(np.argmax(np.where(live, anchor, -1.0)))
     print(json.dumps({**base, "summary": True, "frames": frames, "valid_frames": int(live.sum()),
                       "max_anchor_force_n": round(float(anchor[peak]), 4), "max_anchor_frame": peak,

@@ -568,6 +568,20 @@ def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     return dx + vel, shift
 
 
+def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Array):
+    """The neighbour list a frame starting at positions x (P, 3) builds for self-collision."""
+    return neighbors_lib.neighbor_list(
+        x,
+        model.mask,
+        radius=config.self_collision_distance + config.self_collision_margin,
+        capacity=config.neighbor_capacity,
+        cell_capacity=config.cell_capacity,
+        table_size=config.hash_table_size,
+        rest_positions=model.rest_positions,
+        exclusion_radius=config.self_collision_exclusion,
+    )
+
+
 def pair_list(nl, capacity: int):
     """The distinct pairs (i < j) of a symmetric neighbour table, packed into `capacity` slots.
 
@@ -651,18 +665,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             packed, colors = _kernel_blocks(blocks, config.kernel_rows)
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
                           for name, _, n_lam in gs_kernel.KINDS}
-    nl = None
-    if config.self_collision:
-        nl = neighbors_lib.neighbor_list(
-            state.x,
-            mask,
-            radius=config.self_collision_distance + config.self_collision_margin,
-            capacity=config.neighbor_capacity,
-            cell_capacity=config.cell_capacity,
-            table_size=config.hash_table_size,
-            rest_positions=model.rest_positions,
-            exclusion_radius=config.self_collision_exclusion,
-        )
+    nl = self_collision_neighbors(model, config, state.x) if config.self_collision else None
     pairs, pair_overflow = None, jnp.zeros((), bool)
     if nl is not None and config.pair_capacity is not None:
         pi, pj, _, pair_overflow = pair_list(nl, config.pair_capacity)
