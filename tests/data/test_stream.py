@@ -176,9 +176,9 @@ OBSERVED = np.arange(FRAME_STRIDE - 1, REFERENCE_FRAMES, FRAME_STRIDE)
 FLOAT_FIELDS = ("obs.points", "obs.gripper_velocity", "force")
 FLOAT_TOLERANCE = dict(rtol=0, atol=5e-5)
 #: The robot's force limit of the test source [N] (``SolverConfig.grasp_force_limit``): the smoke
-#: washcloth's grasp force is 0.1-3.1 N, so with seed 0 scene 0 never passes it (at most 2.46 N
-#: in its 21 frames), scene 1 does at frame 4 (2.75 N) and scene 2 at frame 5 (2.69 N).
-FORCE_LIMIT_N = 2.6
+#: washcloth's grasp force is 0.2-2.8 N, so with seed 0 scene 0 never passes it (at most 2.39 N
+#: in its 22 frames), nor scene 1 (2.41 N), scenes 2 and 3 do at frame 4 (2.53 N, 2.46 N).
+FORCE_LIMIT_N = 2.45
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ evaluation skips them. Errors, checked on the host after each batch:
   with ``"record"`` the frames are flagged invalid and counted instead. Only frames inside the
   trajectory and before any blow-up are checked (a blown-up cloth is invalid anyway).
 
-On-disk format (``FORMAT_VERSION`` 1), one directory per set::
+On-disk format (``FORMAT_VERSION`` 2), one directory per set::
 
     <root>/<task>-<split>-<hash>/      e.g. evalsets/bathing-validation-3f2a9c0d1b7e4a55/
         frames.npz   ``frames.to_numpy(frames)``: uncompressed ``np.savez``, one array per field
@@ -80,8 +80,9 @@ from vhr_jax.tasks import scene as scene_lib
 from vhr_jax.tasks.registry import Task, TaskConfig
 from vhr_jax.tasks.splits import PAPER_PRIMITIVE_TRAJECTORIES, PAPER_TRAJECTORIES, Split, held_out, scene_keys
 
-#: Version of the on-disk format and of the content recipe; part of every hash.
-FORMAT_VERSION = 1
+#: Version of the on-disk format and of the content recipe; part of every hash. 2: the body's hand
+#: is a capsule (``tasks.body``), which changes every dressing and bathing scene.
+FORMAT_VERSION = 2
 #: Hex digits of ``spec_hash`` (64 bits: no collision among any plausible number of sets).
 HASH_DIGITS = 16
 FRAMES_FILE = "frames.npz"

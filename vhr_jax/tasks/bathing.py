@@ -138,10 +138,15 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
     # Surface points are found from this far beyond the skin: above any vertical perturbation.
     margin = level + config.trajectory.perturbation_m + config.wipe.approach_m
 
+    square_up = lambda d: safe.safe_normalize(up - jnp.dot(up, d) * d)
+    fore_up, upper_up = square_up(fore), square_up(upper)
+    hand_up = fore_up  # the hand capsule continues the forearm
+    hand_r = body_lib.hand_radius(shape)
+
     def first_contact(points):
         """Where the wipe starts: on the back of the hand at the first landmark."""
         hand = body_lib.subset(colliders, (body_lib.HAND,))
-        start = points[0] + (0.5 * shape.hand_thickness + margin) * colliders.rot[body_lib.HAND][:, 2]
+        start = points[0] + (hand_r + margin) * hand_up
         return traj.project_to_level(hand, start, level)[0]
 
     first = first_contact(arm_perturbed)
@@ -158,8 +163,6 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
     # upper arm), found from `margin` above the guide point along the up direction square to the
     # segment (so never on the underside). Around the wrist and
     # the elbow the two segments' points are blended over ``joint_blend_m`` of arc.
-    square_up = lambda d: safe.safe_normalize(up - jnp.dot(up, d) * d)
-    hand_up, fore_up, upper_up = colliders.rot[body_lib.HAND][:, 2], square_up(fore), square_up(upper)
     cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(waypoints[1:] - waypoints[:-1], axis=1))])
     arc = traj.arc_fraction(frames, t_cfg.max_frames) * total
 
@@ -169,8 +172,8 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
         return jax.vmap(project)(guide)
 
     on_segment = jnp.stack([
-        on_geom(body_lib.HAND, 0.5 * shape.hand_thickness, hand_up),
-        on_geom(body_lib.HAND, 0.5 * shape.hand_thickness, hand_up),
+        on_geom(body_lib.HAND, hand_r, hand_up),
+        on_geom(body_lib.HAND, hand_r, hand_up),
         on_geom(body_lib.FOREARM, shape.forearm_radius, fore_up),
         on_geom(body_lib.UPPER_ARM, shape.upper_arm_radius, upper_up),
     ])  # (4 segments, T, 3)

@@ -12,8 +12,17 @@ that draws variants from a disjoint index range sees body shapes no other split 
 
 Geoms, in order (``GEOM_NAMES``): torso ellipsoid, shoulder girdle capsule (acromion to
 acromion), neck capsule, head sphere, upper arm capsule (shoulder joint to elbow), forearm
-capsule (elbow to wrist, one radius between the forearm's and the wrist's), hand box (palm down,
-wrist to fingertip).
+capsule (elbow to wrist, one radius between the forearm's and the wrist's), hand capsule (wrist
+to fingertip, its girth the hand's: ``hand_radius``).
+
+Why the hand is a capsule: the cloth collides through its particles only, so a cloth edge (1.5 cm
+in the paper-sized gown) can straddle any rim sharper than itself. A hand box (and, less often, an
+ellipsoid, whose rim radius is thickness^2 / (2 breadth), about 0.5 cm) hooked the sleeve that way:
+edges cut through the hand's rim and stretched to 2-3x their length, the grasp force rose past
+the robot's 15 N limit in 14 of 50 training trajectories, and the cloth was pulled into the
+forearm. A real sleeve passes a hand whose loop is as long as the hand's girth; the capsule has
+that girth and no rim (RESULTS.md, "The hand").
+
 """
 
 from __future__ import annotations
@@ -69,7 +78,7 @@ TORSO_TOP_M = 0.06
 
 GEOM_NAMES = ("torso", "shoulders", "neck", "head", "upper_arm", "forearm", "hand")
 GEOM_TYPES = (GeomType.ELLIPSOID, GeomType.CAPSULE, GeomType.CAPSULE, GeomType.SPHERE,
-              GeomType.CAPSULE, GeomType.CAPSULE, GeomType.BOX)
+              GeomType.CAPSULE, GeomType.CAPSULE, GeomType.CAPSULE)
 #: Index of each geom in ``GEOM_NAMES``.
 TORSO, SHOULDERS, NECK, HEAD, UPPER_ARM, FOREARM, HAND = range(len(GEOM_NAMES))
 
@@ -161,13 +170,6 @@ def _frame_from_axes(x_axis, z_axis):
     return jnp.stack([x, y, z], axis=-1)
 
 
-def _frame_x_exact(x_axis, z_hint):
-    """(3, 3) rotation with local x exactly `x_axis` and local z close to `z_hint` (columns)."""
-    x = safe.safe_normalize(x_axis)
-    z = safe.safe_normalize(z_hint - jnp.dot(z_hint, x) * x)
-    return jnp.stack([x, jnp.cross(z, x), z], axis=-1)
-
-
 def segment_directions(pose: ArmPose, key: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Unit directions (3,) of the upper arm and the forearm, jittered if `key` is given."""
     angles = jnp.deg2rad(jnp.array([pose.upper_arm_yaw_deg, pose.upper_arm_pitch_deg,
@@ -195,6 +197,14 @@ def arm_joints(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array) -> J
     wrist = elbow + shape.forearm_length * fore_dir
     fingertip = wrist + shape.hand_length * fore_dir
     return Joints(shoulder=shoulder, elbow=elbow, wrist=wrist, fingertip=fingertip)
+
+
+def hand_radius(shape: BodyShape) -> jax.Array:
+    """() radius of the hand capsule [m]: the girth of a hand of the shape's breadth and thickness
+    (a rounded slab, 2 (b - t) + pi t) over 2 pi; 2.8-3.7 cm over the ranges, 17.5-23.3 cm of
+    girth, about ANSUR II's hand circumference)."""
+    b, t = shape.hand_breadth, shape.hand_thickness
+    return (2.0 * (b - t) + jnp.pi * t) / (2.0 * jnp.pi)
 
 
 def body_colliders(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array,
@@ -229,7 +239,7 @@ def body_colliders(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array,
         eye,
         _frame_from_axes(ez, upper_dir),   # capsules along their local z
         _frame_from_axes(ez, fore_dir),
-        _frame_x_exact(fore_dir, ez),      # hand: length along x, thickness along z (palm down)
+        _frame_from_axes(ez, fore_dir),    # the hand continues the forearm
     ])
     size = jnp.stack([
         jnp.stack([0.5 * shape.chest_depth, 0.5 * shape.chest_breadth, half_torso]),
@@ -238,7 +248,7 @@ def body_colliders(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array,
         jnp.stack([shape.head_radius, zero, zero]),
         jnp.stack([shape.upper_arm_radius, 0.5 * shape.upper_arm_length, zero]),
         jnp.stack([shape.forearm_radius, 0.5 * shape.forearm_length, zero]),
-        jnp.stack([0.5 * shape.hand_length, 0.5 * shape.hand_breadth, 0.5 * shape.hand_thickness]),
+        jnp.stack([hand_radius(shape), 0.5 * shape.hand_length - hand_radius(shape), zero]),
     ])
     pos = jnp.stack([torso_pos, shoulders_pos, neck_pos, head_pos, upper_pos, fore_pos, hand_pos])
     colliders = Colliders(

@@ -3,7 +3,7 @@
 The robot holds the top of the gown's armhole (the opening the hand enters) and moves it along
 the arm through four waypoints, fingertip, wrist, elbow and shoulder, each perturbed uniformly
 in [-5, 5] cm (the VHR paper, Sec. V-A). The gripper rides the armhole's radius above the arm's
-axis, so the arm passes through the opening; the sleeve catches on the hand, bunches at the
+axis, so the arm passes through the opening; the sleeve drags over the hand, bunches at the
 elbow, and the panel catches on the chest and shoulder at the end.
 
 Departures: the first waypoint leads the fingertip by ``fingertip_lead_m`` along the forearm
@@ -54,9 +54,10 @@ class DressingConfig:
         45 N, edges at 4-8x their length, 13.6 mm inside the arm). The five other snags of the
         blown-up six (RESULTS.md) peaked at 3.7-12.6 N in the printed frames; 15 N stops scene 49
         at frame 231 (15.5 N, largest edge stretch 2.1, as the others' 0.3-1.95), 130 frames
-        before it first penetrates. On an H100 it stopped 14 of 50 training trajectories (at
-        frames 92-277; median of the per-trajectory largest grasp force 7.3 N): the value is
-        not settled (RESULTS.md).
+        before it first penetrates. With the hand a box it stopped 14 of 50 training
+        trajectories on an H100 (the sleeve hooked on the box's rim); with the hand a capsule
+        (``body.py``) none of 50 (largest grasp force 14.2 N, median of the per-trajectory
+        largest 2.8 N; H200, RESULTS.md): the limit stays as the robot's safety stop.
       tether_slack: tethers from the grasp to every gown particle, each as long as its rest
         geodesic distance times this (None: no tethers). Without them a sleeve caught on the arm
         stretches (one iteration per substep cannot carry the tension) until it lets go at once:
