@@ -84,24 +84,44 @@ def _grasped_drape():
     return model, colliders, path
 
 
+#: One frame of the kernel sweep from the scatter sweep's own state: float32 rounding apart, the
+#: same positions (a wrong sweep moves points by a correction's size, about 1e-3 m here).
+ONE_FRAME_ATOL_M = 1e-5
+
+
 def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
-    """Ten frames of a grasped cloth pulled over a sphere: positions and contact forces agree
-    with the scatter sweep to float32 rounding (which the moving cloth amplifies, as in the
-    gather test); under vmap (the kernel's grid) each scene equals its own run."""
+    """Ten frames of a grasped cloth pulled over a sphere with friction, compared frame by frame:
+    each frame of the kernel sweep, started from the scatter rollout's state at that frame,
+    ends where the scatter frame ends, with the same contact forces. Free rollouts agree to 1e-7
+    over the first frames only: on a GPU they part by 1.8 mm by frame 7 (float32 differences
+    amplified by friction switching between static and kinetic, RESULTS.md), which a free
+    comparison cannot tell from a wrong sweep. Under vmap (the kernel's grid) each scene equals
+    its own run."""
     model, colliders, path = _grasped_drape()
     frames = 10
-    runs = {}
-    for update in ("scatter", "kernel"):
-        config = xpbd.SolverConfig(substeps=8, color_update=update, kernel_rows=32)
-        runs[update] = val.run(model, colliders, path[0], frames, config, path=path[:frames])[1]
-    x0, x1 = np.asarray(runs["scatter"].x), np.asarray(runs["kernel"].x)
-    step = np.abs(np.diff(x0, axis=0)).max()
+    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "kernel")}
+
+    def scatter_frames(state, targets):
+        def body(s, target):
+            new, contacts = xpbd.step(model, colliders, s, target, config=configs["scatter"])
+            return new, (s, new, contacts)  # each frame's start, end and contacts
+        return jax.lax.scan(body, state, targets)[1]
+
+    state = xpbd.init_state(model, path[0])
+    starts, ends, contacts = jax.jit(scatter_frames)(state, path[:frames])
+    kernel_frame = jax.jit(jax.vmap(lambda s, t: xpbd.step(model, colliders, s, t, config=configs["kernel"])))
+    k_ends, k_contacts = kernel_frame(starts, path[:frames])
+    x0, x1 = np.asarray(ends.x), np.asarray(k_ends.x)
+    step = np.abs(np.asarray(ends.x) - np.asarray(starts.x)).max()
     assert step > 1e-3
-    np.testing.assert_allclose(x1[:3], x0[:3], atol=1e-7)
-    np.testing.assert_allclose(x1, x0, atol=1e-3 * step)
-    f0, f1 = np.asarray(runs["scatter"].contacts.force), np.asarray(runs["kernel"].contacts.force)
+    np.testing.assert_allclose(x1, x0, atol=ONE_FRAME_ATOL_M)
+    np.testing.assert_allclose(np.asarray(k_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / configs["kernel"].frame_dt)
+    f0, f1 = np.asarray(contacts.force), np.asarray(k_contacts.force)
     assert f0[-1].sum() > 0.01
     np.testing.assert_allclose(f1.sum(-1), f0.sum(-1), rtol=1e-3)
+    # Free rollouts, the first three frames.
+    free = {u: val.run(model, colliders, path[0], 3, c, path=path[:3])[1] for u, c in configs.items()}
+    np.testing.assert_allclose(np.asarray(free["kernel"].x), np.asarray(free["scatter"].x), atol=1e-7)
 
     config = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32)
     state = xpbd.init_state(model, path[0])

@@ -22,7 +22,6 @@ edges cut through the hand's rim and stretched to 2-3x their length, the grasp f
 the robot's 15 N limit in 14 of 50 training trajectories, and the cloth was pulled into the
 forearm. A real sleeve passes a hand whose loop is as long as the hand's girth; the capsule has
 that girth and no rim (RESULTS.md, "The hand").
-
 """
 
 from __future__ import annotations
