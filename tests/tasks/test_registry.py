@@ -138,13 +138,34 @@ def test_the_body_geoms_meet_at_the_arm_landmarks():
     upper, fore = body_lib.segment_directions(body_lib.ArmPose(20.0, -10.0, 10.0, 0.0))
     colliders, joints = body_lib.body_colliders(shape, upper, fore, 0.5)
     phi = lambda p: np.asarray(DISTANCES(colliders, p[None]))[0]
-    # The fingertip is on the hand box's far face; the wrist inside the forearm capsule's cap.
+    # The fingertip is the hand capsule's tip; the wrist inside the forearm capsule's cap.
     np.testing.assert_allclose(phi(joints.fingertip)[body_lib.HAND], 0.0, atol=1e-6)
     assert phi(joints.wrist)[body_lib.FOREARM] < 0 and phi(joints.elbow)[body_lib.UPPER_ARM] < 0
     assert phi(joints.shoulder)[body_lib.SHOULDERS] < 0
     for r in np.asarray(colliders.rot):
         np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-5)
         assert np.linalg.det(r) > 0
+
+
+def test_the_hand_capsule_has_the_girth_of_the_hand():
+    """The hand capsule's circumference equals the perimeter of a rounded slab of the hand's
+    breadth and thickness (ends rounded with half the thickness), measured from a densely sampled
+    outline; the capsule spans wrist to fingertip along the forearm."""
+    shapes = jax.vmap(body_lib.body_shape)(jnp.arange(120))
+    radius = np.asarray(jax.vmap(body_lib.hand_radius)(shapes))
+    for b, t, r in zip(np.asarray(shapes.hand_breadth), np.asarray(shapes.hand_thickness), radius):
+        a = np.linspace(-np.pi / 2, np.pi / 2, 2001)
+        right = np.stack([(b - t) / 2 + t / 2 * np.cos(a), t / 2 * np.sin(a)], 1)
+        outline = np.concatenate([right, -right, right[:1]])
+        perimeter = np.linalg.norm(np.diff(outline, axis=0), axis=1).sum()
+        np.testing.assert_allclose(2 * np.pi * r, perimeter, rtol=1e-5)
+    assert 0.027 < radius.min() and radius.max() < 0.038  # girths 17-24 cm
+    shape = body_lib.mean_body()
+    upper, fore = body_lib.segment_directions(body_lib.ArmPose(20.0, -10.0, 10.0, 0.0))
+    colliders, joints = body_lib.body_colliders(shape, upper, fore, 0.5)
+    size, rot = np.asarray(colliders.size[body_lib.HAND]), np.asarray(colliders.rot[body_lib.HAND])
+    np.testing.assert_allclose(rot[:, 2], np.asarray(fore), atol=1e-6)
+    np.testing.assert_allclose(2 * (size[0] + size[1]), float(shape.hand_length), rtol=1e-6)
 
 
 def test_wrong_config_type_is_rejected():

@@ -230,6 +230,7 @@ def body_colliders(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array,
     upper_pos = 0.5 * (j.shoulder + j.elbow)
     fore_pos = 0.5 * (j.elbow + j.wrist)
     hand_pos = 0.5 * (j.wrist + j.fingertip)
+    hand_r = hand_radius(shape)
     eye = jnp.eye(3)
     rot = jnp.stack([
         eye,
@@ -247,7 +248,7 @@ def body_colliders(shape: BodyShape, upper_dir: jax.Array, fore_dir: jax.Array,
         jnp.stack([shape.head_radius, zero, zero]),
         jnp.stack([shape.upper_arm_radius, 0.5 * shape.upper_arm_length, zero]),
         jnp.stack([shape.forearm_radius, 0.5 * shape.forearm_length, zero]),
-        jnp.stack([hand_radius(shape), 0.5 * shape.hand_length - hand_radius(shape), zero]),
+        jnp.stack([hand_r, 0.5 * shape.hand_length - hand_r, zero]),
     ])
     pos = jnp.stack([torso_pos, shoulders_pos, neck_pos, head_pos, upper_pos, fore_pos, hand_pos])
     colliders = Colliders(
