@@ -33,6 +33,7 @@ The script asserts nothing; it measures.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -131,9 +132,9 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
     return model, colliders, jnp.asarray(x0, jnp.float32)
 
 
-def throughput_row(n, batch, method, args, info):
+def throughput_row(n, batch, method, args, info, update="scatter"):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
-                               color_unroll=args.color_unroll, color_update=args.color_update,
+                               color_unroll=args.color_unroll, color_update=update,
                                kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
@@ -214,16 +215,19 @@ def run_throughput(args, info):
     log(header)
     for n in args.sizes:
         for batch in args.batches:
-            for method in args.methods:
+            for method, update in itertools.product(args.methods, args.color_update):
+                if method == "jacobi" and update != args.color_update[0]:
+                    continue  # the colour update is a Gauss-Seidel setting
                 if budget and n * n * batch > budget:
                     skipped.append({"size": n, "batch": batch, "method": method,
                                     "particles_x_batch": n * n * batch})
                     continue
-                row = throughput_row(n, batch, method, args, info)
+                row = throughput_row(n, batch, method, args, info, update)
                 rows.append(row)
                 emit(row)
                 frac = row.get("floor_fraction")
-                log(f"{n:>4} {row['particles']:>6} {batch:>5} {method:>12} {row['compile_s']:>9.2f} "
+                label = method if method == "jacobi" else f"gs/{update}"
+                log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>12} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
                     f"{'-' if frac is None else f'{frac:.3g}':>10}")
@@ -361,9 +365,10 @@ def main(argv=None):
                     help="unroll factor of the Gauss-Seidel colour loop (SolverConfig.color_unroll)")
     ap.add_argument("--profile", action="store_true",
                     help="trace two calls of every throughput program and add its top ops (kernel_profile.py)")
-    ap.add_argument("--color-update", choices=["scatter", "gather", "kernel"], default="scatter",
-                    help="how a colour's corrections reach the particles (SolverConfig.color_update; "
-                         "'kernel': the whole sweep as one Pallas kernel)")
+    ap.add_argument("--color-update", default="scatter",
+                    help="how a colour's corrections reach the particles (SolverConfig.color_update: scatter, "
+                         "gather, kernel (the whole sweep as one Pallas kernel), coalesced (particle-major "
+                         "under vmap)); a comma list times each in the same process")
     ap.add_argument("--kernel-rows", type=int, default=1024,
                     help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
     ap.add_argument("--kernel-warps", type=int, default=4,
@@ -388,6 +393,7 @@ def main(argv=None):
     ap.add_argument("--repeats-accuracy", type=int, default=1,
                     help="accuracy: timed runs (median), after compile; the peers used 1 here")
     args = ap.parse_args(argv)
+    args.color_update = _strs(args.color_update)
     if args.sizes is None:
         args.sizes = [32, 64] if args.accuracy else [25, 50, 100]
     info = device_info()

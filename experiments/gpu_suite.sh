@@ -28,6 +28,9 @@ has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --siz
 # The Pallas kernels' equality tests run on the GPU too (compiled by Triton there, against XLA on the
 # same GPU; pytest travels as a wheel in .whl).
 has gpu_tests && step gpu_tests 150 $PY -m pytest -q -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "kernel or fps"
+has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -p no:cacheprovider tests/sim/test_coalesced.py
+# The particle-major batched sweep against the scatter (and the kernel), each program's top ops.
+has coalesced && XLA_FLAGS=$NOCB step coalesced ${COALESCED_LIMIT:-200} $PY experiments/bench_sim.py --sizes ${COALESCED_SIZES:-25,100} --batches ${COALESCED_BATCHES:-64,1024} --methods gauss_seidel --color-update ${COALESCED_UPDATES:-scatter,coalesced} --frames 2 --max-particles 0 --profile
 # The whole Gauss-Seidel sweep as one Pallas (Triton) kernel per scene, two chunk shapes, profiled.
 has kernel && XLA_FLAGS=$NOCB step kernel 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,64,1024 --methods gauss_seidel --color-update kernel --frames 2 --max-particles 0 --profile
 has kernel_w8 && step kernel_w8 100 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update kernel --kernel-rows 2048 --kernel-warps 8 --frames 2 --max-particles 0
@@ -41,9 +44,12 @@ has models_gns && step models_gns 240 $PY experiments/bench_models.py --models g
 has gns_profile && XLA_FLAGS=$NOCB step gns_profile 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --profile
 # PointNet++ with FPS as one kernel per cloud (the fps rows time the loop and the kernel).
 has pn2_kernel && step pn2_kernel ${PN2_LIMIT:-120} $PY experiments/bench_models.py --models pointnet2 --sizes dressing,bathing --batches 1,8 --modes infer,fps,train --fps-method kernel
-has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --fps-method ${FPS_METHOD:-kernel} --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+# The GNS beside the peer with XLA's autotuner on, in float32 and bfloat16.
+has models_gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step models_gns_autotune 240 $PY experiments/bench_models.py --models gns --gns-dtype float32,bfloat16 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 # task_stats in two steps (on a GPU every trajectory is observed inside the statistics pass).
 has tasks && step tasks 220 $PY experiments/task_stats.py --tasks dressing --trajectories 50 --out "$OUT"
+has tasks_dish && step tasks_dish 150 $PY experiments/task_stats.py --tasks dish_washing --trajectories ${DISH_TRAJ:-50} --out "$OUT"
 has tasks_other && step tasks_other 220 $PY experiments/task_stats.py --tasks bathing,dish_washing,primitive_shapes --trajectories 50 --out "$OUT"
 # The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
 # instead of Triton GEMMs (the autotuner off made the GNS 2.6-3x slower than the first lease's).

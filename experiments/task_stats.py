@@ -24,7 +24,9 @@ rolls out the first ``--observe-trajectories`` scenes. Columns: `mean_cloth_poin
 (share of the contact force the labels put on observed points), `mean_label_force_n` (mean force
 label of the observed object points in contact: the paper's "mean ground-truth force", implied
 0.57 / 0.08 / 0.15 / 1.4 N for dressing / bathing / dish washing / primitive shapes),
-`mean_contact_points` (observed object points in contact per frame) and the camera size. A plot of the total contact force over time of trajectory 0 of
+`mean_contact_points` (observed object points in contact per frame), the camera size and, per
+trajectory, the mean object points after and before the crop (`object_points_per_trajectory`,
+`object_points_before_crop_per_trajectory`). A plot of the total contact force over time of trajectory 0 of
 every task goes to ``--out``.
 
     python experiments/task_stats.py                                  # paper sizes (GPU)
@@ -92,6 +94,11 @@ def table1_columns(counts, used, trajectories, sense, args) -> dict:
                                     / max(float(counts["contact_points"][used].sum()), 1.0)),
         "mean_contact_points": float(counts["contact_points"][used].mean()),
         "camera_px": [intr.width, intr.height],
+        # Per trajectory (the mean over its observed frames), to compare runs trajectory by trajectory.
+        "object_points_per_trajectory": [round(float(o[u].mean()), 1) if u.any() else None
+                                         for o, u in zip(counts["object"], used)],
+        "object_points_before_crop_per_trajectory": [round(float(o[u].mean()), 1) if u.any() else None
+                                                     for o, u in zip(counts["object_before_crop"], used)],
     }
 
 

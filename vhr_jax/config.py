@@ -73,8 +73,8 @@ class DataConfig:
       max_frames: squeeze every trajectory into at most this many frames (None: the preset's).
       spacing_scale: multiplies the cloth particle spacing (2 gives a quarter of the particles).
       substeps: solver substeps per frame (None: the task's).
-      color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather`` or
-        ``kernel`` (``xpbd.SolverConfig.color_update``; None: the task's).
+      color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather``,
+        ``kernel`` or ``coalesced`` (``xpbd.SolverConfig.color_update``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -132,8 +132,8 @@ class DataConfig:
             errors.append(f"data.max_frames must be >= 2 or none, got {self.max_frames}")
         if self.substeps is not None and self.substeps < 1:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
-        if self.color_update not in (None, "scatter", "gather", "kernel"):
-            errors.append(f"data.color_update must be scatter, gather, kernel or none, got {self.color_update!r}")
+        if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced"):
+            errors.append(f"data.color_update must be scatter, gather, kernel, coalesced or none, got {self.color_update!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:

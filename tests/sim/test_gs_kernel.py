@@ -51,7 +51,7 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
     blocks = {name: xpbd._color_blocks(cs, w) for name, cs, _, _ in xpbd._sets(model)}
     xla_lams = {name: jnp.asarray(rng.normal(size=cs.colors.shape + shape) * 1e-6, jnp.float32)
                 for name, cs, _, shape in xpbd._sets(model)}
-    want_dx, want_lams = xpbd._solve_gauss_seidel(model, x0, dx, w, xla_lams, 1.0 / H**2, blocks)
+    want_dx, want_lams = xpbd._solve_gauss_seidel(model, x0, dx, xla_lams, 1.0 / H**2, blocks)
     moved = float(jnp.abs(want_dx - dx).max())
     assert moved > 1e-3  # the sweep does real work on this state
     for chunk in (16, 1024):  # several chunks per colour; one power-of-two chunk

@@ -354,8 +354,9 @@ def test_written_out_projections_equal_autodiff_of_the_constraint_functions():
             cs = getattr(model, name)
             rows = xpbd._all_rows(cs, w)
             lam = jnp.asarray(rng.normal(0.0, 1e-6, cs.count))
-            corr, dlam = project(rows, x0, dx, w, lam, 1e6, 0.7)
-            ref_corr, ref_dlam = xpbd._project(xpbd._CONSTRAINT_FNS[name], rows, x0, dx, w, lam, 1e6, 0.7)
+            xs = xpbd._relative(rows.idx, x0, dx)
+            corr, dlam = project(rows, xs, lam, 1e6, 0.7)
+            ref_corr, ref_dlam = xpbd._project(xpbd._CONSTRAINT_FNS[name], rows, xs, lam, 1e6, 0.7)
             np.testing.assert_allclose(corr, ref_corr, rtol=1e-10, atol=1e-14)
             np.testing.assert_allclose(dlam, ref_dlam, rtol=1e-10, atol=1e-20)
 

@@ -117,7 +117,11 @@ class SolverConfig:
         colour's rows. ``"gather"``: every particle gathers its correction from the colour's
         rows through a per-frame (colours, P) table of which row slot touches it (rows of one
         colour share no particle), a dense read-add-write of dx with no scatter; under ``vmap``
-        on a GPU a scatter becomes atomics with per-scene index arrays.
+        on a GPU a scatter becomes atomics with per-scene index arrays. ``"kernel"``: the
+        sweep as one Pallas program per scene (``gs_kernel``). ``"coalesced"``: under ``vmap``
+        over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
+        arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
+        instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -142,7 +146,7 @@ class SolverConfig:
     grasp_force_limit: float | None = None
     remat_frames: bool = False
     color_unroll: int | bool = 1
-    color_update: Literal["scatter", "gather", "kernel"] = "scatter"
+    color_update: Literal["scatter", "gather", "kernel", "coalesced"] = "scatter"
     kernel_rows: int = 1024
     kernel_warps: int = 4
 
@@ -164,8 +168,8 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
-        if self.color_update not in ("scatter", "gather", "kernel"):
-            errors.append(f"color_update must be 'scatter', 'gather' or 'kernel', got {self.color_update!r}")
+        if self.color_update not in ("scatter", "gather", "kernel", "coalesced"):
+            errors.append(f"color_update must be 'scatter', 'gather', 'kernel' or 'coalesced', got {self.color_update!r}")
         if self.kernel_rows < 16 or self.kernel_rows & (self.kernel_rows - 1):
             errors.append(f"kernel_rows must be a power of two >= 16, got {self.kernel_rows}")
         if self.kernel_warps not in (1, 2, 4, 8, 16, 32):
@@ -337,8 +341,11 @@ def _relative(idx, x0, dx):
     return (xs0 - xs0[:, :1]) + (dxs - dxs[:, :1])
 
 
-def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
-    """XPBD step of scalar constraint rows at positions x0 + dx (Macklin et al. 2016).
+def _project(c_fn, rows: _Rows, xs, lam, alpha_scale, step_scale):
+    """XPBD step of scalar constraint rows at relative positions xs (Macklin et al. 2016).
+
+    Every projection takes its rows' particle positions as ``_relative`` returns them
+    (R, arity, 3), so the gather can be done in another layout (``_solve_coalesced``).
 
     Args:
       lam: (R,) the rows' accumulated multipliers. step_scale: (R,) or scalar factor on dlam.
@@ -346,7 +353,6 @@ def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     Returns the per-particle corrections (R, arity, 3) and the multiplier increments (R,).
     alpha_scale = 1 / h^2 turns compliance into alpha_tilde.
     """
-    xs = _relative(rows.idx, x0, dx)
     ws = rows.w
     c, grad_c = jax.vmap(jax.value_and_grad(c_fn))(xs, rows.rest, rows.aux)
     alpha_tilde = rows.compliance * alpha_scale
@@ -357,9 +363,9 @@ def _project(c_fn, rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     return corr, dlam
 
 
-def _project_stretch(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+def _project_stretch(rows: _Rows, xs, lam, alpha_scale, step_scale):
     """XPBD distance constraint C = |x_1 - x_0| - rest with its gradient written out."""
-    d = _relative(rows.idx, x0, dx)[:, 1]
+    d = xs[:, 1]
     length = safe.safe_norm(d)
     n = safe.safe_div(d, length[:, None])
     ws = rows.w
@@ -371,14 +377,13 @@ def _project_stretch(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     return corr, dlam
 
 
-def _project_shear(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+def _project_shear(rows: _Rows, xs, lam, alpha_scale, step_scale):
     """XPBD in-plane shear C = cos(angle(f1, f2)) - rest, f = [x1 - x0, x2 - x0] @ aux.
 
     The same constraint as `_shear_c` with the gradient written out (autodiff of the cosine
     costs about twice as much): dC/df1 = f2 / (|f1||f2|) - C f1 / |f1|^2, likewise for f2, and
     dC/dx_{m+1} = sum_j dC/df_j aux[m, j], dC/dx_0 = -(dC/dx_1 + dC/dx_2).
     """
-    xs = _relative(rows.idx, x0, dx)
     edges = xs[:, 1:]  # (R, 2, 3): x1 - x0, x2 - x0
     f = jnp.einsum("rmd,rmj->rjd", edges, rows.aux)  # (R, 2, 3): f1, f2
     f1, f2 = f[:, 0], f[:, 1]
@@ -397,14 +402,13 @@ def _project_shear(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
     return ws[..., None] * grad_c * dlam[:, None, None], dlam
 
 
-def _project_isometric_bend(rows: _Rows, x0, dx, w, lam, alpha_scale, step_scale):
+def _project_isometric_bend(rows: _Rows, xs, lam, alpha_scale, step_scale):
     """XPBD step of isometric bending hinges: the vector constraint c = sum_a K_a x_a (3,).
 
     c is linear, so grad_{x_a} c = K_a I and the update is closed-form (Bergou et al. 2006
     energy, solved as one vector XPBD constraint per hinge). lam is (R, 3).
     """
     k = rows.aux  # (R, 4)
-    xs = _relative(rows.idx, x0, dx)
     ws = rows.w
     c = jnp.einsum("ra,rad->rd", k, xs)
     alpha_tilde = rows.compliance * alpha_scale
@@ -428,7 +432,7 @@ def _sets(model: ClothModel):
     )
 
 
-def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unroll=1, slots=None):
+def _solve_gauss_seidel(model, x0, dx, lams, alpha_scale, blocks, color_unroll=1, slots=None):
     """One Gauss-Seidel sweep over the colours of each kind; lams are in colour layout (K, S, ...).
 
     With `slots` (name -> (K, P) from ``_color_slots``) the corrections are gathered per particle
@@ -438,7 +442,7 @@ def _solve_gauss_seidel(model, x0, dx, w, lams, alpha_scale, blocks, color_unrol
 
         def color_step(dx, block, project=project):
             rows, lam, slot = block
-            corr, dlam = project(rows, x0, dx, w, lam, alpha_scale, 1.0)
+            corr, dlam = project(rows, _relative(rows.idx, x0, dx), lam, alpha_scale, 1.0)
             if slot is None:
                 # Rows of one colour share no particle: the scatter has no conflicts.
                 return dx.at[rows.idx].add(corr), lam + dlam
@@ -469,7 +473,7 @@ def _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams):
         blocks[name] = _Rows(idx, rest, comp, aux, mask, w)
         lam = lams[name].T.reshape(idx.shape[:2] + (n_lam,))
         xla_lams[name] = lam[..., 0] if name != "bend" else lam
-    dx, xla_lams = _solve_gauss_seidel(model, x0, dx, None, xla_lams, alpha_scale, blocks)
+    dx, xla_lams = _solve_gauss_seidel(model, x0, dx, xla_lams, alpha_scale, blocks)
     out = {}
     for name, _, n_lam in gs_kernel.KINDS:
         lam = xla_lams[name]
@@ -498,6 +502,83 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     return sweep(packed, x0, dx, lams)
 
 
+def _coalesced_rule(model, alpha_scale, reference, axis_size, in_batched, x0, dx, lams, blocks):
+    """``_solve_coalesced`` under ``vmap``: the colour loop on particle-major (P, B, 3) arrays.
+
+    Scenes that share the cloth's constraint rows (the same ``idx``; masses, rest values and
+    multipliers may differ per scene) gather and scatter whole (B, 3) rows of contiguous floats
+    per particle, where the default batch-major (B, P, 3) layout reads 12 bytes per scene and
+    particle from B separate places. The projections see the colour's rows of all scenes as one
+    (S B, arity, 3) set. Rows with per-scene indices fall back to the plain batched sweep.
+    """
+    x0_b, dx_b, lams_b, blocks_b = in_batched
+    if any(rows.idx for rows in blocks_b.values()):
+        in_axes = jax.tree.map(lambda b: 0 if b else None, tuple(in_batched))
+        out = jax.vmap(reference, in_axes=in_axes)(x0, dx, lams, blocks)
+        return out, jax.tree.map(lambda _: True, out)
+    b = axis_size
+
+    def particle_major(a, batched):  # (B, P, 3) or (P, 3) -> (P, B, 3)
+        return jnp.moveaxis(a, 0, 1) if batched else jnp.broadcast_to(a[:, None], (a.shape[0], b) + a.shape[1:])
+
+    x0m, dxm = particle_major(x0, x0_b), particle_major(dx, dx_b)
+    new_lams = {}
+    for name, _, project, _ in _sets(model):
+        rows_b = blocks_b[name]
+        # Per-scene row data to (K, S, B, ...): the colour loop slices (S, B, ...) blocks.
+        rows = blocks[name]._replace(
+            **{f: jnp.moveaxis(getattr(blocks[name], f), 0, 2) for f in _Rows._fields if f != "idx" and getattr(rows_b, f)})
+        lam = jnp.moveaxis(lams[name], 0, 2) if lams_b[name] else lams[name]
+
+        def color_step(dxm, block, project=project, rows_b=rows_b, lam_b=lams_b[name]):
+            rows, lam = block
+            idx = rows.idx
+            s, arity = idx.shape
+
+            def flat(a, batched):  # (S, B, ...) or (S, ...) -> (S B, ...)
+                if not batched:
+                    a = jnp.broadcast_to(a[:, None], (s, b) + a.shape[1:])
+                return a.reshape((s * b,) + a.shape[2:])
+
+            g0, gd = x0m[idx], dxm[idx]  # (S, arity, B, 3): one contiguous (B, 3) row per particle
+            rel = (g0 - g0[:, :1]) + (gd - gd[:, :1])
+            xs = jnp.swapaxes(rel, 1, 2).reshape(s * b, arity, 3)
+            flat_rows = _Rows(None, *(flat(getattr(rows, f), getattr(rows_b, f)) for f in _Rows._fields[1:]))
+            corr, dlam = project(flat_rows, xs, flat(lam, lam_b), alpha_scale, 1.0)
+            corr = jnp.swapaxes(corr.reshape(s, b, arity, 3), 1, 2)
+            # Rows of one colour share no particle: the scatter has no conflicts.
+            return dxm.at[idx].add(corr), (flat(lam, lam_b) + dlam).reshape((s, b) + dlam.shape[1:])
+
+        dxm, lam = jax.lax.scan(color_step, dxm, (rows, lam))
+        new_lams[name] = jnp.moveaxis(lam, 2, 0)  # (K, S, B, ...) -> (B, K, S, ...)
+    out = (jnp.moveaxis(dxm, 1, 0), new_lams)
+    return out, jax.tree.map(lambda _: True, out)
+
+
+def _solve_coalesced(model, x0, dx, lams, alpha_scale, blocks):
+    """The Gauss-Seidel sweep, batched over scenes in a particle-major layout (``color_update="coalesced"``).
+
+    One scene: the scatter sweep itself. Under ``vmap``: ``_coalesced_rule``. Its backward pass
+    is the scatter sweep's (``jax.custom_vjp``; the same function, so the same gradient).
+    """
+
+    def reference(x0, dx, lams, blocks):
+        return _solve_gauss_seidel(model, x0, dx, lams, alpha_scale, blocks)
+
+    batched = jax.custom_batching.custom_vmap(reference)
+    batched.def_vmap(functools.partial(_coalesced_rule, model, alpha_scale, reference))
+    sweep = jax.custom_vjp(batched)
+
+    def fwd(x0, dx, lams, blocks):
+        return batched(x0, dx, lams, blocks), (x0, dx, lams, blocks)
+
+    def bwd(res, ct):
+        return jax.vjp(reference, *res)[1](ct)
+
+    sweep.defvjp(fwd, bwd)
+    return sweep(x0, dx, lams, blocks)
+
+
 def _constraint_counts(model: ClothModel) -> jax.Array:
     counts = jnp.zeros(model.particle_count, jnp.float32)
     for _, cs, _, _ in _sets(model):
@@ -511,7 +592,8 @@ def _solve_jacobi(model, x0, dx, w, lams, alpha_scale, relaxation, counts):
     new_lams = {}
     for name, cs, project, _ in _sets(model):
         scale = relaxation / jnp.maximum(jnp.max(counts[cs.idx], axis=1), 1.0)
-        corr, dlam = project(_all_rows(cs, w), x0, dx, w, lams[name], alpha_scale, scale)
+        rows = _all_rows(cs, w)
+        corr, dlam = project(rows, _relative(rows.idx, x0, dx), lams[name], alpha_scale, scale)
         total = total.at[cs.idx].add(corr)
         new_lams[name] = lams[name] + dlam
     return dx + total, new_lams
@@ -696,9 +778,11 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             with jax.named_scope("cloth_constraints"):
                 if config.color_update == "kernel" and config.method == "gauss_seidel":
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams)
+                elif config.color_update == "coalesced" and config.method == "gauss_seidel":
+                    dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks)
                 elif config.method == "gauss_seidel":
                     dx, lams = _solve_gauss_seidel(
-                        model, x, dx, w, lams, alpha_scale, blocks, config.color_unroll, slots
+                        model, x, dx, lams, alpha_scale, blocks, config.color_unroll, slots
                     )
                 else:
                     dx, lams = _solve_jacobi(
