@@ -53,6 +53,7 @@ has tasks_dish && step tasks_dish 150 $PY experiments/task_stats.py --tasks dish
 has tasks_other && step tasks_other 220 $PY experiments/task_stats.py --tasks bathing,dish_washing,primitive_shapes --trajectories 50 --out "$OUT"
 # The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
 # instead of Triton GEMMs (the autotuner off made the GNS 2.6-3x slower than the first lease's).
+has train_coalesced && step train_coalesced ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=coalesced
 has train_kernel && step train_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel
 # Each in float32 and bfloat16 (GNSConfig.dtype), the float32 rows the baseline of the same process.
 has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 180 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16

@@ -10,7 +10,8 @@ asks for >= 0.8), `contact_frame_fraction` (mean share of frames in contact),
 `mean_contact_force_n` (mean normal force per contact particle and frame), then the particle
 count, substeps, blow-ups (with the indices of the scenes, to reproduce them), the robot's force
 limit (`grasp_force_limit_n`; dressing) with the scenes it stopped (`force_stops`,
-`force_stop_scenes`, `mean_valid_frames`) and the grasp force (`max_grasp_force_n`, the largest
+`force_stop_scenes`, `mean_valid_frames`), the frames lost to a full self-collision list
+(`overflow_frames`, in trajectories neither stopped nor blown up) and the grasp force (`max_grasp_force_n`, the largest
 over all trajectories, `median_max_grasp_force_n`, the median of each trajectory's largest), the deepest
 penetration, the cloth's edge stretch L / L0 - 1 (`max_edge_stretch`, the largest over all
 frames; `mean_edge_stretch`, the mean over frames and trajectories of the mean stretch of the
@@ -172,6 +173,9 @@ def run_task(task, args):
         "force_stop_scenes": stops.tolist(),
         "force_stop_frames": summary.stop_frame[stops].tolist(),
         "mean_valid_frames": float(frames.mean()),
+        # Frames the solver flagged invalid in trajectories it neither stopped nor saw blow up:
+        # a self-collision neighbour or pair list past its capacity in that frame.
+        "overflow_frames": int(np.where(summary.stopped | summary.blown_up, 0, frame_count - frames).sum()),
         "max_grasp_force_n": float(summary.grasp_force_max.max()),
         "median_max_grasp_force_n": float(np.median(summary.grasp_force_max)),
         "stretch_over_1_scenes": np.flatnonzero(summary.stretch_max > 1.0).tolist(),
@@ -291,6 +295,9 @@ def main(argv=None) -> int:
         row, force, dt = run_task(task, args)
         if args.observe_trajectories > 0 and not observe_in_pass(args):
             row.update(observe_task(task, args))
+        if row["overflow_frames"]:
+            print(f"warning: {row['task']}: {row['overflow_frames']} simulated frames overflowed a "
+                  "self-collision list (SolverConfig.neighbor_capacity / pair_capacity)", file=sys.stderr)
         if row.get("observe_overflow_frames"):
             print(f"warning: {row['task']}: {row['observe_overflow_frames']} observed frames exceeded a "
                   "capacity of the observation settings", file=sys.stderr)
