@@ -1,6 +1,15 @@
-"""Gradient-safe norms, divisions and square roots (finite values and gradients at zero)."""
+"""Gradient-safe norms, divisions and square roots (finite values and gradients at zero), and
+the matmul precision of geometry."""
 
+import jax
 import jax.numpy as jnp
+
+#: Precision of every dot, einsum and matmul of the simulator's, the camera's and the scenes'
+#: geometry. By default XLA computes a float32 dot on a recent NVIDIA GPU with TF32 (a 10-bit
+#: mantissa, relative error about 5e-4: 0.4 mm on a coordinate of 0.8 m, more than the
+#: micrometre corrections contact forces come from); the CPU computes full float32 either way.
+#: The learned models keep the default.
+EXACT = jax.lax.Precision.HIGHEST
 
 #: Squared-length floor below which a vector counts as zero [m^2]; far below any physical length.
 TINY_SQ = 1e-20

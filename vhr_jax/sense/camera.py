@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vhr_jax.safe import safe_div, safe_normalize
+from vhr_jax.safe import EXACT, safe_div, safe_normalize
 
 #: Intel RealSense D435i colour stream at 640 x 480 (the stream depth is aligned to for colour
 #: segmentation): fx, fy, cx, cy [px] typical of factory calibrations; this 4:3 mode of the
@@ -286,18 +286,18 @@ def world_rays(intrinsics: Intrinsics, pose: CameraPose) -> tuple[jax.Array, jax
     """
     rays = camera_rays(intrinsics).reshape(-1, 3)
     length = np.linalg.norm(rays, axis=-1)
-    directions = jnp.einsum("ij,nj->ni", pose.rotation, rays / length[:, None])
+    directions = jnp.einsum("ij,nj->ni", pose.rotation, rays / length[:, None], precision=EXACT)
     return directions, jnp.asarray(1.0 / length)
 
 
 def to_camera(pose: CameraPose, points: jax.Array) -> jax.Array:
     """(..., 3) world points -> camera frame [m]."""
-    return jnp.einsum("...j,jk->...k", points - pose.position, pose.rotation)
+    return jnp.einsum("...j,jk->...k", points - pose.position, pose.rotation, precision=EXACT)
 
 
 def to_world(pose: CameraPose, points: jax.Array) -> jax.Array:
     """(..., 3) camera-frame points -> world [m]."""
-    return jnp.einsum("ij,...j->...i", pose.rotation, points) + pose.position
+    return jnp.einsum("ij,...j->...i", pose.rotation, points, precision=EXACT) + pose.position
 
 
 def project(intrinsics: Intrinsics, pose: CameraPose, points: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vhr_jax.safe import safe_div, safe_normalize, safe_sqrt
+from vhr_jax.safe import EXACT, safe_div, safe_normalize, safe_sqrt
 from vhr_jax.sense import camera as camera_lib
 from vhr_jax.sense.camera import CameraConfig, CameraPose
 from vhr_jax.sense.observation import PointKind
@@ -144,10 +144,10 @@ def _entry_quadric(o, d, radius):
     discriminant r^2 - |o + t_c d|^2 has no cancellation between metre-sized terms (float32 keeps
     hits to ~1e-7 m instead of ~1e-5 m at a metre's range).
     """
-    a = jnp.dot(d, d)
-    t_c = safe_div(-jnp.dot(o, d), a)
+    a = jnp.dot(d, d, precision=EXACT)
+    t_c = safe_div(-jnp.dot(o, d, precision=EXACT), a)
     closest = o + t_c * d
-    disc = radius * radius - jnp.dot(closest, closest)
+    disc = radius * radius - jnp.dot(closest, closest, precision=EXACT)
     t = t_c - safe_sqrt(safe_div(disc, a))
     return jnp.where((disc >= 0) & (a > _PARALLEL_TOL) & (t >= 0), t, jnp.inf)
 
@@ -236,14 +236,14 @@ def ray_triangle(o, d, tri):
     v0, v1, v2 = tri[0], tri[1], tri[2]
     e1, e2 = v1 - v0, v2 - v0
     p = jnp.cross(d, e2)
-    det = jnp.dot(e1, p)
+    det = jnp.dot(e1, p, precision=EXACT)
     ok = jnp.abs(det) > _PARALLEL_TOL * _PARALLEL_TOL
     inv = safe_div(1.0, jnp.where(ok, det, 1.0))
     s = o - v0
-    a = jnp.dot(s, p) * inv
+    a = jnp.dot(s, p, precision=EXACT) * inv
     q = jnp.cross(s, e1)
-    b = jnp.dot(d, q) * inv
-    t = jnp.dot(e2, q) * inv
+    b = jnp.dot(d, q, precision=EXACT) * inv
+    t = jnp.dot(e2, q, precision=EXACT) * inv
     hit = ok & (a >= 0) & (b >= 0) & (a + b <= 1) & (t >= 0)
     return jnp.where(hit, t, jnp.inf), safe_normalize(jnp.cross(e1, e2))
 
@@ -286,8 +286,8 @@ def cast_rays(colliders: Colliders, origin, directions, meshes: MeshTriangles | 
     geom_type = np.asarray(colliders.geom_type)
     if len(geom_type) == 0:
         return jnp.full((q,), jnp.inf), jnp.full((q,), -1, jnp.int32), jnp.zeros((q, 3))
-    o_local = jnp.einsum("gji,gj->gi", colliders.rot, origin - colliders.pos)  # (G, 3)
-    d_local = jnp.einsum("gji,qj->qgi", colliders.rot, directions)  # (Q, G, 3)
+    o_local = jnp.einsum("gji,gj->gi", colliders.rot, origin - colliders.pos, precision=EXACT)  # (G, 3)
+    d_local = jnp.einsum("gji,qj->qgi", colliders.rot, directions, precision=EXACT)  # (Q, G, 3)
     ts, normals, order = [], [], []
     for type_value in np.unique(geom_type):
         idx = np.flatnonzero(geom_type == type_value)
@@ -324,7 +324,7 @@ def cast_rays(colliders: Colliders, origin, directions, meshes: MeshTriangles | 
     geom = jnp.argmin(t, axis=1)
     t_min = jnp.take_along_axis(t, geom[:, None], axis=1)[:, 0]
     n_hit = jnp.take_along_axis(n_local, geom[:, None, None], axis=1)[:, 0]
-    normal = jnp.einsum("qij,qj->qi", colliders.rot[geom], n_hit)
+    normal = jnp.einsum("qij,qj->qi", colliders.rot[geom], n_hit, precision=EXACT)
     hit = jnp.isfinite(t_min)
     return t_min, jnp.where(hit, geom, -1).astype(jnp.int32), normal
 

@@ -241,12 +241,12 @@ def dihedral_angle(xi, xj, xk, xl):
 
     0 for a flat pair; atan2 keeps it smooth through 0 and +-pi where acos is not.
     """
-    from vhr_jax.safe import safe_atan2, safe_normalize
+    from vhr_jax.safe import EXACT, safe_atan2, safe_normalize
 
     e = safe_normalize(xj - xi)
     n1 = jnp.cross(xj - xi, xk - xi)
     n2 = jnp.cross(xi - xj, xl - xj)
-    return safe_atan2(jnp.dot(jnp.cross(n1, n2), e), jnp.dot(n1, n2))
+    return safe_atan2(jnp.dot(jnp.cross(n1, n2), e, precision=EXACT), jnp.dot(n1, n2, precision=EXACT))
 
 
 def _triangle_frame_inverse(x0, x1, x2):

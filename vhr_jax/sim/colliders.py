@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from flax import struct
 
-from vhr_jax.safe import safe_div, safe_norm, safe_normalize, safe_sqrt
+from vhr_jax.safe import EXACT, safe_div, safe_norm, safe_normalize, safe_sqrt
 
 
 class GeomType(enum.IntEnum):
@@ -188,7 +188,7 @@ def _primitive(raw: RawKernel) -> Kernel:
         x, size = primals
         dx, dsize = tangents
         (phi, normal, dphi_dsize), (_, dnormal, _) = jax.jvp(raw, (x, size), (dx, dsize))
-        dphi = jnp.dot(normal, dx) + jnp.dot(dphi_dsize, dsize)
+        dphi = jnp.dot(normal, dx, precision=EXACT) + jnp.dot(dphi_dsize, dsize, precision=EXACT)
         return (phi, normal), (dphi, dnormal)
 
     kernel.__name__ = raw.__name__.removeprefix("_raw_") + "_sdf"
@@ -273,7 +273,7 @@ def _raw_cylinder(x, size):
     normal = jnp.where(outside, normal_out, normal_in)
     # The side moves along the radial direction with the radius, the caps along +-z with h.
     dphi_dsize = jnp.stack(
-        [-jnp.dot(normal, radial), -jnp.dot(normal, axial), jnp.zeros_like(phi)]
+        [-jnp.dot(normal, radial, precision=EXACT), -jnp.dot(normal, axial, precision=EXACT), jnp.zeros_like(phi)]
     )
     return phi, normal, dphi_dsize
 
@@ -401,7 +401,7 @@ def _raw_ellipsoid(x, size):
     closest = semi_axes * u
     normal = safe_normalize(u / semi_axes, fallback=_unit(_Z, x))
     # x - closest is parallel to the normal (Lagrange condition), so this is the signed distance.
-    phi = jnp.dot(x - closest, normal)
+    phi = jnp.dot(x - closest, normal, precision=EXACT)
     # Shape derivative: the surface point a * u moves by u_i per unit a_i; phi drops by its
     # normal component.
     dphi_dsize = -normal * u
@@ -459,12 +459,12 @@ def mesh_sdf(
     weights = jnp.stack([1.0 - frac, frac], axis=-1)  # (3, 2): per axis, lower / upper node
     dweights = jnp.array([-1.0, 1.0], x.dtype)
     wx, wy, wz = weights
-    value = jnp.einsum("abc,a,b,c->", corners, wx, wy, wz)
+    value = jnp.einsum("abc,a,b,c->", corners, wx, wy, wz, precision=EXACT)
     dvalue_dcoord = jnp.stack(
         [
-            jnp.einsum("abc,a,b,c->", corners, dweights, wy, wz),
-            jnp.einsum("abc,a,b,c->", corners, wx, dweights, wz),
-            jnp.einsum("abc,a,b,c->", corners, wx, wy, dweights),
+            jnp.einsum("abc,a,b,c->", corners, dweights, wy, wz, precision=EXACT),
+            jnp.einsum("abc,a,b,c->", corners, wx, dweights, wz, precision=EXACT),
+            jnp.einsum("abc,a,b,c->", corners, wx, wy, dweights, precision=EXACT),
         ]
     )
     inside_axis = (grid_coord >= 0) & (grid_coord <= last_node)
@@ -574,7 +574,7 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
     if len(geom_type) == 0:
         return jnp.zeros((0,), x.dtype), jnp.zeros((0, 3), x.dtype)
     # x_local = rot^T (x - pos), per geom.
-    x_local = jnp.einsum("gji,gj->gi", colliders.rot, x - colliders.pos)
+    x_local = jnp.einsum("gji,gj->gi", colliders.rot, x - colliders.pos, precision=EXACT)
     phis, normals, order = [], [], []
     for type_value in np.unique(geom_type):
         idx = np.flatnonzero(geom_type == type_value)
@@ -598,7 +598,7 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
     inverse = np.argsort(np.concatenate(order))
     phi = jnp.concatenate(phis)[inverse]
     normal_local = jnp.concatenate(normals)[inverse]
-    return phi, jnp.einsum("gij,gj->gi", colliders.rot, normal_local)
+    return phi, jnp.einsum("gij,gj->gi", colliders.rot, normal_local, precision=EXACT)
 
 
 def closest_geom(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

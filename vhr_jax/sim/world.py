@@ -26,7 +26,7 @@ import trimesh
 from flax import struct
 from mujoco import mjx
 
-from vhr_jax.safe import safe_normalize
+from vhr_jax.safe import EXACT, safe_normalize
 from vhr_jax.sim.colliders import (
     DEFAULT_GRID_RESOLUTION,
     Colliders,
@@ -393,11 +393,11 @@ def _static_geom_poses(model: mjx.Model) -> tuple[jax.Array, jax.Array]:
     for level in range(1, int(depth.max(initial=0)) + 1):
         ids = np.nonzero(depth == level)[0]
         p = parent[ids]
-        offset = jnp.einsum("nij,nj->ni", _quat_to_mat(xquat[p]), model.body_pos[ids])
+        offset = jnp.einsum("nij,nj->ni", _quat_to_mat(xquat[p]), model.body_pos[ids], precision=EXACT)
         xpos = xpos.at[ids].set(xpos[p] + offset)
         xquat = xquat.at[ids].set(safe_normalize(_quat_mul(xquat[p], body_quat[ids])))
     body = np.asarray(model.geom_bodyid)
-    pos = xpos[body] + jnp.einsum("nij,nj->ni", _quat_to_mat(xquat[body]), model.geom_pos)
+    pos = xpos[body] + jnp.einsum("nij,nj->ni", _quat_to_mat(xquat[body]), model.geom_pos, precision=EXACT)
     rot = _quat_to_mat(safe_normalize(_quat_mul(xquat[body], model.geom_quat)))
     return pos, rot
 

@@ -60,6 +60,7 @@ import numpy as np
 from flax import struct
 
 from vhr_jax import safe
+from vhr_jax.safe import EXACT
 from vhr_jax.sim import colliders as colliders_lib
 from vhr_jax.sim import gs_kernel
 from vhr_jax.sim import neighbors as neighbors_lib
@@ -274,9 +275,9 @@ def _stretch_c(xs, rest, aux):
 
 def _shear_c(xs, rest, aux):
     deformed = jnp.stack([xs[1] - xs[0], xs[2] - xs[0]], axis=1)  # (3, 2)
-    f = deformed @ aux  # deformation gradient (3, 2), columns f1, f2
+    f = jnp.matmul(deformed, aux, precision=EXACT)  # deformation gradient (3, 2), columns f1, f2
     f1, f2 = f[:, 0], f[:, 1]
-    return safe.safe_div(jnp.dot(f1, f2), safe.safe_norm(f1) * safe.safe_norm(f2)) - rest
+    return safe.safe_div(jnp.dot(f1, f2, precision=EXACT), safe.safe_norm(f1) * safe.safe_norm(f2)) - rest
 
 
 def _bend_c(xs, rest, aux):
@@ -385,14 +386,14 @@ def _project_shear(rows: _Rows, xs, lam, alpha_scale, step_scale):
     dC/dx_{m+1} = sum_j dC/df_j aux[m, j], dC/dx_0 = -(dC/dx_1 + dC/dx_2).
     """
     edges = xs[:, 1:]  # (R, 2, 3): x1 - x0, x2 - x0
-    f = jnp.einsum("rmd,rmj->rjd", edges, rows.aux)  # (R, 2, 3): f1, f2
+    f = jnp.einsum("rmd,rmj->rjd", edges, rows.aux, precision=EXACT)  # (R, 2, 3): f1, f2
     f1, f2 = f[:, 0], f[:, 1]
     n1, n2 = safe.safe_norm(f1), safe.safe_norm(f2)
     inv12 = safe.safe_div(1.0, n1 * n2)
     cos = jnp.sum(f1 * f2, axis=-1) * inv12
     g1 = f2 * inv12[:, None] - f1 * safe.safe_div(cos, n1 * n1)[:, None]
     g2 = f1 * inv12[:, None] - f2 * safe.safe_div(cos, n2 * n2)[:, None]
-    g_edges = jnp.einsum("rmj,rjd->rmd", rows.aux, jnp.stack([g1, g2], axis=1))  # (R, 2, 3)
+    g_edges = jnp.einsum("rmj,rjd->rmd", rows.aux, jnp.stack([g1, g2], axis=1), precision=EXACT)  # (R, 2, 3)
     grad_c = jnp.concatenate([-jnp.sum(g_edges, axis=1, keepdims=True), g_edges], axis=1)
     ws = rows.w
     alpha_tilde = rows.compliance * alpha_scale
@@ -410,7 +411,7 @@ def _project_isometric_bend(rows: _Rows, xs, lam, alpha_scale, step_scale):
     """
     k = rows.aux  # (R, 4)
     ws = rows.w
-    c = jnp.einsum("ra,rad->rd", k, xs)
+    c = jnp.einsum("ra,rad->rd", k, xs, precision=EXACT)
     alpha_tilde = rows.compliance * alpha_scale
     denom = jnp.sum(ws * k * k, axis=-1) + alpha_tilde
     dlam = safe.safe_div(-c - alpha_tilde[:, None] * lam, denom[:, None])

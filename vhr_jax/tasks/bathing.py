@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vhr_jax import safe
+from vhr_jax.safe import EXACT
 from vhr_jax.sim import xpbd
 from vhr_jax.sim.cloth import ClothModel, make_cloth
 from vhr_jax.tasks import body as body_lib
@@ -138,7 +139,7 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
     # Surface points are found from this far beyond the skin: above any vertical perturbation.
     margin = level + config.trajectory.perturbation_m + config.wipe.approach_m
 
-    square_up = lambda d: safe.safe_normalize(up - jnp.dot(up, d) * d)
+    square_up = lambda d: safe.safe_normalize(up - jnp.dot(up, d, precision=EXACT) * d)
     fore_up, upper_up = square_up(fore), square_up(upper)
     hand_up = fore_up  # the hand capsule continues the forearm
     hand_r = body_lib.hand_radius(shape)
@@ -181,7 +182,7 @@ def make(key: jax.Array, split: Split, config: BathingConfig) -> Scene:
     for joint in range(1, 4):
         blend = jnp.clip((arc - cum[joint]) / (2 * config.joint_blend_m) + 0.5, 0.0, 1.0)[:, None]
         weight = (1 - blend) * weight + blend * jax.nn.one_hot(joint, 4)
-    path = jnp.einsum("tk,ktd->td", weight, on_segment)
+    path = jnp.einsum("tk,ktd->td", weight, on_segment, precision=EXACT)
     descent = waypoints[0] + jnp.clip(arc / approach, 0.0, 1.0)[:, None] * (first - waypoints[0])
     path = jnp.where(wiping[:, None], path, descent)
     path = traj.smooth(path, frames, config.smooth_frames)

@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from vhr_jax import safe
+from vhr_jax.safe import EXACT
 from vhr_jax.sim.colliders import Colliders, GeomType
 
 #: Seed of the body variant table (each variant's key is fold_in(PRNGKey(BODY_SEED), index)).
@@ -164,7 +165,7 @@ def _direction(yaw, pitch):
 def _frame_from_axes(x_axis, z_axis):
     """(3, 3) rotation with local x close to `x_axis` and local z exactly `z_axis` (columns)."""
     z = safe.safe_normalize(z_axis)
-    x = safe.safe_normalize(x_axis - jnp.dot(x_axis, z) * z)
+    x = safe.safe_normalize(x_axis - jnp.dot(x_axis, z, precision=EXACT) * z)
     y = jnp.cross(z, x)
     return jnp.stack([x, y, z], axis=-1)
 

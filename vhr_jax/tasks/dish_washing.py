@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vhr_jax import safe
+from vhr_jax.safe import EXACT
 from vhr_jax.sim import xpbd
 from vhr_jax.sim.colliders import Colliders, GeomType, MeshGrids
 from vhr_jax.tasks import garments
@@ -103,8 +104,8 @@ def _rotation(yaw, tilt_axis_angle, tilt):
     r_yaw = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     k = jnp.array([jnp.cos(tilt_axis_angle), jnp.sin(tilt_axis_angle), 0.0])
     kx = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    r_tilt = jnp.eye(3) + jnp.sin(tilt) * kx + (1 - jnp.cos(tilt)) * (kx @ kx)  # Rodrigues
-    return r_tilt @ r_yaw
+    r_tilt = jnp.eye(3) + jnp.sin(tilt) * kx + (1 - jnp.cos(tilt)) * jnp.matmul(kx, kx, precision=EXACT)  # Rodrigues
+    return jnp.matmul(r_tilt, r_yaw, precision=EXACT)
 
 
 def sample_scale(key: jax.Array, split: Split, config: DishWashingConfig) -> jax.Array:
@@ -148,7 +149,7 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
         slope = jnp.interp(r / scale, r_curve, slope_curve)
         normal = safe.safe_normalize(jnp.concatenate([-slope * radial, jnp.ones(1)]))
         local = jnp.concatenate([radial * r, z[None]]) + height * normal
-        return pos + rot @ local
+        return pos + jnp.matmul(rot, local, precision=EXACT)
 
     k_r, k_theta = jax.random.split(k_points)
     r = config.wipe_radius_fraction * edge * scale * jnp.sqrt(jax.random.uniform(k_r, (config.wipe_points,)))
@@ -166,9 +167,9 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
     wiping = traj.arc_fraction(frames, t_cfg.max_frames) * total > jnp.linalg.norm(waypoints[1] - waypoints[0])
 
     def follow(g, wipe):
-        local = rot.T @ (g - pos)
+        local = jnp.matmul(rot.T, g - pos, precision=EXACT)
         pressed = on_surface(local[:2], level)
-        above = jnp.dot(g - pressed, up) > 0
+        above = jnp.dot(g - pressed, up, precision=EXACT) > 0
         return jnp.where(wipe | ~above, pressed, g)
 
     def lift(g):
@@ -176,7 +177,7 @@ def make(key: jax.Array, split: Split, config: DishWashingConfig) -> Scene:
         surface (vertically, plate-local). The grasp patch is flat: on a steep, thin well its
         outer particles would reach through the wall, and ``keep_clear`` would then push them
         out on the underside, pinning the cloth across the plate."""
-        local = (g[None] + cloth.grasp.offset - pos) @ rot  # rows of rot.T @ (p - pos)
+        local = jnp.matmul(g[None] + cloth.grasp.offset - pos, rot, precision=EXACT)  # rows of rot.T @ (p - pos)
         r = jnp.minimum(safe.safe_norm(local[:, :2]), edge * scale)
         top = jnp.interp(r / scale, r_curve, z_curve) * scale
         deficit = jnp.max(jnp.where(cloth.grasp.mask, level - (local[:, 2] - top), -jnp.inf))

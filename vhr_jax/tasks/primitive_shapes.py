@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vhr_jax.safe import EXACT
 from vhr_jax.sim import xpbd
 from vhr_jax.sim.cloth import ClothModel, make_cloth
 from vhr_jax.sim.colliders import Colliders, GeomType
@@ -139,7 +140,7 @@ def _random_rotation(key):
 def _half_extents(kind, size, rot):
     """(3,) world axis-aligned half extents of a sphere / box / cylinder of MuJoCo `size`."""
     sphere = jnp.full(3, size[0])
-    box = jnp.abs(rot) @ size
+    box = jnp.matmul(jnp.abs(rot), size, precision=EXACT)
     axis = rot[:, 2]
     radial = size[0] * jnp.sqrt(jnp.clip(1.0 - axis**2, 0.0, 1.0))
     cylinder = radial + size[1] * jnp.abs(axis)
