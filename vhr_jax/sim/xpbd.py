@@ -488,19 +488,18 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     def reference(packed, x0, dx, lams):
         return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)
 
-    @jax.custom_vjp
-    def sweep(packed, x0, dx, lams):
+    def kernel(packed, x0, dx, lams):
         return gs_kernel.sweep(packed, colors, x0, dx, lams, alpha_scale,
                                chunk=config.kernel_rows, num_warps=config.kernel_warps)
 
-    def fwd(packed, x0, dx, lams):
-        return sweep(packed, x0, dx, lams), (packed, x0, dx, lams)
+    return _with_backward_of(reference, kernel)(packed, x0, dx, lams)
 
-    def bwd(res, ct):
-        return jax.vjp(reference, *res)[1](ct)
 
-    sweep.defvjp(fwd, bwd)
-    return sweep(packed, x0, dx, lams)
+def _with_backward_of(reference, fast):
+    """`fast`, another form of the function `reference`, with `reference`'s VJP as its backward pass."""
+    wrapped = jax.custom_vjp(fast)
+    wrapped.defvjp(lambda *args: (fast(*args), args), lambda res, ct: jax.vjp(reference, *res)[1](ct))
+    return wrapped
 
 
 def _coalesced_rule(model, alpha_scale, reference, axis_size, in_batched, x0, dx, lams, blocks):
@@ -568,16 +567,7 @@ def _solve_coalesced(model, x0, dx, lams, alpha_scale, blocks):
 
     batched = jax.custom_batching.custom_vmap(reference)
     batched.def_vmap(functools.partial(_coalesced_rule, model, alpha_scale, reference))
-    sweep = jax.custom_vjp(batched)
-
-    def fwd(x0, dx, lams, blocks):
-        return batched(x0, dx, lams, blocks), (x0, dx, lams, blocks)
-
-    def bwd(res, ct):
-        return jax.vjp(reference, *res)[1](ct)
-
-    sweep.defvjp(fwd, bwd)
-    return sweep(x0, dx, lams, blocks)
+    return _with_backward_of(reference, batched)(x0, dx, lams, blocks)
 
 
 def _constraint_counts(model: ClothModel) -> jax.Array:
