@@ -306,3 +306,26 @@ def test_paper_spec_sizes():
     paper = splits.paper_spec(Task.BATHING, Split.TEST)
     assert paper.task_config == tasks.default_config(Task.BATHING)
     assert paper.sense.capacity == splits.SenseConfig().capacity
+
+
+def test_observing_a_few_frames_at_a_time_changes_nothing(spec):
+    """``observe_batch`` bounds the renderings alive at once (all 160 frames of 10 dressing
+    scenes asked an H100 for 138 GiB); in groups with a remainder the frames are the same (to
+    float32 rounding), and the set's name (its content hash) does not depend on it."""
+    k = len(spec.frames)
+    at_once = 3 if k % 3 else 4
+    assert 1 < at_once < k and k % at_once
+    assert splits.spec_hash(dataclasses.replace(spec, observe_batch=at_once)) == splits.spec_hash(spec)
+    config = spec.task_config
+    scene = tasks.make_scene(tasks.scene_keys(spec.task, spec.split, 1, spec.seed)[0], spec.task, spec.split, config)
+    _, rollout = scene_lib.simulate(scene, config=config.solver_config)
+    view = scene_view.view_scene(spec.sense, scene, scene_view.task_meshes(spec.task, scene))
+    observe = jax.jit(lambda rollout, n: scene_view.observe_rollout(
+        spec.sense, scene, view, rollout, spec.frames, spec.labels, frames_at_once=n), static_argnums=1)
+    whole, grouped = jax.device_get(observe(rollout, None)), jax.device_get(observe(rollout, at_once))
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(grouped)):
+        assert a.shape == b.shape and a.shape[0] == k
+        if np.issubdtype(a.dtype, np.floating):  # other vector widths: float32 rounding apart
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(b, a)

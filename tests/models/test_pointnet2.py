@@ -251,3 +251,44 @@ def test_overfits_a_small_batch():
     model = pointnet2.make_pointnet2(small_pointnet2(Target.FORCE))
     first, last = overfit(model, Target.FORCE, obs, force, steps=300)
     assert last < first / 100, (first, last)
+
+
+def test_fps_kernel_inside_the_training_loss_equals_the_loop(tmp_path):
+    """The training loss scores frames inside ``jax.shard_map``, where a Pallas kernel must pass
+    the varying-axes check (it did not: the kernel run failed on the GPU). Loss and gradients with
+    the kernel FPS equal those with the loop FPS, on one device and on the 8 of the CPU test mesh
+    when there are (XLA_FLAGS=--xla_force_host_platform_device_count=8)."""
+    import dataclasses
+
+    from vhr_jax import cli
+    from vhr_jax import config as config_lib
+    from vhr_jax import train as train_lib
+    from vhr_jax.data import frames as frames_lib
+
+    base = cli.apply_overrides(config_lib.preset("smoke", "bathing"), [
+        "model.family=pointnet2", "data.envs=8", "data.buffer_frames=64", "data.min_buffer_frames=8", "train.batch_size=8",
+        f"data.eval_dir={tmp_path}"])
+    trainers = {}
+    for method in ("loop", "kernel"):
+        model = dataclasses.replace(base.model, pointnet2=small_pointnet2(fps_method=method))
+        trainers[method] = train_lib.Trainer(dataclasses.replace(base, model=model),
+                                             devices=8 if len(jax.devices()) >= 8 else 1)
+    capacity = trainers["loop"].stream.capacity
+    rng = np.random.default_rng(7)
+    observations, forces = [], []
+    for _ in range(8):
+        pts, kind = random_cloud(rng, n_cloth=40, n_object=30)
+        observations.append(padded_observation(pts, kind, capacity))
+        forces.append(np.pad(random_force(rng, pts, kind), (0, capacity - len(pts))))
+    count = len(observations)
+    frames = frames_lib.Frames(obs=stack(observations), force=jnp.asarray(np.stack(forces), jnp.float32),
+                               valid=jnp.ones(count, bool), trajectory=jnp.arange(count, dtype=jnp.int32),
+                               frame=jnp.zeros(count, jnp.int32), task=jnp.zeros(count, jnp.int32))
+    params = trainers["loop"].model.init(jax.random.PRNGKey(0), trainers["loop"].example)
+    key = jax.random.PRNGKey(1)
+    out = {m: jax.jit(jax.value_and_grad(t.loss))(params, frames, key) for m, t in trainers.items()}
+    (loss_loop, grad_loop), (loss_kernel, grad_kernel) = out["loop"], out["kernel"]
+    assert np.isfinite(float(loss_loop)) and float(loss_loop) > 0
+    np.testing.assert_allclose(float(loss_kernel), float(loss_loop), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(grad_kernel), jax.tree.leaves(grad_loop)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)

@@ -94,6 +94,9 @@ TMP_PREFIX = ".tmp-"
 PAPER_FRAME_STRIDE = 10
 #: Scenes per vmapped call of the paper presets (B x T x P positions live at once).
 PAPER_BATCH = 8
+#: Frames of each scene observed at once (``EvalSetSpec.observe_batch``). All 160 frames of a
+#: dressing trajectory at stride 5 at once, for 10 scenes, asked an H100 for 138 GiB.
+OBSERVE_BATCH = 16
 #: The smoke preset: frames per trajectory (bathing's fastest smoke speed allows no fewer),
 #: trajectories and stride.
 SMOKE_MAX_FRAMES = 40
@@ -122,6 +125,9 @@ class EvalSetSpec:
       sense: observation settings.
       labels: label settings.
       batch: scenes simulated per vmapped call (memory ~ batch x T x P; not content).
+      observe_batch: frames of a scene observed at once (memory ~ batch x observe_batch x one
+        frame's rendering, some 90 MB at dressing size; not content: the same frames either way,
+        to float32 rounding, as for `batch`).
       on_overflow: "raise" (default) or "record" an observation overflow (not content: a set
         that raised has no content).
     """
@@ -136,12 +142,13 @@ class EvalSetSpec:
     labels: LabelConfig = LabelConfig()
     batch: int = PAPER_BATCH
     on_overflow: Literal["raise", "record"] = "raise"
+    observe_batch: int = OBSERVE_BATCH
 
     def __post_init__(self):
         object.__setattr__(self, "task", Task(self.task))
         object.__setattr__(self, "split", Split(self.split))
         errors = []
-        for name in ("trajectories", "frame_stride", "batch"):
+        for name in ("trajectories", "frame_stride", "batch", "observe_batch"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 errors.append(f"{name} must be an int >= 1, got {value!r}")
@@ -201,7 +208,8 @@ def spec_fields(spec: EvalSetSpec) -> dict:
 
 
 def spec_hash(spec: EvalSetSpec) -> str:
-    """Hex digest of the spec's content fields and ``FORMAT_VERSION`` (not `batch`, `on_overflow`).
+    """Hex digest of the spec's content fields and ``FORMAT_VERSION`` (not `batch`, `observe_batch`,
+    `on_overflow`).
 
     The configs enter through their reprs: frozen dataclasses of floats (shortest round-trip
     repr), ints, strings, tuples and nested such dataclasses, the same in every run.
@@ -236,7 +244,8 @@ def make_batch_observer(spec: EvalSetSpec) -> Callable:
         scene = make(key)
         state, rollout = scene_lib.simulate(scene, config=solver, cloth=cloth)
         view = scene_view.view_scene(spec.sense, scene, scene_view.task_meshes(task, scene))
-        obs, info, labels = scene_view.observe_rollout(spec.sense, scene, view, rollout, frames, spec.labels)
+        obs, info, labels = scene_view.observe_rollout(spec.sense, scene, view, rollout, frames, spec.labels,
+                                                       frames_at_once=spec.observe_batch)
         record = frames_lib.from_labels(obs, labels, index, frames, int(task))
         return {"frames": record, "info": info, "healthy": rollout.contacts.valid[frames],
                 "frame_count": scene.frame_count, "state": state,

@@ -188,12 +188,15 @@ def observe_frame(config: observe_lib.SenseConfig, scene, view: SceneView, x, co
 
 
 def observe_rollout(config: observe_lib.SenseConfig, scene, view: SceneView, rollout, frames,
-                    label_config: labels_lib.LabelConfig = labels_lib.LabelConfig()):
+                    label_config: labels_lib.LabelConfig = labels_lib.LabelConfig(), *,
+                    frames_at_once: int | None = None):
     """``observe_frame`` over K frames of a rollout.
 
     Args:
       rollout: a ``vhr_jax.sim.xpbd.Rollout`` of the scene (leading axis T).
       frames: (K,) int frame indices.
+      frames_at_once: observe the frames in groups of this many (``jax.lax.map``), which bounds
+        the memory of the renderings alive at once; None: all K at once (``vmap``). Static.
 
     Returns:
       (Observation, ObservationInfo, Labels), each with a leading axis K.
@@ -201,8 +204,14 @@ def observe_rollout(config: observe_lib.SenseConfig, scene, view: SceneView, rol
     frames = jnp.asarray(frames, jnp.int32)
     x = rollout.x[frames]
     contacts = jax.tree.map(lambda leaf: leaf[frames], rollout.contacts)
-    return jax.vmap(lambda xi, ci, fi: observe_frame(config, scene, view, xi, ci, fi, label_config))(
-        x, contacts, frames)
+
+    def one(args):
+        xi, ci, fi = args
+        return observe_frame(config, scene, view, xi, ci, fi, label_config)
+
+    if frames_at_once is None or frames_at_once >= frames.shape[0]:
+        return jax.vmap(one)((x, contacts, frames))
+    return jax.lax.map(one, (x, contacts, frames), batch_size=int(frames_at_once))
 
 
 @functools.lru_cache(maxsize=None)
