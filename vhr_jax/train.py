@@ -240,9 +240,9 @@ class Trainer:
         keys = jax.random.split(key, frames.count)
         split = jax.sharding.PartitionSpec(distributed.DATA_AXIS)
         # No collective inside (each frame's terms are its own), so the varying-axes check buys
-        # nothing here, and it refuses a Pallas kernel whose outputs do not declare how they vary
-        # across the mesh (the FPS kernel of ``pointnet2.fps_method="kernel"``). Without it the
-        # gradient of the replicated parameters is still summed over the devices.
+        # nothing here, and it refuses PointNet++'s farthest point sampling: the loop's carry
+        # mixes per-device and replicated values, the kernel's outputs do not declare how they
+        # vary. Without it the gradient of the replicated parameters is still summed over devices.
         terms = jax.shard_map(self._frame_terms, mesh=self.mesh, in_specs=(jax.sharding.PartitionSpec(), split, split),
                               out_specs=split, check_vma=False)(params, frames, keys)
         total, count = terms

@@ -254,8 +254,8 @@ def test_overfits_a_small_batch():
 
 
 def test_fps_kernel_inside_the_training_loss_equals_the_loop(tmp_path):
-    """The training loss scores frames inside ``jax.shard_map``, where a Pallas kernel must pass
-    the varying-axes check (it did not: the kernel run failed on the GPU). Loss and gradients with
+    """The training loss scores frames inside ``jax.shard_map``, whose varying-axes check refused
+    both FPS methods (the kernel run failed on the GPU, the loop on every backend). Loss and gradients with
     the kernel FPS equal those with the loop FPS, on one device and on the 8 of the CPU test mesh
     when there are (XLA_FLAGS=--xla_force_host_platform_device_count=8)."""
     import dataclasses
