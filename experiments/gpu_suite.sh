@@ -45,6 +45,9 @@ has gns_profile && XLA_FLAGS=$NOCB step gns_profile 120 $PY experiments/bench_mo
 # PointNet++ with FPS as one kernel per cloud (the fps rows time the loop and the kernel).
 has pn2_kernel && step pn2_kernel ${PN2_LIMIT:-120} $PY experiments/bench_models.py --models pointnet2 --sizes dressing,bathing --batches 1,8 --modes infer,fps,train --fps-method kernel
 has models_pn2 && step models_pn2 200 $PY experiments/bench_models.py --models pointnet2 --fps-method ${FPS_METHOD:-kernel} --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
+# What the full steps above did not reach in their limits (each of our programs compiles 7-22 s):
+# training at batch 8 and the smaller inputs, beside the peer (which runs first, ~30 s).
+has models_rest && VHR_JAX_GPU_AUTOTUNE=1 step models_rest ${MODELS_REST_LIMIT:-300} $PY experiments/bench_models.py --models gns,pointnet2 --fps-method kernel --sizes ${MODELS_REST_SIZES:-dressing,bathing,primitive} --batches 8 --modes infer_model,infer,train --peer .peers/torch_models --peer-python $PY --peer-batches 8 --peer-args "--tf32 on"
 # The GNS beside the peer with XLA's autotuner on, in float32 and bfloat16.
 has models_gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step models_gns_autotune 240 $PY experiments/bench_models.py --models gns --gns-dtype float32,bfloat16 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 # task_stats in two steps (on a GPU every trajectory is observed inside the statistics pass).
