@@ -297,6 +297,22 @@ def test_results_table_renders_the_paper_layout():
     )
 
 
+def test_tables_of_millinewton_forces_keep_three_significant_digits():
+    assert metrics.decimals_for([0.2, 0.0079, None, math.nan, 0.0]) == 5
+    assert metrics.decimals_for([0.5, 0.93]) == 3
+    assert metrics.decimals_for([12.5]) == 3
+    assert metrics.decimals_for([]) == 3
+    assert metrics.decimals_for([1e-15]) == 9
+    rows = {"PointNet++-S": {"bathing": 0.0079013}, "Constant": {"bathing": 0.014147}}
+    reference = metrics.paper_reference("force_mae")
+    assert metrics.results_table(rows, ["bathing"], "force_mae", digits=None, reference=reference) == (
+        "| Force MAE (N) | bathing |\n"
+        "|---|---|\n"
+        "| PointNet++-S | 0.00790 (0.02900) |\n"
+        "| Constant | 0.01415 (0.05900) |"
+    )
+
+
 def test_results_json_is_serialisable():
     rows = {"GNN-S": {"dressing": np.float32(0.25), "bathing": math.nan},
             "Constant": {"dressing": {"force_mae": 0.5}}}

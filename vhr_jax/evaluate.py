@@ -157,7 +157,7 @@ def evaluate_run(run_dir, splits=(Split.VALIDATION, Split.TEST), *, log=print, w
         record["splits"][split.name.lower()] = rows
         columns = list(next(iter(rows.values())))
         parts += [f"{metrics.METRIC_LABELS.get(m, m)}, {split.name.lower()} split ({run.run_dir.name}):\n\n"
-                  + metrics.results_table(rows, columns, m) for m in metric_names]
+                  + metrics.results_table(rows, columns, m, digits=None) for m in metric_names]
     record["markdown"] = "\n\n".join(parts)
     if write:
         (run.run_dir / "eval.json").write_text(json.dumps(_jsonable(record), indent=2) + "\n")
@@ -216,7 +216,7 @@ def evaluate_runs(run_dirs, split: Split = Split.TEST, *, log=print) -> dict:
         label = metrics.METRIC_LABELS.get(metric, metric)
         note = " (the paper's in brackets)" if reference else ""
         parts.append(f"{label}, {Split(split).name.lower()} split{note}:\n\n"
-                     + metrics.results_table(present, columns, metric, reference=reference))
+                     + metrics.results_table(present, columns, metric, digits=None, reference=reference))
     return {"tables": tables, "markdown": "\n\n".join(parts)}
 
 

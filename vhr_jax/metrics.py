@@ -381,8 +381,21 @@ def _cell_value(rows: Mapping, model: str, column: str, metric: str) -> float | 
     return None if value is None else float(value)
 
 
+def decimals_for(values, significant: int = 3, minimum: int = 3, maximum: int = 9) -> int:
+    """Decimals that show the smallest nonzero finite magnitude of `values` to `significant` digits.
+
+    None, zero and non-finite values are ignored; the result is clipped to [minimum, maximum].
+    ``decimals_for([0.2, 0.0079]) == 5`` (0.00790), ``decimals_for([0.5, 0.93]) == 3``.
+    """
+    magnitudes = [abs(v) for v in values if v is not None and math.isfinite(v) and v != 0]
+    if not magnitudes:
+        return minimum
+    needed = significant - 1 - math.floor(math.log10(min(magnitudes)))
+    return int(min(max(needed, minimum), maximum))
+
+
 def results_table(rows: Mapping[str, Mapping[str, float]], columns: Sequence[str], metric: str,
-                  digits: int = 3, *,
+                  digits: int | None = 3, *,
                   reference: Mapping[str, Mapping[str, float]] | None = None) -> str:
     """A Markdown table in the paper's layout: a row per model, a column per task.
 
@@ -391,13 +404,17 @@ def results_table(rows: Mapping[str, Mapping[str, float]], columns: Sequence[str
         dict, from which ``metric`` is taken. Rows keep their order.
       columns: the task columns, in order (the paper's: ``TASK_COLUMNS``).
       metric: the metric shown; names the top-left cell (``METRIC_LABELS``).
-      digits: decimals of every number.
+      digits: decimals of every number; None: :func:`decimals_for` ours (at least 3), so that
+        forces of a few millinewtons keep three significant digits.
       reference: ``{model: {task: value}}`` shown in parentheses after ours, e.g.
         ``paper_reference(metric)``: a cell reads ``"0.031 (0.028)"``.
 
     Returns:
       The table, one line per row, ending without a newline; ``"-"`` for a missing value.
     """
+
+    if digits is None:
+        digits = decimals_for([_cell_value(rows, m, c, metric) for m in rows for c in columns])
 
     def text(value: float | None) -> str:
         return MISSING if value is None else f"{value:.{digits}f}"
