@@ -204,14 +204,21 @@ def test_processes_started_with_another_config_stop_before_training(eval_dir, tm
 
 def test_a_process_that_never_comes_stops_the_run_with_a_message(eval_dir, tmp_path):
     coordinator = f"127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
     run = launch(tmp_path / "force", eval_dir, process=(coordinator, 2, 0), extra=["--process-timeout", "3"],
                  log_name="alone")
+    waiting = f"process 0 of 2: waiting up to 3 s for the others at {coordinator}"
+    # Timed from the moment it starts waiting (its interpreter and imports take a while on a slow
+    # machine): it must stop within the timeout and a margin, not hang.
+    t0 = time.monotonic()
+    while waiting not in log_text(tmp_path / "force", "alone") and run.poll() is None:
+        assert time.monotonic() - t0 < DEADLINE_S, "the process never started waiting for the others"
+        time.sleep(0.05)
+    t0 = time.monotonic()
     # The coordinator's host is stopped by the runtime itself (an abort, not an exception).
-    assert finish(run, 120) != 0
+    assert finish(run) != 0
     assert time.monotonic() - t0 < 3 + 60
     text = log_text(tmp_path / "force", "alone")
-    assert f"process 0 of 2: waiting up to 3 s for the others at {coordinator}" in text
+    assert waiting in text
     assert "RegisterTask" in text or "could not join the run" in text
 
 

@@ -6,6 +6,7 @@ arithmetic in another memory order: the scenes must agree with the scatter sweep
 rounding, scene by scene, whether their masses, rest values and multipliers are shared or not.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -59,16 +60,18 @@ def test_one_batched_sweep_equals_the_scatter_sweep_scene_by_scene():
         blocks = {name: xpbd._color_blocks(cs, w) for name, cs, _, _ in xpbd._sets(model)}
         return fn(model, x0, dx, lams, 1.0 / H**2, blocks)
 
-    got_dx, got_lams = jax.jit(jax.vmap(functools.partial(sweep, xpbd._solve_coalesced)))(x0, dx, w, lams)
-    for i in range(b):
-        want_dx, want_lams = jax.jit(functools.partial(sweep, xpbd._solve_gauss_seidel))(
-            x0[i], dx[i], w[i], jax.tree.map(lambda a: a[i], lams))
-        moved = float(jnp.abs(want_dx - dx[i]).max())
-        assert moved > 1e-3  # the sweep does real work on this state
-        np.testing.assert_allclose(np.asarray(got_dx[i]), np.asarray(want_dx), atol=1e-6 * moved)
-        for name in want_lams:
-            np.testing.assert_allclose(np.asarray(got_lams[name][i]), np.asarray(want_lams[name]),
-                                       rtol=1e-5, atol=1e-6 * float(jnp.abs(want_lams[name]).max()))
+    wants = [jax.jit(functools.partial(sweep, xpbd._solve_gauss_seidel))(x0[i], dx[i], w[i], jax.tree.map(lambda a: a[i], lams))
+             for i in range(b)]
+    for unroll in (1, True):  # SolverConfig.color_unroll reaches the batched colour loop too
+        solve = functools.partial(xpbd._solve_coalesced, color_unroll=unroll)
+        got_dx, got_lams = jax.jit(jax.vmap(functools.partial(sweep, solve)))(x0, dx, w, lams)
+        for i, (want_dx, want_lams) in enumerate(wants):
+            moved = float(jnp.abs(want_dx - dx[i]).max())
+            assert moved > 1e-3  # the sweep does real work on this state
+            np.testing.assert_allclose(np.asarray(got_dx[i]), np.asarray(want_dx), atol=1e-6 * moved)
+            for name in want_lams:
+                np.testing.assert_allclose(np.asarray(got_lams[name][i]), np.asarray(want_lams[name]),
+                                           rtol=1e-5, atol=1e-6 * float(jnp.abs(want_lams[name]).max()))
 
 
 def test_batched_rollouts_equal_the_scatter_rollouts_with_shared_and_own_masses():
@@ -139,4 +142,10 @@ def test_the_batched_sweep_gathers_particle_major_rows():
     text = jax.jit(fn).lower(states, paths[:, :1]).as_text()
     p = model.particle_count
     assert f"tensor<{p}x4x3xf32>" in text
-    assert "slice_sizes = array<i64: 1, 4, 3>" in text
+    # SolverConfig.color_unroll reaches the batched colour loops: unrolled fully, the three kinds'
+    # loops over their colours (stretch, shear, bend) are gone; the frame and substep loops stay.
+    unrolled = dataclasses.replace(config, color_unroll=True)
+    fn = jax.vmap(lambda s, p: xpbd.rollout(model, colliders, s, p, config=unrolled))
+    kinds = len(list(xpbd._sets(model)))
+    assert kinds == 3
+    assert jax.jit(fn).lower(states, paths[:, :1]).as_text().count("stablehlo.while") == text.count("stablehlo.while") - kinds

@@ -502,7 +502,7 @@ def _with_backward_of(reference, fast):
     return wrapped
 
 
-def _coalesced_rule(model, alpha_scale, reference, axis_size, in_batched, x0, dx, lams, blocks):
+def _coalesced_rule(model, alpha_scale, color_unroll, reference, axis_size, in_batched, x0, dx, lams, blocks):
     """``_solve_coalesced`` under ``vmap``: the colour loop on particle-major (P, B, 3) arrays.
 
     Scenes that share the cloth's constraint rows (the same ``idx``; masses, rest values and
@@ -549,13 +549,13 @@ def _coalesced_rule(model, alpha_scale, reference, axis_size, in_batched, x0, dx
             # Rows of one colour share no particle: the scatter has no conflicts.
             return dxm.at[idx].add(corr), (flat(lam, lam_b) + dlam).reshape((s, b) + dlam.shape[1:])
 
-        dxm, lam = jax.lax.scan(color_step, dxm, (rows, lam))
+        dxm, lam = jax.lax.scan(color_step, dxm, (rows, lam), unroll=color_unroll)
         new_lams[name] = jnp.moveaxis(lam, 2, 0)  # (K, S, B, ...) -> (B, K, S, ...)
     out = (jnp.moveaxis(dxm, 1, 0), new_lams)
     return out, jax.tree.map(lambda _: True, out)
 
 
-def _solve_coalesced(model, x0, dx, lams, alpha_scale, blocks):
+def _solve_coalesced(model, x0, dx, lams, alpha_scale, blocks, color_unroll=1):
     """The Gauss-Seidel sweep, batched over scenes in a particle-major layout (``color_update="coalesced"``).
 
     One scene: the scatter sweep itself. Under ``vmap``: ``_coalesced_rule``. Its backward pass
@@ -563,10 +563,10 @@ def _solve_coalesced(model, x0, dx, lams, alpha_scale, blocks):
     """
 
     def reference(x0, dx, lams, blocks):
-        return _solve_gauss_seidel(model, x0, dx, lams, alpha_scale, blocks)
+        return _solve_gauss_seidel(model, x0, dx, lams, alpha_scale, blocks, color_unroll)
 
     batched = jax.custom_batching.custom_vmap(reference)
-    batched.def_vmap(functools.partial(_coalesced_rule, model, alpha_scale, reference))
+    batched.def_vmap(functools.partial(_coalesced_rule, model, alpha_scale, color_unroll, reference))
     return _with_backward_of(reference, batched)(x0, dx, lams, blocks)
 
 
@@ -770,7 +770,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                 if config.color_update == "kernel" and config.method == "gauss_seidel":
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
-                    dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks)
+                    dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
                     dx, lams = _solve_gauss_seidel(
                         model, x, dx, lams, alpha_scale, blocks, config.color_unroll, slots
