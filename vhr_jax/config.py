@@ -207,6 +207,10 @@ class TrainConfig:
       eval_batch_size: frames per evaluation call.
       seed: seed of the parameters and of the batch sampling.
       progress: draw a progress bar on stderr.
+      force_huber_n: None (the paper's loss: squared force error), or a threshold [N] above which
+        a force error counts linearly (Huber): force labels are heavy-tailed (a smoke dressing set:
+        1 % of the contact points carry 60-87 % of the squared force), and under the squared error
+        those few points steer the fit. The validation loss (the best checkpoint) uses the same loss.
     """
 
     steps: int = 2000
@@ -219,9 +223,12 @@ class TrainConfig:
     eval_batch_size: int = 16
     seed: int = 0
     progress: bool = True
+    force_huber_n: float | None = None
 
     def __post_init__(self):
         errors = []
+        if self.force_huber_n is not None and not 0 < self.force_huber_n <= 100:
+            errors.append(f"train.force_huber_n must be in (0, 100] N or None, got {self.force_huber_n}")
         for name in ("steps", "batch_size", "train_steps_per_chunk", "checkpoint_every", "keep_checkpoints",
                      "max_consecutive_nonfinite", "eval_batch_size"):
             if int(getattr(self, name)) < 1:

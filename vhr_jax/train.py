@@ -134,10 +134,10 @@ def example_observation(capacity: int):
     return jax.tree.map(lambda leaf: leaf[0], frames_lib.empty(1, capacity).obs)
 
 
-def frame_loss(target: Target, value, force, mask) -> jax.Array:
+def frame_loss(target: Target, value, force, mask, huber_n: float | None = None) -> jax.Array:
     """The training loss of predictions `value` (..., N) against force labels (masked)."""
     if Target(target) is Target.FORCE:
-        return losses.force_loss(value, force, mask)
+        return losses.force_loss(value, force, mask, huber_n)
     return losses.contact_loss(value, force, mask)
 
 
@@ -252,7 +252,7 @@ class Trainer:
         """Per-frame (sum, count) of the loss of frames (B_local) with noise keys (B_local, 2)."""
         prediction = self.model.apply_batch(params, self._noise(frames.obs, keys))
         mask = prediction.valid & frames.valid[:, None] & ~prediction.overflow[:, None]
-        return losses.loss_terms(prediction.value, frames.force, mask, self.target)
+        return losses.loss_terms(prediction.value, frames.force, mask, self.target, self.config.train.force_huber_n)
 
     def _generate_steps(self, envs, buffer, steps: int):
         def body(carry, _):
@@ -330,7 +330,8 @@ class Trainer:
         """The training loss over every valid frame of a fixed set (host reduction, exact)."""
         value, usable = self.predictions(params, frames)
         mask = usable & np.asarray(frames.valid)[:, None]
-        return float(frame_loss(self.target, jnp.asarray(value), jnp.asarray(frames.force), jnp.asarray(mask)))
+        return float(frame_loss(self.target, jnp.asarray(value), jnp.asarray(frames.force), jnp.asarray(mask),
+                                self.config.train.force_huber_n))
 
     def eval_spec(self, source: stream_lib.Source, split: Split, trajectories: int | None = None):
         """The spec of a fixed set. An observation overflow (a capacity, a cloth triangle past the

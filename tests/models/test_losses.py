@@ -25,6 +25,25 @@ def test_force_loss_is_mse_over_contact_points(batch):
     assert float(losses.force_loss(pred, target, mask)) == pytest.approx(want, rel=1e-6)
 
 
+def test_huber_force_loss_is_squared_below_the_threshold_and_linear_beyond(batch):
+    pred, target, mask = batch
+    contact = mask & (target > 0)
+    e = np.abs(pred[contact].astype(np.float64) - target[contact])
+    d = 0.5
+    assert (e < d).any() and (e > d).any()  # both branches are scored
+    want = np.mean(np.where(e <= d, e**2, 2 * d * e - d**2))
+    assert float(losses.force_loss(pred, target, mask, huber_n=d)) == pytest.approx(want, rel=1e-6)
+    # A threshold above every error is the squared error; the gradient of an outlier is bounded.
+    assert float(losses.force_loss(pred, target, mask, huber_n=100.0)) == pytest.approx(
+        float(losses.force_loss(pred, target, mask)), rel=1e-6)
+    far = pred.copy()
+    far[contact.nonzero()[0][0], contact.nonzero()[1][0]] = 1e4
+    grad = jax.grad(lambda p: losses.force_loss(p, target, mask, huber_n=d))(jnp.asarray(far))
+    assert float(jnp.abs(grad).max()) == pytest.approx(2 * d / contact.sum(), rel=1e-5)
+    terms = losses.loss_terms(jnp.asarray(pred), target, mask, Target.FORCE, d)
+    assert float(terms[0].sum() / terms[1].sum()) == pytest.approx(want, rel=1e-6)
+
+
 def test_contact_loss_is_bce_over_object_points(batch):
     logit, target, mask = batch
     y = (target > 0).astype(np.float64)

@@ -1,7 +1,8 @@
 """Training losses of the VHR paper and its combined force prediction (Sec. IV-C).
 
 Force models: mean squared error over the contact points (object points with a positive
-force label). Contact models: binary cross-entropy over the real object points. The final
+force label), or optionally its Huber form (squared below a threshold, linear beyond) for
+heavy-tailed labels. Contact models: binary cross-entropy over the real object points. The final
 estimate keeps the force where the contact probability exceeds beta (chosen on validation
 data for the best F1) and is 0 elsewhere. Every function takes any leading shape (frames,
 batches) and averages over all selected points of all frames.
@@ -22,14 +23,16 @@ def contact_labels(target_force: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.asarray(mask, bool) & (target_force > 0)
 
 
-def force_loss(force: jax.Array, target_force: jax.Array, mask: jax.Array) -> jax.Array:
+def force_loss(force: jax.Array, target_force: jax.Array, mask: jax.Array, huber_n: float | None = None) -> jax.Array:
     """Mean squared force error over the contact points [N^2]; 0 if there is none.
 
     Args:
       force: (..., N) predicted force [N]. target_force: (..., N) labels [N].
       mask: (..., N) bool real object points.
+      huber_n: None (the paper's squared error), or a threshold d [N]: errors e with |e| <= d
+        count e^2, larger ones 2 d |e| - d^2 (the same value and slope at d, then linear).
     """
-    return _mean_of(loss_terms(force, target_force, mask, Target.FORCE))
+    return _mean_of(loss_terms(force, target_force, mask, Target.FORCE, huber_n))
 
 
 def _mean_of(terms: tuple[jax.Array, jax.Array]) -> jax.Array:
@@ -37,17 +40,23 @@ def _mean_of(terms: tuple[jax.Array, jax.Array]) -> jax.Array:
     return safe.safe_div(jnp.sum(total), jnp.sum(count))
 
 
-def loss_terms(value: jax.Array, target_force: jax.Array, mask: jax.Array, target: Target) -> tuple[jax.Array, jax.Array]:
+def loss_terms(value: jax.Array, target_force: jax.Array, mask: jax.Array, target: Target,
+               huber_n: float | None = None) -> tuple[jax.Array, jax.Array]:
     """(sum, count) over the last axis of the loss of `target`: the loss is sum(sum) / sum(count).
 
     The force loss sums squared errors over contact points, the contact loss cross-entropies over
     real object points; split this way, a batch can be scored in parts (one per device) and
-    combined exactly as ``force_loss`` / ``contact_loss`` score it whole.
+    combined exactly as ``force_loss`` / ``contact_loss`` score it whole. `huber_n`: see
+    ``force_loss`` (force targets only).
     """
     mask = jnp.asarray(mask, bool)
     if Target(target) is Target.FORCE:
         counted = contact_labels(target_force, mask)
-        terms = (value - target_force) ** 2
+        error = value - target_force
+        if huber_n is None:
+            terms = error**2
+        else:
+            terms = 2.0 * optax.huber_loss(error, delta=huber_n)  # e^2 below d, 2 d |e| - d^2 above
     else:
         counted = mask
         terms = optax.sigmoid_binary_cross_entropy(value, contact_labels(target_force, mask).astype(value.dtype))
@@ -64,10 +73,11 @@ def contact_loss(logit: jax.Array, target_force: jax.Array, mask: jax.Array) -> 
     return _mean_of(loss_terms(logit, target_force, mask, Target.CONTACT))
 
 
-def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target) -> jax.Array:
+def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target,
+                    huber_n: float | None = None) -> jax.Array:
     """The training loss of a model's ``Prediction`` for its ``target`` (masked by ``valid``)."""
     if Target(target) is Target.FORCE:
-        return force_loss(prediction.value, target_force, prediction.valid)
+        return force_loss(prediction.value, target_force, prediction.valid, huber_n)
     return contact_loss(prediction.value, target_force, prediction.valid)
 
 
