@@ -64,17 +64,18 @@ has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model (TASK_MODEL: gnn, pointnet2, mlp; TASK_ARGS: more overrides) per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
-# to EVAL_TRAJ trajectories, every 5th frame); the run directories stay outside $OUT (the
+# to EVAL_TRAJ trajectories, every 5th frame) into runs/TASK-MODEL-force; the run directories stay outside $OUT (the
 # checkpoints hold the replay buffer), their config, metrics and tables come back.
 if has task_models; then
   for task in ${MODEL_TASKS:-dressing bathing dish_washing primitive_shapes}; do
     step "model_$task" ${TASK_LIMIT:-140} $PY -m vhr_jax.train --task "$task" --model ${TASK_MODEL:-gnn} --target force --preset paper \
-      --steps ${TASK_STEPS:-2000} --out "runs/$task-force" data.val_trajectories=${EVAL_TRAJ:-10} \
+      --steps ${TASK_STEPS:-2000} --out "runs/$task-${TASK_MODEL:-gnn}-force" data.val_trajectories=${EVAL_TRAJ:-10} \
       data.test_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5 data.buffer_frames=16384 \
       data.min_buffer_frames=2048 train.checkpoint_every=${TASK_STEPS:-2000} train.learning_rate=${TASK_LR:-1e-3} \
       train.progress=false data.eval_dir=runs/eval_sets ${TASK_ARGS:-}
-    mkdir -p "$OUT/runs/$task-force"
-    cp runs/$task-force/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$task-force/" 2>/dev/null
+    run="$task-${TASK_MODEL:-gnn}-force"
+    mkdir -p "$OUT/runs/$run"
+    cp runs/$run/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$run/" 2>/dev/null
   done
 fi
 # The device returns at most 8 files: pack every step's output into one archive beside the summary.
