@@ -61,6 +61,12 @@ has train_kernel && step train_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_
 # Each in float32 and bfloat16 (GNSConfig.dtype), the float32 rows the baseline of the same process.
 has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 180 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
+# XLA's GEMM autotuner on with its fusion autotuner off (native vs Triton emitters for reductions and
+# transposes, the suspect of the minutes-long compiles that made vhr_jax turn all autotuning off),
+# beside the default (everything off): the training stream and the GNS alone.
+has autotune_gemm_only && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
+has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
+has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model (TASK_MODEL: gnn, pointnet2, mlp; TASK_ARGS: more overrides) per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
