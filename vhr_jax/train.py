@@ -135,10 +135,10 @@ def example_observation(capacity: int):
 
 
 def frame_loss(target: Target, value, force, mask, huber_n: float | None = None) -> jax.Array:
-    """The training loss of predictions `value` (..., N) against force labels (masked)."""
-    if Target(target) is Target.FORCE:
-        return losses.force_loss(value, force, mask, huber_n)
-    return losses.contact_loss(value, force, mask)
+    """The training loss of predictions `value` (..., N) against force labels (masked): the same
+    ``losses.loss_terms`` the optimiser's loss sums, over all frames at once."""
+    total, count = losses.loss_terms(value, force, mask, target, huber_n)
+    return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1.0)
 
 
 class Trainer:

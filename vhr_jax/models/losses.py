@@ -73,11 +73,10 @@ def contact_loss(logit: jax.Array, target_force: jax.Array, mask: jax.Array) -> 
     return _mean_of(loss_terms(logit, target_force, mask, Target.CONTACT))
 
 
-def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target,
-                    huber_n: float | None = None) -> jax.Array:
+def prediction_loss(prediction: Prediction, target_force: jax.Array, target: Target) -> jax.Array:
     """The training loss of a model's ``Prediction`` for its ``target`` (masked by ``valid``)."""
     if Target(target) is Target.FORCE:
-        return force_loss(prediction.value, target_force, prediction.valid, huber_n)
+        return force_loss(prediction.value, target_force, prediction.valid)
     return contact_loss(prediction.value, target_force, prediction.valid)
 
 
