@@ -78,10 +78,10 @@ def test_whole_loop_trains_checkpoints_and_evaluates(uninterrupted):
     record = json.loads((run_dir / "eval.json").read_text())
     assert set(record["splits"]) == {"validation", "test"}
     rows = record["splits"]["test"]
-    assert set(rows) == {"GNN-S", "Constant"}
-    ours, constant = rows["GNN-S"]["bathing"], rows["Constant"]["bathing"]
-    assert ours["contact_points"] == constant["contact_points"] > 0
-    assert np.isfinite(ours["force_mae"]) and np.isfinite(constant["force_mae"])
+    assert set(rows) == {"GNN-S", "Constant", "Gripper distance"}
+    ours, constant, near = rows["GNN-S"]["bathing"], rows["Constant"]["bathing"], rows["Gripper distance"]["bathing"]
+    assert ours["contact_points"] == constant["contact_points"] == near["contact_points"] > 0
+    assert all(np.isfinite(r["force_mae"]) for r in (ours, constant, near))
     assert "Force MAE" in record["markdown"]
 
 
@@ -331,6 +331,7 @@ def test_evaluate_command_tables_beside_the_paper(uninterrupted, tmp_path):
     assert force["columns"] == ["bathing"]
     assert force["rows"]["GNN-S"]["bathing"] == pytest.approx(own["GNN-S"]["bathing"]["force_mae"])
     assert force["rows"]["Constant"]["bathing"] == pytest.approx(own["Constant"]["bathing"]["force_mae"])
+    assert force["rows"]["Gripper distance"]["bathing"] == pytest.approx(own["Gripper distance"]["bathing"]["force_mae"])
     assert force["reference"]["GNN-S"]["bathing"] == 0.028  # the paper's GNN-S bathing MAE
     assert "f1" not in tables  # a force run alone has no contact table
     assert (run_dir / "eval.json").read_text() == before  # the run's own record is left alone

@@ -10,8 +10,10 @@ the threshold beta that maximises F1 on the validation set; a force run and a co
 same task, family and input variant give the combined estimate's MAE over all cropped object
 points. The baselines are fitted on a fixed set of training trajectories
 (``data.fit_trajectories``): the constant force (median training force) and the neighbourhood
-contact (nearest-cloth-distance threshold with the best training F1). Frames are grouped by
-task, so a task-agnostic run fills one column per task.
+contact (nearest-cloth-distance threshold with the best training F1), and one not in the paper,
+the gripper distance (the median training force by distance to the gripper point, in quantile
+bins: ``baselines.make_gripper_distance``). Frames are grouped by task, so a task-agnostic run
+fills one column per task.
 """
 
 from __future__ import annotations
@@ -36,6 +38,10 @@ from vhr_jax.tasks import Split, Task
 #: Column names of the paper's tables, by task.
 TASK_COLUMNS = {Task.DRESSING: "dressing", Task.BATHING: "bathing", Task.DISH_WASHING: "dish washing",
                 Task.PRIMITIVE_SHAPES: "primitive shapes"}
+#: Row name of the gripper-distance baseline (not in the paper's tables).
+GRIPPER_DISTANCE_ROW = "Gripper distance"
+#: The rows that are baselines (fitted on the training set, not trained).
+BASELINE_ROWS = ("Constant", "Neighbourhood", GRIPPER_DISTANCE_ROW)
 _FAMILY_NAMES = {config_lib.ModelChoice.GNN: "GNN", config_lib.ModelChoice.POINTNET2: "PointNet++",
                  config_lib.ModelChoice.MLP: "MLP"}
 
@@ -108,6 +114,15 @@ def baseline_rows(run: RunEvaluation, split: Split) -> dict[str, dict[str, dict]
         params = baselines.fit_constant_force(fit.force, fit_valid)
         pred = np.where(mask, float(params["force"]), 0.0)
         rows["Constant"] = {TASK_COLUMNS[t]: metrics.evaluate_predictions(
+            pred[sel], None, np.asarray(frames.force)[sel], mask[sel], np.asarray(frames.valid)[sel])
+            for t, sel in _by_task(frames)}
+        # Not in the paper: the median force by distance to the gripper (``baselines``), fitted on the
+        # same training frames; what a model learns beyond it is more than "near the gripper".
+        distance = jax.jit(jax.vmap(baselines.gripper_distance))
+        params = baselines.fit_gripper_distance(distance(fit.obs), fit.force, fit_valid)
+        model = baselines.make_gripper_distance()
+        pred = np.where(mask, np.asarray(jax.jit(jax.vmap(model.apply, in_axes=(None, 0)))(params, frames.obs).value), 0.0)
+        rows[GRIPPER_DISTANCE_ROW] = {TASK_COLUMNS[t]: metrics.evaluate_predictions(
             pred[sel], None, np.asarray(frames.force)[sel], mask[sel], np.asarray(frames.valid)[sel])
             for t, sel in _by_task(frames)}
     else:
@@ -191,7 +206,7 @@ def evaluate_runs(run_dirs, split: Split = Split.TEST, *, log=print) -> dict:
     for run in runs:
         record = evaluate_run(run, (split,), log=log, write=False)  # the run's own eval.json stays
         for name, cells in record["splits"][Split(split).name.lower()].items():
-            table = baseline if name in ("Constant", "Neighbourhood") else rows
+            table = baseline if name in BASELINE_ROWS else rows
             for column, values in cells.items():
                 table.setdefault(name, {}).setdefault(column, {}).update(values)
     pairs = {}

@@ -16,6 +16,7 @@ CONFIGS = {
     "mlp": small_mlp(),
     "constant": baselines.ConstantForceConfig(),
     "neighbourhood": baselines.NeighbourhoodConfig(),
+    "gripper_distance": baselines.GripperDistanceConfig(bins=4),
 }
 LEARNED = ("gns", "pointnet2", "mlp")
 
@@ -32,6 +33,8 @@ def family(request):
     params = init_params(model, CAPACITY)
     if name == "constant":
         params = {"force": jnp.asarray(0.7, jnp.float32)}
+    if name == "gripper_distance":
+        params = {"edges": jnp.asarray([0.02, 0.05, 0.1], jnp.float32), "force": jnp.asarray([0.9, 0.5, 0.2, 0.1])}
     return name, model, params, jax.jit(model.apply)
 
 

@@ -16,13 +16,14 @@ from vhr_jax.models.common import Model, Prediction, Target, check_params, count
 
 
 class Family(enum.Enum):
-    """The model families of the VHR paper."""
+    """The model families: the VHR paper's, and the gripper-distance baseline."""
 
     GNS = "gns"
     POINTNET2 = "pointnet2"
     MLP = "mlp"
     CONSTANT = "constant"
     NEIGHBOURHOOD = "neighbourhood"
+    GRIPPER_DISTANCE = "gripper_distance"
 
 
 #: Family -> (config class, factory).
@@ -32,6 +33,7 @@ _FAMILIES = {
     Family.MLP: (mlp.MLPConfig, mlp.make_mlp),
     Family.CONSTANT: (baselines.ConstantForceConfig, baselines.make_constant),
     Family.NEIGHBOURHOOD: (baselines.NeighbourhoodConfig, baselines.make_neighbourhood),
+    Family.GRIPPER_DISTANCE: (baselines.GripperDistanceConfig, baselines.make_gripper_distance),
 }
 
 

@@ -1,9 +1,14 @@
-"""The VHR paper's non-learned baselines: constant force and neighbourhood contact.
+"""Non-learned baselines: the VHR paper's constant force and neighbourhood contact, and ours.
 
 - Constant force: every object point gets the median training force over contact points,
   the constant with the lowest training MAE on them.
 - Neighbourhood contact: an object point is in contact if its nearest cloth point is closer
   than a threshold, grid-searched for the best training F1.
+- Gripper distance (not in the paper): an object point gets the median training force of the
+  contact points at a similar distance from the gripper point (quantile bins of that distance).
+  Where a gripper presses the cloth on the object (bathing, dish washing) the force falls off
+  with this distance, so one number per bin explains much of the label; a learned force model
+  should beat it, and the margin is what it learns beyond "near the gripper presses harder".
 
 Both show the shared face (``init`` / ``apply``, params a pytree); their parameters come from
 the host-side ``fit_*`` functions rather than from gradient descent.
@@ -97,6 +102,97 @@ def fit_constant_force(target_force, mask) -> common.Params:
     contact = np.asarray(mask, bool) & (f > 0)
     median = float(np.median(f[contact])) if contact.any() else 0.0
     return {"force": jnp.asarray(median, jnp.float32)}
+
+
+#: Distance bins of the gripper-distance baseline (quantiles of the training distances).
+GRIPPER_DISTANCE_BINS = 16
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperDistanceConfig:
+    """The gripper-distance force baseline.
+
+    Attributes:
+      bins: distance bins, each holding about the same number of training contact points.
+    """
+
+    target: Target = Target.FORCE
+    bins: int = GRIPPER_DISTANCE_BINS
+
+    def __post_init__(self):
+        object.__setattr__(self, "target", Target(self.target))
+        if self.target is not Target.FORCE:
+            raise ValueError(f"the gripper-distance baseline predicts forces, got target {self.target}")
+        common.check_positive("bins", self.bins)
+
+
+def gripper_distance(obs: Observation) -> jax.Array:
+    """(N,) distance of every point to the observation's gripper point [m] (one frame).
+
+    ``NO_CLOTH_DISTANCE`` for every point when the frame has no valid gripper point, and for
+    padded and non-finite points. Translation and rotation invariant; the gradient is finite.
+    """
+    common.check_single_frame(obs, "gripper_distance")
+    inputs = common.point_inputs(obs, Target.FORCE)
+    gripper = inputs.mask & (inputs.kind == int(PointKind.GRIPPER))
+    anchor = jnp.sum(jnp.where(gripper[:, None], inputs.points, 0.0), axis=0) / jnp.maximum(jnp.sum(gripper), 1)
+    d = safe.safe_norm(inputs.points - anchor, axis=-1)
+    return jnp.where(inputs.mask & jnp.any(gripper), d, NO_CLOTH_DISTANCE)
+
+
+def make_gripper_distance(config: GripperDistanceConfig = GripperDistanceConfig()) -> Model:
+    """The gripper-distance baseline; params ``{"edges": (bins - 1,) [m], "force": (bins,) [N]}``.
+
+    A point of distance d gets ``force[k]`` with k the number of inner edges <= d (bin k holds
+    ``edges[k-1] <= d < edges[k]``); a frame without a gripper point gets the last bin's force
+    everywhere (its distances are ``NO_CLOTH_DISTANCE``).
+    """
+
+    def init(key: jax.Array, example: Observation) -> common.Params:
+        del key
+        common.check_single_frame(example, "gripper_distance")
+        return {"edges": jnp.zeros((config.bins - 1,), jnp.float32), "force": jnp.zeros((config.bins,), jnp.float32)}
+
+    def apply(params: common.Params, obs: Observation) -> common.Prediction:
+        distance = gripper_distance(obs)
+        inputs = common.point_inputs(obs, Target.FORCE)
+        k = jnp.searchsorted(jnp.asarray(params["edges"], jnp.float32), distance, side="right")
+        value = jnp.asarray(params["force"], jnp.float32)[k]
+        return common.make_prediction(value, inputs, obs.overflow)
+
+    return Model(name="gripper_distance", config=config, init=init, apply=apply)
+
+
+def fit_gripper_distance(distance, target_force, mask, bins: int = GRIPPER_DISTANCE_BINS) -> common.Params:
+    """Host: quantile bins of the contact points' gripper distances, each bin's median force.
+
+    Args:
+      distance: (..., N) gripper distances [m] (``jax.vmap(gripper_distance)``).
+      target_force: (..., N) force labels [N]; contact where > 0.
+      mask: (..., N) bool real object points.
+      bins: bin count; fewer distinct edges are kept when distances repeat (equal quantiles).
+
+    Returns:
+      ``{"edges": (bins - 1,) float32, "force": (bins,) float32}``: the inner edges ascending
+      (repeated ones padded with +inf at the end, so their bins are never chosen) and every
+      bin's median training force (0 for all bins if there is no contact point).
+    """
+    f = np.asarray(target_force, np.float64)
+    contact = np.asarray(mask, bool) & (f > 0)
+    # Bins are assigned in float32, as ``apply`` assigns them, so a distance on an edge falls alike.
+    d, f = np.asarray(distance, np.float32)[contact], f[contact]
+    edges = np.full(bins - 1, np.inf, np.float32)
+    force = np.zeros(bins)
+    if d.size:
+        inner = np.unique(np.quantile(d.astype(np.float64), np.arange(1, bins) / bins).astype(np.float32))
+        edges[: inner.size] = inner
+        k = np.searchsorted(edges, d, side="right")
+        overall = float(np.median(f))
+        force[:] = overall
+        for b in range(inner.size + 1):
+            if np.any(k == b):
+                force[b] = float(np.median(f[k == b]))
+    return {"edges": jnp.asarray(edges, jnp.float32), "force": jnp.asarray(force, jnp.float32)}
 
 
 def nearest_cloth_distance(obs: Observation) -> jax.Array:
