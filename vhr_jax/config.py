@@ -162,6 +162,9 @@ class ModelConfig:
       mlp: the MLP settings (its ``target`` follows ``model.target``).
       force_scale_n: force models predict in units of this force (a fixed target normalisation;
         ``vhr_jax.models.common.scale_output``) [N]; contact models are not scaled.
+      gripper_offset: force models also see each point's offset from the gripper point (three
+        more input features, ``vhr_jax.models.common.point_inputs``; not in the paper, off by
+        default; every family follows it). Contact models have no gripper point and ignore it.
     """
 
     family: ModelChoice = ModelChoice.GNN
@@ -170,6 +173,7 @@ class ModelConfig:
     pointnet2: pointnet2.PointNet2Config = pointnet2.PointNet2Config()
     mlp: mlp.MLPConfig = mlp.MLPConfig()
     force_scale_n: float = 0.1
+    gripper_offset: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "family", ModelChoice(self.family))
@@ -177,7 +181,8 @@ class ModelConfig:
         if not 0 < self.force_scale_n <= 100:
             raise ValueError(f"model.force_scale_n must be in (0, 100] N, got {self.force_scale_n}")
         for name in ("gns", "pointnet2", "mlp"):
-            object.__setattr__(self, name, dataclasses.replace(getattr(self, name), target=self.target))
+            object.__setattr__(self, name, dataclasses.replace(getattr(self, name), target=self.target,
+                                                               gripper_offset=self.gripper_offset))
 
     @property
     def output_scale(self) -> float:

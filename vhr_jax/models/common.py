@@ -7,7 +7,9 @@ per centroid, B frames of a batch (``jax.vmap`` adds it; the models themselves t
 Inputs follow the VHR paper (Sec. IV-B): force models see object, cloth and gripper points
 with the features [gripper velocity (3) [m/s], one-hot kind (3)]; contact models drop the
 gripper point and see only the object indicator (1). Positions never enter as features except
-through their differences (GNS) or after centring (PointNet++, MLP).
+through their differences (GNS) or after centring (PointNet++, MLP). Beyond the paper, force
+models can also see each point's offset from the gripper point (``gripper_offset``, 3 more
+features, off by default): a difference too, so translation invariance holds.
 """
 
 from __future__ import annotations
@@ -37,9 +39,16 @@ class Target(enum.Enum):
     CONTACT = "contact"
 
 
-def feature_size(target: Target) -> int:
+#: Length the gripper-offset feature is divided by [m] (``point_inputs(gripper_offset=True)``): a
+#: washcloth's reach, so the feature is of order 1 where the forces are.
+GRIPPER_OFFSET_SCALE_M = 0.1
+
+
+def feature_size(target: Target, gripper_offset: bool = False) -> int:
     """F, the number of per-point input features for ``target``."""
-    return 3 + KIND_COUNT if Target(target) is Target.FORCE else 1
+    if Target(target) is not Target.FORCE:
+        return 1
+    return 3 + KIND_COUNT + (3 if gripper_offset else 0)
 
 
 @struct.dataclass
@@ -108,7 +117,7 @@ def check_batch(obs: Observation, model_name: str) -> None:
         )
 
 
-def point_inputs(obs: Observation, target: Target) -> PointInputs:
+def point_inputs(obs: Observation, target: Target, gripper_offset: bool = False) -> PointInputs:
     """Masks and per-point features of one frame for a model predicting ``target``.
 
     Float64 inputs are cast to float32 (so that x64 mode neither recompiles nor changes the
@@ -119,6 +128,10 @@ def point_inputs(obs: Observation, target: Target) -> PointInputs:
       obs: one ``Observation`` (points (N, 3) [m]).
       target: ``Target.FORCE`` (features [gripper velocity, one-hot kind]) or
         ``Target.CONTACT`` (gripper dropped, feature [is object]).
+      gripper_offset: force models only (not in the paper): three more features, each point's
+        offset from the gripper point over ``GRIPPER_OFFSET_SCALE_M`` (0 for every point of a
+        frame without a valid gripper point). Translation invariant, so the GNS stays free of
+        absolute positions; it tells every point, not only those near it, where the gripper is.
 
     Returns:
       the ``PointInputs``.
@@ -140,6 +153,11 @@ def point_inputs(obs: Observation, target: Target) -> PointInputs:
             ],
             axis=-1,
         )
+        if gripper_offset:
+            gripper = mask & (kind == int(PointKind.GRIPPER))
+            anchor = jnp.sum(jnp.where(gripper[:, None], points, 0.0), axis=0) / jnp.maximum(jnp.sum(gripper), 1)
+            offset = jnp.where(jnp.any(gripper), (points - anchor) / GRIPPER_OFFSET_SCALE_M, 0.0)
+            features = jnp.concatenate([features, offset], axis=-1)
     else:
         features = (kind == int(PointKind.OBJECT)).astype(jnp.float32)[:, None]
     features = jnp.where(mask[:, None], features, 0.0)

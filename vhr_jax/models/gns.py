@@ -83,6 +83,8 @@ class GNSConfig:
       dtype: ``"float32"`` or ``"bfloat16"``, the encoder's and processor's computation
         dtype (module docstring: Precision). Parameters are float32 either way, so one
         checkpoint serves both.
+      gripper_offset: force models also see each point's offset from the gripper point
+        (``common.point_inputs``; not in the paper, off by default).
     """
 
     target: Target = Target.FORCE
@@ -97,6 +99,7 @@ class GNSConfig:
     graph_method: graph_lib.GraphMethod = graph_lib.GraphMethod.AUTO
     cell_capacity: int = 32
     dtype: str = "float32"
+    gripper_offset: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -230,19 +233,19 @@ def make_gns(config: GNSConfig = GNSConfig()) -> Model:
 
     def init(key: jax.Array, example: Observation) -> common.Params:
         common.check_single_frame(example, "gns")
-        graph, _ = frame_graph(config, common.point_inputs(example, config.target))
+        graph, _ = frame_graph(config, common.point_inputs(example, config.target, config.gripper_offset))
         return network.init(key, graph)["params"]
 
     def apply(params: common.Params, obs: Observation) -> common.Prediction:
         common.check_single_frame(obs, "gns")
-        inputs = common.point_inputs(obs, config.target)
+        inputs = common.point_inputs(obs, config.target, config.gripper_offset)
         graph, edges = frame_graph(config, inputs)
         out = network.apply({"params": params}, graph)[:-1, 0]  # drop the padding node
         return common.make_prediction(out, inputs, obs.overflow | edges.overflow)
 
     def apply_batch(params: common.Params, obs: Observation) -> common.Prediction:
         common.check_batch(obs, "gns")
-        inputs = jax.vmap(lambda o: common.point_inputs(o, config.target))(obs)
+        inputs = jax.vmap(lambda o: common.point_inputs(o, config.target, config.gripper_offset))(obs)
         graphs, edges = jax.vmap(lambda i: frame_graph(config, i))(inputs)
         b, n = inputs.mask.shape
         out = network.apply({"params": params}, graph_lib.concatenate_frames(graphs))
@@ -258,4 +261,4 @@ def count_edges(config: GNSConfig, obs: Observation) -> graph_lib.RadiusEdges:
     Pass the result to :func:`vhr_jax.models.graph.check_edge_capacity` on the host.
     """
     common.check_single_frame(obs, "gns")
-    return frame_graph(config, common.point_inputs(obs, config.target))[1]
+    return frame_graph(config, common.point_inputs(obs, config.target, config.gripper_offset))[1]

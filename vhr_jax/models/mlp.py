@@ -31,10 +31,13 @@ class MLPConfig:
     Attributes:
       target: ``Target.FORCE`` or ``Target.CONTACT``.
       hidden_widths: ReLU layer widths.
+      gripper_offset: force models also see each point's offset from the gripper point
+        (``common.point_inputs``; not in the paper, off by default).
     """
 
     target: Target = Target.FORCE
     hidden_widths: tuple[int, ...] = PAPER_WIDTHS
+    gripper_offset: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -58,7 +61,7 @@ def make_mlp(config: MLPConfig = MLPConfig()) -> Model:
 
     def prepare(obs: Observation):
         common.check_single_frame(obs, "mlp")
-        inputs = common.point_inputs(obs, config.target)
+        inputs = common.point_inputs(obs, config.target, config.gripper_offset)
         xyz = common.centre(inputs.points, inputs.mask)
         return inputs, jnp.concatenate([xyz, inputs.features], axis=-1)
 

@@ -129,6 +129,8 @@ class PointNet2Config:
       head_width: hidden width of the per-point head.
       fps_unroll: unroll factor of the FPS loop (a speed knob; same result).
       fps_method: ``"loop"`` or ``"kernel"`` (one Pallas program per cloud; same result).
+      gripper_offset: force models also see each point's offset from the gripper point
+        (``common.point_inputs``; not in the paper, off by default).
     """
 
     target: Target = Target.FORCE
@@ -137,6 +139,7 @@ class PointNet2Config:
     head_width: int = 128
     fps_unroll: int = 1
     fps_method: str = "loop"
+    gripper_offset: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -410,7 +413,7 @@ def make_pointnet2(config: PointNet2Config = PointNet2Config()) -> Model:
 
     def prepare(obs: Observation):
         common.check_single_frame(obs, "pointnet2")
-        inputs = common.point_inputs(obs, config.target)
+        inputs = common.point_inputs(obs, config.target, config.gripper_offset)
         return inputs, common.centre(inputs.points, inputs.mask)
 
     def init(key: jax.Array, example: Observation) -> common.Params:
