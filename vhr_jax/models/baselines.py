@@ -10,7 +10,7 @@
   with this distance, so one number per bin explains much of the label; a learned force model
   should beat it, and the margin is what it learns beyond "near the gripper presses harder".
 
-Both show the shared face (``init`` / ``apply``, params a pytree); their parameters come from
+All three show the shared face (``init`` / ``apply``, params a pytree); their parameters come from
 the host-side ``fit_*`` functions rather than from gradient descent.
 """
 
