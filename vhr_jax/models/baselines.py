@@ -134,10 +134,9 @@ def gripper_distance(obs: Observation) -> jax.Array:
     """
     common.check_single_frame(obs, "gripper_distance")
     inputs = common.point_inputs(obs, Target.FORCE)
-    gripper = inputs.mask & (inputs.kind == int(PointKind.GRIPPER))
-    anchor = jnp.sum(jnp.where(gripper[:, None], inputs.points, 0.0), axis=0) / jnp.maximum(jnp.sum(gripper), 1)
+    anchor, present = common.gripper_point(inputs.points, inputs.kind, inputs.mask)
     d = safe.safe_norm(inputs.points - anchor, axis=-1)
-    return jnp.where(inputs.mask & jnp.any(gripper), d, NO_CLOTH_DISTANCE)
+    return jnp.where(inputs.mask & present, d, NO_CLOTH_DISTANCE)
 
 
 def make_gripper_distance(config: GripperDistanceConfig = GripperDistanceConfig()) -> Model:

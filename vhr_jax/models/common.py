@@ -117,6 +117,13 @@ def check_batch(obs: Observation, model_name: str) -> None:
         )
 
 
+def gripper_point(points: jax.Array, kind: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(3,) the mean of the valid gripper points of a frame (0 if none), and () whether there is one."""
+    gripper = mask & (kind == int(PointKind.GRIPPER))
+    anchor = jnp.sum(jnp.where(gripper[:, None], points, 0.0), axis=0) / jnp.maximum(jnp.sum(gripper), 1)
+    return anchor, jnp.any(gripper)
+
+
 def point_inputs(obs: Observation, target: Target, gripper_offset: bool = False) -> PointInputs:
     """Masks and per-point features of one frame for a model predicting ``target``.
 
@@ -154,9 +161,8 @@ def point_inputs(obs: Observation, target: Target, gripper_offset: bool = False)
             axis=-1,
         )
         if gripper_offset:
-            gripper = mask & (kind == int(PointKind.GRIPPER))
-            anchor = jnp.sum(jnp.where(gripper[:, None], points, 0.0), axis=0) / jnp.maximum(jnp.sum(gripper), 1)
-            offset = jnp.where(jnp.any(gripper), (points - anchor) / GRIPPER_OFFSET_SCALE_M, 0.0)
+            anchor, present = gripper_point(points, kind, mask)
+            offset = jnp.where(present, (points - anchor) / GRIPPER_OFFSET_SCALE_M, 0.0)
             features = jnp.concatenate([features, offset], axis=-1)
     else:
         features = (kind == int(PointKind.OBJECT)).astype(jnp.float32)[:, None]
