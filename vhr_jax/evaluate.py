@@ -111,20 +111,20 @@ def baseline_rows(run: RunEvaluation, split: Split) -> dict[str, dict[str, dict]
     fit_valid = np.asarray(fit.valid)[:, None] & fit_mask
     rows = {}
     if run.target is Target.FORCE:
+        def scored(pred):
+            return {TASK_COLUMNS[t]: metrics.evaluate_predictions(
+                pred[sel], None, np.asarray(frames.force)[sel], mask[sel], np.asarray(frames.valid)[sel])
+                for t, sel in _by_task(frames)}
+
         params = baselines.fit_constant_force(fit.force, fit_valid)
-        pred = np.where(mask, float(params["force"]), 0.0)
-        rows["Constant"] = {TASK_COLUMNS[t]: metrics.evaluate_predictions(
-            pred[sel], None, np.asarray(frames.force)[sel], mask[sel], np.asarray(frames.valid)[sel])
-            for t, sel in _by_task(frames)}
+        rows["Constant"] = scored(np.where(mask, float(params["force"]), 0.0))
         # Not in the paper: the median force by distance to the gripper (``baselines``), fitted on the
         # same training frames; what a model learns beyond it is more than "near the gripper".
         distance = jax.jit(jax.vmap(baselines.gripper_distance))
         params = baselines.fit_gripper_distance(distance(fit.obs), fit.force, fit_valid)
         model = baselines.make_gripper_distance()
-        pred = np.where(mask, np.asarray(jax.jit(jax.vmap(model.apply, in_axes=(None, 0)))(params, frames.obs).value), 0.0)
-        rows[GRIPPER_DISTANCE_ROW] = {TASK_COLUMNS[t]: metrics.evaluate_predictions(
-            pred[sel], None, np.asarray(frames.force)[sel], mask[sel], np.asarray(frames.valid)[sel])
-            for t, sel in _by_task(frames)}
+        pred = jax.jit(jax.vmap(model.apply, in_axes=(None, 0)))(params, frames.obs).value
+        rows[GRIPPER_DISTANCE_ROW] = scored(np.where(mask, np.asarray(pred), 0.0))
     else:
         distance = jax.jit(jax.vmap(baselines.nearest_cloth_distance))
         params = baselines.fit_neighbourhood(distance(fit.obs), fit.force, fit_valid)

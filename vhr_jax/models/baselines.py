@@ -133,7 +133,10 @@ def gripper_distance(obs: Observation) -> jax.Array:
     padded and non-finite points. Translation and rotation invariant; the gradient is finite.
     """
     common.check_single_frame(obs, "gripper_distance")
-    inputs = common.point_inputs(obs, Target.FORCE)
+    return _gripper_distance(common.point_inputs(obs, Target.FORCE))
+
+
+def _gripper_distance(inputs: common.PointInputs) -> jax.Array:
     anchor, present = common.gripper_point(inputs.points, inputs.kind, inputs.mask)
     d = safe.safe_norm(inputs.points - anchor, axis=-1)
     return jnp.where(inputs.mask & present, d, NO_CLOTH_DISTANCE)
@@ -153,8 +156,9 @@ def make_gripper_distance(config: GripperDistanceConfig = GripperDistanceConfig(
         return {"edges": jnp.zeros((config.bins - 1,), jnp.float32), "force": jnp.zeros((config.bins,), jnp.float32)}
 
     def apply(params: common.Params, obs: Observation) -> common.Prediction:
-        distance = gripper_distance(obs)
+        common.check_single_frame(obs, "gripper_distance")
         inputs = common.point_inputs(obs, Target.FORCE)
+        distance = _gripper_distance(inputs)
         k = jnp.searchsorted(jnp.asarray(params["edges"], jnp.float32), distance, side="right")
         value = jnp.asarray(params["force"], jnp.float32)[k]
         return common.make_prediction(value, inputs, obs.overflow)
