@@ -7,7 +7,8 @@ steps: every scene simulates ``frame_stride`` frames and its newest frame is ren
 filtered, cropped and labelled, then written into the device buffer; ended trajectories are
 replaced); *training* times ``Trainer.train_only`` (``train.train_steps_per_chunk`` Adam steps of
 ``--batch-size`` frames sampled from the filled buffer, the radius graph / FPS built inside);
-generation is timed once per task and batch (it does not depend on the model). Minimum over
+generation is timed once per task and batch (it does not depend on the model; ``--models none``
+times generation alone, with a GNS trainer's stream, and leaves the training keys out). Minimum over
 ``--repeats`` calls after a compiling call (its time is ``*_compile_s``).
 
 Keys: `task`, `model`, `preset`, `envs`, `particles` (per scene), `substeps`, `frame_stride`,
@@ -69,7 +70,7 @@ def run_task(task, envs, args):
     rows, buffer, generation = [], None, None
     for model in args.models.split(","):
         t0 = time.perf_counter()
-        trainer = make_trainer(task, model, envs, args)
+        trainer = make_trainer(task, "gnn" if model == "none" else model, envs, args)
         progress(task, model, "trainer built", t0)
         config = trainer.config
         t0 = time.perf_counter()
@@ -89,19 +90,22 @@ def run_task(task, envs, args):
             buffer = carry.buffer
         else:
             carry = carry.replace(buffer=buffer)
-        t0 = time.perf_counter()
-        carry, _, train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
-        progress(task, model, f"training compiled in {train_compile_s:.1f} s, timed", t0)
-        buffer = carry.buffer
+        training = {}
+        if model != "none":
+            t0 = time.perf_counter()
+            carry, _, train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
+            progress(task, model, f"training compiled in {train_compile_s:.1f} s, timed", t0)
+            buffer = carry.buffer
+            training = {"train_steps_per_s": args.train_steps / train_s,
+                        "train_frames_per_s": args.train_steps * config.train.batch_size / train_s,
+                        "train_compile_s": train_compile_s}
         source = trainer.sources[0]
         rows.append({
             "task": task, "model": model, "preset": args.preset, "envs": envs,
             "particles": int(np.asarray(trainer.stream._cloths[0].mask).sum()),
             "substeps": source.task_config.solver_config.substeps, "frame_stride": config.data.frame_stride,
             "capacity": trainer.stream.capacity, "batch_size": config.train.batch_size, **generation,
-            "train_steps_per_s": args.train_steps / train_s,
-            "train_frames_per_s": args.train_steps * config.train.batch_size / train_s,
-            "train_compile_s": train_compile_s, "init_s": init_s,
+            **training, "init_s": init_s, "color_update": source.task_config.solver_config.color_update,
             "device": args.device_label or jax.devices()[0].device_kind,
         })
         print(json.dumps(rows[-1]), flush=True)
@@ -111,7 +115,7 @@ def run_task(task, envs, args):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", default="dressing,bathing,dish_washing,primitive_shapes")
-    parser.add_argument("--models", default="gnn,pointnet2")
+    parser.add_argument("--models", default="gnn,pointnet2", help="comma list of gnn, pointnet2, mlp, none (generation only)")
     parser.add_argument("--preset", default="paper", choices=[p.value for p in config_lib.Preset])
     parser.add_argument("--envs", default="256", help="comma list of scenes per task")
     parser.add_argument("--frame-stride", type=int, default=1)
@@ -136,8 +140,8 @@ def print_table(rows, out=sys.stderr):
     print(header, file=out)
     for r in rows:
         print(f"{r['task']:>17} {r['model']:>9} {r['envs']:>5} {r['particles']:>5} {r['gen_frames_per_s']:>9.0f} "
-              f"{r['gen_valid_frames_per_s']:>10.0f} {r['train_steps_per_s']:>10.1f} {r['gen_s']:>8.3f} "
-              f"{r['gen_compile_s']:>10.1f}/{r['train_compile_s']:<10.1f}", file=out)
+              f"{r['gen_valid_frames_per_s']:>10.0f} {r.get('train_steps_per_s', float('nan')):>10.1f} {r['gen_s']:>8.3f} "
+              f"{r['gen_compile_s']:>10.1f}/{r.get('train_compile_s', float('nan')):<10.1f}", file=out)
 
 
 if __name__ == "__main__":

@@ -68,6 +68,12 @@ has autotune_gemm_only && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experi
 has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
 has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
+# Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
+if has gen_updates; then
+  for update in ${GEN_UPDATES:-scatter coalesced kernel}; do
+    step "gen_$update" ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
+  done
+fi
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model (TASK_MODEL: gnn, pointnet2, mlp; TASK_ARGS: more overrides) per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
 # to EVAL_TRAJ trajectories, every 5th frame) into runs/TASK-MODEL-force; the run directories stay outside $OUT (the
