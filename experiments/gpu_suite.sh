@@ -63,10 +63,11 @@ has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 180 $PY experiments
 has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 # XLA's GEMM autotuner on with its fusion autotuner off (native vs Triton emitters for reductions and
 # transposes, the suspect of the minutes-long compiles that made vhr_jax turn all autotuning off),
-# beside the default (everything off): the training stream and the GNS alone.
-has autotune_gemm_only && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
-has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
-has autotune_gemm_only && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
+# beside the default (everything off): the training stream and the GNS alone (steps autotune_train and
+# autotune_gns run the two halves).
+(has autotune_gemm_only || has autotune_train) && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
+(has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
+(has autotune_gemm_only || has autotune_gns) && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 # Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
 if has gen_updates; then
@@ -74,6 +75,8 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
+# How much of a task's labels a k-NN median on a few geometric features explains, on full-size sets.
+has learnability && step learnability_${LEARN_TASK:-dressing} ${LEARN_LIMIT:-240} $PY experiments/label_learnability.py --task ${LEARN_TASK:-dressing} --preset paper --fit-trajectories ${LEARN_FIT:-16} --eval-dir runs/eval_sets_learn data.val_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2
 # One force model (TASK_MODEL: gnn, pointnet2, mlp; TASK_ARGS: more overrides) per task at the paper's sizes, trained for TASK_STEPS steps (evaluation sets cut
 # to EVAL_TRAJ trajectories, every 5th frame) into runs/TASK-MODEL-force; the run directories stay outside $OUT (the

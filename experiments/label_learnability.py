@@ -16,6 +16,7 @@ default (CPU minutes); ``--preset paper`` builds full-size sets (a GPU's job).
 
     JAX_PLATFORMS=cpu python experiments/label_learnability.py --task bathing
     JAX_PLATFORMS=cpu python experiments/label_learnability.py --task dressing --fit-trajectories 16
+    python experiments/label_learnability.py --task dressing --preset paper data.val_trajectories=10   # GPU
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vhr_jax import cli
 from vhr_jax import config as config_lib
 from vhr_jax import train as train_lib
 from vhr_jax.sense.observation import PointKind
@@ -81,8 +83,9 @@ def main(argv=None) -> int:
     p.add_argument("--fit-trajectories", type=int, default=16, help="training trajectories of the reference")
     p.add_argument("--k", default="16,64,256", help="neighbour counts")
     p.add_argument("--eval-dir", default=None, help="where the fixed sets are cached (default: a temporary one)")
+    p.add_argument("overrides", nargs="*", help="dotted config overrides, as python -m vhr_jax.train takes them")
     args = p.parse_args(argv)
-    config = config_lib.preset(args.preset, args.task)
+    config = cli.apply_overrides(config_lib.preset(args.preset, args.task), args.overrides)
     trainer = train_lib.trainer_for(config)
     root = Path(args.eval_dir or tempfile.mkdtemp(prefix="label_learnability-"))
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
