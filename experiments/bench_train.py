@@ -65,6 +65,31 @@ def progress(task, model, what, t0=None):
     print(f"  [{task} {model}] {what}{took}", file=sys.stderr, flush=True)
 
 
+#: The named scopes a generation step's op time is summed over (innermost wins).
+GEN_SCOPES = ("predict", "cloth_constraints", "self_collision", "neighbor_list", "grasp", "tethers", "contacts",
+              "render_cloth", "compact_cloth_pixels", "voxel_cloth", "crop", "labels", "render_object",
+              "object_cloud", "cast_geoms")
+
+
+def profile_generation(trainer, carry, task, model):
+    """Trace two generation calls: the top ops and the op time per named scope (``GEN_SCOPES``,
+    plus ``reset_*`` / ``simulate_observe_*``); the carry goes on (the call donates it)."""
+    import kernel_profile  # experiments/, beside this script
+    hlo = trainer.generate.lower(carry).compile().as_text()
+    state = [carry]
+
+    def call():
+        state[0], info = trainer.generate(state[0])
+        return info
+
+    groups = GEN_SCOPES + tuple(f"{p}_{s.task.name.lower()}" for s in trainer.sources for p in ("reset", "simulate_observe"))
+    out = kernel_profile.profile(call, hlo, groups, repeats=2)
+    lines = "\n".join(f"    {r['share']:6.1%} {r['ms_per_call']:9.3f} ms  {r['scope']}" for r in out["scopes"])
+    progress(task, model, "generation op time per scope (ms per call):\n" + lines + "\n  top ops:\n"
+             + kernel_profile.format_rows(out["top_ops"]))
+    return state[0], out
+
+
 def run_task(task, envs, args):
     """Rows of one task and batch: generation timed once (it does not depend on the model)."""
     rows, buffer, generation = [], None, None
@@ -88,6 +113,8 @@ def run_task(task, envs, args):
                           "sim_frames_per_s": frames * config.data.frame_stride / gen_s, "gen_s": gen_s,
                           "gen_compile_s": gen_compile_s}
             buffer = carry.buffer
+            if args.profile:
+                carry, generation["gen_profile"] = profile_generation(trainer, carry, task, model)
         else:
             carry = carry.replace(buffer=buffer)
         training = {}
@@ -125,6 +152,8 @@ def main(argv=None):
     parser.add_argument("--resets", type=int, default=4, help="data.resets_per_step")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device-label", default=None)
+    parser.add_argument("--profile", action="store_true",
+                        help="trace two generation calls: op time per named scope and the top ops (gen_profile key)")
     parser.add_argument("--override", action="append", default=[], help="a dotted config override (repeatable)")
     args = parser.parse_args(argv)
     rows = []

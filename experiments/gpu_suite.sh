@@ -75,6 +75,11 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
+# Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
+# observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
+has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile
+has gen_substeps && step gen_substeps ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}
+has gen_envs && step gen_envs ${GEN_ENVS_LIMIT:-110} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_MORE_ENVS:-512} --repeats 1 --override data.color_update=kernel
 # How much of a task's labels a k-NN median on a few geometric features explains, on full-size sets.
 has learnability && step learnability_${LEARN_TASK:-dressing} ${LEARN_LIMIT:-240} $PY experiments/label_learnability.py --task ${LEARN_TASK:-dressing} --preset paper --fit-trajectories ${LEARN_FIT:-16} --eval-dir runs/eval_sets_learn data.val_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5
 has train && step train ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing,bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-256} --repeats 2

@@ -26,6 +26,7 @@ from jax.profiler import ProfileData
 
 #: Control-flow ops whose events contain their bodies' events (counted once, through the bodies).
 _CONTAINERS = re.compile(r"^(while|conditional|call|closed_call)(\.\d+)?$")
+_WRAPPED = re.compile(r"^(?:\w+\()+([\w.\-]+)\)*$")
 _METADATA = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = .*?metadata=\{[^}]*op_name=\"([^\"]*)\"", re.M)
 
 
@@ -54,6 +55,38 @@ def _op_events(data: ProfileData):
                     yield str(stats["hlo_op"]), event.duration_ns
 
 
+def _trace(call, repeats: int, log_dir: str | None):
+    """(total ns, event count) per XLA op name over `repeats` traced calls (after one untraced)."""
+    log_dir = log_dir or tempfile.mkdtemp(prefix="kernel_profile_")
+    jax.block_until_ready(call())
+    with jax.profiler.trace(log_dir):
+        for _ in range(repeats):
+            jax.block_until_ready(call())
+    total = collections.Counter()
+    count = collections.Counter()
+    paths = glob.glob(os.path.join(log_dir, "**", "*.xplane.pb"), recursive=True)
+    if not paths:
+        return total, count
+    data = ProfileData.from_file(max(paths, key=os.path.getmtime))
+    for name, ns in _op_events(data):
+        if _CONTAINERS.match(name):
+            continue
+        total[name] += ns
+        count[name] += 1
+    return total, count
+
+
+def _rows(total, count, scopes, repeats, top):
+    grand = sum(total.values())
+    if not grand:
+        return []
+    return [
+        {"op": name, "scope": scopes.get(name, ""), "ms_per_call": round(ns / 1e6 / repeats, 4),
+         "share": round(ns / grand, 4), "count_per_call": count[name] / repeats}
+        for name, ns in total.most_common(top)
+    ]
+
+
 def top_ops(call, hlo_text: str = "", *, repeats: int = 3, top: int = 12, log_dir: str | None = None) -> list[dict]:
     """Trace `repeats` calls of `call()` (one run of a compiled program, e.g. ``lambda:
     compiled(*args)``; a step that donates its inputs updates them itself); the `top` ops by
@@ -63,31 +96,34 @@ def top_ops(call, hlo_text: str = "", *, repeats: int = 3, top: int = 12, log_di
       Rows {op, scope, ms_per_call, share, count_per_call}, largest first; empty if the
       profiler recorded no op events.
     """
-    log_dir = log_dir or tempfile.mkdtemp(prefix="kernel_profile_")
-    jax.block_until_ready(call())
-    with jax.profiler.trace(log_dir):
-        for _ in range(repeats):
-            jax.block_until_ready(call())
-    paths = glob.glob(os.path.join(log_dir, "**", "*.xplane.pb"), recursive=True)
-    if not paths:
-        return []
-    data = ProfileData.from_file(max(paths, key=os.path.getmtime))
-    total = collections.Counter()
-    count = collections.Counter()
-    for name, ns in _op_events(data):
-        if _CONTAINERS.match(name):
-            continue
-        total[name] += ns
-        count[name] += 1
-    grand = sum(total.values())
-    if not grand:
-        return []
+    total, count = _trace(call, repeats, log_dir)
+    return _rows(total, count, op_scopes(hlo_text), repeats, top)
+
+
+def scope_of(scope: str, groups) -> str:
+    """The innermost of `groups` (named scopes) on an op's scope path, or ``other``."""
+    for part in reversed(scope.split("/")):
+        # A transformed scope reads "vmap(voxel_cloth)" or "vmap(jit(sort))": its innermost name.
+        name = _WRAPPED.sub(r"\1", part)
+        if name in groups:
+            return name
+    return "other"
+
+
+def profile(call, hlo_text: str, groups, *, repeats: int = 2, top: int = 12,
+            log_dir: str | None = None) -> dict:
+    """One trace, two views: the `top` ops (as `top_ops`) and the op time summed per named scope
+    of `groups` (each op to the innermost group on its scope path, ``other`` if none), as
+    {"top_ops": rows, "scopes": [{scope, ms_per_call, share}, ...] largest first}."""
+    total, count = _trace(call, repeats, log_dir)
     scopes = op_scopes(hlo_text)
-    return [
-        {"op": name, "scope": scopes.get(name, ""), "ms_per_call": round(ns / 1e6 / repeats, 4),
-         "share": round(ns / grand, 4), "count_per_call": count[name] / repeats}
-        for name, ns in total.most_common(top)
-    ]
+    grand = sum(total.values()) or 1
+    by = collections.Counter()
+    for name, ns in total.items():
+        by[scope_of(scopes.get(name, ""), set(groups))] += ns
+    return {"top_ops": _rows(total, count, scopes, repeats, top),
+            "scopes": [{"scope": g, "ms_per_call": round(ns / 1e6 / repeats, 4), "share": round(ns / grand, 4)}
+                       for g, ns in by.most_common()]}
 
 
 def format_rows(rows: list[dict]) -> str:

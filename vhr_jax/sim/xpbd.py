@@ -738,11 +738,12 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             packed, colors = _kernel_blocks(blocks, config.kernel_rows)
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
                           for name, _, n_lam in gs_kernel.KINDS}
-    nl = self_collision_neighbors(model, config, state.x) if config.self_collision else None
-    pairs, pair_overflow = None, jnp.zeros((), bool)
-    if nl is not None and config.pair_capacity is not None:
-        pi, pj, _, pair_overflow = pair_list(nl, config.pair_capacity)
-        pairs = (pi, pj)
+    with jax.named_scope("neighbor_list"):
+        nl = self_collision_neighbors(model, config, state.x) if config.self_collision else None
+        pairs, pair_overflow = None, jnp.zeros((), bool)
+        if nl is not None and config.pair_capacity is not None:
+            pi, pj, _, pair_overflow = pair_list(nl, config.pair_capacity)
+            pairs = (pi, pj)
     overflow = jnp.zeros((), bool) if nl is None else nl.overflow | pair_overflow
     grasp = model.grasp
     tethers = model.tethers
