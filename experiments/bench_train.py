@@ -99,7 +99,7 @@ def run_task(task, envs, args):
         progress(task, model, "trainer built", t0)
         config = trainer.config
         t0 = time.perf_counter()
-        carry = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        carry = trainer.initial(jax.random.PRNGKey(0))  # placed as generate returns it: one compile
         jax.block_until_ready(carry)
         init_s = time.perf_counter() - t0
         progress(task, model, "carry initialised", t0)

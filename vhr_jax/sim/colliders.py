@@ -313,12 +313,32 @@ def _raw_box(x, size):
 # sigma = 0 and the smallest-axis component comes from the constraint |w| = 1.
 
 
+def _sum3(v):
+    """v[..., 0] + v[..., 1] + v[..., 2]: elementwise, so that XLA fuses it with its neighbours
+    (a reduction over a 3-axis ends a GPU fusion, and under vmap a 3-vector dot becomes a GEMM)."""
+    return v[..., 0] + v[..., 1] + v[..., 2]
+
+
+def _dot3(a, b):
+    """Dot product over the last axis of size 3, in full float32 (no TF32 on a GPU)."""
+    return _sum3(a * b)
+
+
+def _rotate(rot, v, transpose=False):
+    """rot @ v (or rot^T @ v) per geom: rot (G, 3, 3), v (G, 3) -> (G, 3), elementwise."""
+    if transpose:
+        return _sum3(jnp.swapaxes(rot, -1, -2) * v[..., None, :])
+    return _sum3(rot * v[..., None, :])
+
+
 def _ellipsoid_secular(sigma, n, rm1):
     """F(sigma), F'(sigma) and w for scaled point n and ratios minus one rm1 = r - 1 (>= 0)."""
     den = sigma + rm1
     w = safe_div((1.0 + rm1) * n, den)  # 0/0 only on the smallest axis at sigma = 0: term is 0
     w_sq = w * w
-    return jnp.sum(w_sq) - 1.0, -2.0 * jnp.sum(safe_div(w_sq, den)), w
+    # F stays a reduction: written out (and contracted to FMAs by XLA's CPU backend) it lost up to
+    # 0.3 mm in float32 near the smallest axis' plane (test_ellipsoid_float32_matches_float64).
+    return jnp.sum(w_sq) - 1.0, -2.0 * _sum3(safe_div(w_sq, den)), w
 
 
 def _ellipsoid_degenerate(n, rm1):
@@ -401,7 +421,7 @@ def _raw_ellipsoid(x, size):
     closest = semi_axes * u
     normal = safe_normalize(u / semi_axes, fallback=_unit(_Z, x))
     # x - closest is parallel to the normal (Lagrange condition), so this is the signed distance.
-    phi = jnp.dot(x - closest, normal, precision=EXACT)
+    phi = _dot3(x - closest, normal)
     # Shape derivative: the surface point a * u moves by u_i per unit a_i; phi drops by its
     # normal component.
     dphi_dsize = -normal * u
@@ -574,7 +594,7 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
     if len(geom_type) == 0:
         return jnp.zeros((0,), x.dtype), jnp.zeros((0, 3), x.dtype)
     # x_local = rot^T (x - pos), per geom.
-    x_local = jnp.einsum("gji,gj->gi", colliders.rot, x - colliders.pos, precision=EXACT)
+    x_local = _rotate(colliders.rot, x - colliders.pos, transpose=True)
     phis, normals, order = [], [], []
     for type_value in np.unique(geom_type):
         idx = np.flatnonzero(geom_type == type_value)
@@ -598,7 +618,7 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
     inverse = np.argsort(np.concatenate(order))
     phi = jnp.concatenate(phis)[inverse]
     normal_local = jnp.concatenate(normals)[inverse]
-    return phi, jnp.einsum("gij,gj->gi", colliders.rot, normal_local, precision=EXACT)
+    return phi, _rotate(colliders.rot, normal_local)
 
 
 def closest_geom(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

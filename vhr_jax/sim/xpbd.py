@@ -675,7 +675,12 @@ def pair_list(nl, capacity: int):
 def _solve_self_collision_pairs(x0, dx, w, pi, pj, distance, mu_s, mu_k):
     """``_solve_self_collision`` over a list of distinct pairs (``pair_list``): each pair's
     correction is computed once and scattered to both ends (i by its share along n, j by its
-    share against it); the same sums as the table form, in another order."""
+    share against it); the same sums as the table form, in another order.
+
+    Only touching pairs write: the others (and the padding) scatter to the row past the last
+    particle, which is dropped, so a substep does as many atomic adds as there are contacts, not
+    as there are slots (on a GPU the slots' six scatters were 40 % of a dressing step, the
+    padding all adding zeros to particle 0)."""
     p = x0.shape[0]
     valid = pj < p
     a = jnp.where(valid, pi, 0)
@@ -686,18 +691,18 @@ def _solve_self_collision_pairs(x0, dx, w, pi, pj, distance, mu_s, mu_k):
     c = safe.safe_norm(d) - distance
     c0 = safe.safe_norm(d0) - distance
     active = valid & (c < 0)
-    ones = active.astype(dx.dtype)
-    n_active = jnp.zeros(p, dx.dtype).at[a].add(ones).at[b].add(ones)
+    ends = jnp.concatenate([jnp.where(active, a, p), jnp.where(active, b, p)])  # (2M,), p: dropped
+    n_active = jnp.zeros(p, dx.dtype).at[ends].add(1.0, mode="drop")
     scale = 1.0 / jnp.maximum(jnp.maximum(n_active[a], n_active[b]), 1.0)
     wa, wb = w[a], w[b]
     share_a = jnp.where(active, safe.safe_div(wa, wa + wb) * scale, 0.0)
     share_b = jnp.where(active, safe.safe_div(wb, wa + wb) * scale, 0.0)
     push, stale, n, friction = _pair_response(d, rel, c, c0, active, mu_s, mu_k)
-    corr = (push - stale)[:, None] * n + friction
-    zeros = jnp.zeros_like(dx)
-    vel = zeros.at[a].add(share_a[:, None] * corr).at[b].add(-share_b[:, None] * corr)
-    shift = zeros.at[a].add((stale * share_a)[:, None] * n).at[b].add(-(stale * share_b)[:, None] * n)
-    return dx + vel, shift
+    # Per pair: the velocity-changing correction and the stale-overlap shift, side by side.
+    both = jnp.concatenate([(push - stale)[:, None] * n + friction, stale[:, None] * n], axis=-1)  # (M, 6)
+    update = jnp.concatenate([share_a[:, None] * both, -share_b[:, None] * both])  # (2M, 6)
+    summed = jnp.zeros((p, 6), dx.dtype).at[ends].add(update, mode="drop")
+    return dx + summed[:, :3], summed[:, 3:]
 
 
 def _contact_geometry(colliders, x0, dx):
