@@ -78,6 +78,9 @@ fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
 has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile
+# The self-collision neighbour list on real full-size gown states: occupancy, and its time reading all
+# 27 C slots against the task's candidate_capacity and smaller ones (same lists checked bit for bit).
+has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates none,task,320,256
 has gen_substeps && step gen_substeps ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}
 has gen_envs && step gen_envs ${GEN_ENVS_LIMIT:-110} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_MORE_ENVS:-512} --repeats 1 --override data.color_update=kernel
 # How much of a task's labels a k-NN median on a few geometric features explains, on full-size sets.

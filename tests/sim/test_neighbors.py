@@ -135,19 +135,22 @@ def test_masked_particles_excluded():
     assert not np.isin(np.flatnonzero(~mask), idx).any()
 
 
-def test_rest_exclusion():
-    # A 30x30 cloth of spacing h folded over itself: mesh neighbours (rest distance < 1.5 h)
-    # are close now but must not be listed; the other layer must be.
-    rng = np.random.default_rng(4)
-    h = 0.01
-    u, v = np.meshgrid(np.arange(30) * h, np.arange(30) * h, indexing="ij")
+def _folded_sheet(rng, h=0.01, side=30):
+    """A side x side cloth of spacing h folded over itself (rest, folded positions)."""
+    u, v = np.meshgrid(np.arange(side) * h, np.arange(side) * h, indexing="ij")
     rest = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], -1)
     x = rest.copy()
     fold = x[:, 0] > 0.145
     x[fold, 0] = 0.29 - x[fold, 0]
     x[fold, 2] = 0.006
-    x = (x + rng.normal(0, 0.0007, x.shape)).astype(np.float32)
-    rest = rest.astype(np.float32)
+    return rest.astype(np.float32), (x + rng.normal(0, 0.0007, x.shape)).astype(np.float32)
+
+
+def test_rest_exclusion():
+    # A 30x30 cloth of spacing h folded over itself: mesh neighbours (rest distance < 1.5 h)
+    # are close now but must not be listed; the other layer must be.
+    h = 0.01
+    rest, x = _folded_sheet(np.random.default_rng(4), h)
     n = x.shape[0]
     mask = np.ones(n, bool)
     radius, excl = 1.6 * h, 1.5 * h
@@ -230,6 +233,64 @@ def test_cell_overflow_flagged():
         check_overflow(nl, 32)
 
 
+@pytest.mark.parametrize("kind", ["clustered", "folded"])
+def test_packed_candidates_equal_all_slots_up_to_exact_capacity(kind):
+    """Reading only the occupied slots (candidate_capacity L) gives the list of all 27 C slots,
+    bit for bit, down to L = the largest candidate count; one less is an overflow, whose rows
+    are still true neighbours only."""
+    rng = np.random.default_rng(12)
+    if kind == "clustered":
+        x, rest, excl = clustered_cloud(rng, 1500), None, 0.0
+        radius, k, c = 0.012, 64, 96
+    else:
+        rest, x = _folded_sheet(rng)
+        radius, excl, k, c = 0.016, 0.015, 32, 32
+    n = x.shape[0]
+    mask = np.ones(n, bool)
+    kw = dict(radius=radius, capacity=k, cell_capacity=c, table_size=2048,
+              rest_positions=None if rest is None else jnp.asarray(rest), exclusion_radius=excl)
+    build = lambda cap: neighbor_list(jnp.asarray(x), jnp.asarray(mask), candidate_capacity=cap, **kw)  # noqa: E731
+    full = build(None)
+    most = int(full.max_candidates)
+    assert int(full.count.max()) + 1 <= most < 27 * c / 4  # a cloud fills few of the 27 C slots
+    assert_matches(full, x, mask, radius, k, rest, excl)
+    for cap in (most, most + 7, 27 * c):
+        packed = build(cap)
+        for field in ("idx", "count", "overflow", "cell_overflow", "max_cell_count", "max_candidates"):
+            np.testing.assert_array_equal(np.asarray(getattr(packed, field)), np.asarray(getattr(full, field)), err_msg=field)
+        check_overflow(packed, k, cap)
+    short = build(most - 1)
+    assert bool(short.overflow) and not bool(short.cell_overflow)
+    assert int(short.max_candidates) == most
+    cert, poss = reference(x, mask, radius, rest, excl)
+    idx = np.asarray(short.idx)
+    assert all(set(idx[i][idx[i] < n].tolist()) <= poss[i] for i in range(n))
+    with pytest.raises(ValueError, match=rf"{most} candidates > candidate_capacity {most - 1}\b"):
+        check_overflow(short, k, most - 1)
+
+
+def test_packed_candidates_under_vmap_and_masks():
+    """Batched, with masked particles (NaN positions) and per-scene radii, the packed path
+    equals the full one scene by scene."""
+    rng = np.random.default_rng(13)
+    b, n = 4, 400
+    xs = np.stack([clustered_cloud(rng, n, clusters=5, spread=0.04) for _ in range(b)])
+    masks = rng.uniform(size=(b, n)) < 0.85
+    xs[~masks] = np.nan
+    radii = np.linspace(0.01, 0.02, b).astype(np.float32)
+    build = lambda cap: jax.jit(jax.vmap(lambda x, m, r: neighbor_list(  # noqa: E731
+        x, m, radius=r, capacity=32, cell_capacity=32, table_size=1024, candidate_capacity=cap)))
+    full = build(None)(jnp.asarray(xs), jnp.asarray(masks), jnp.asarray(radii))
+    cap = int(np.max(np.asarray(full.max_candidates)))
+    packed = build(cap)(jnp.asarray(xs), jnp.asarray(masks), jnp.asarray(radii))
+    assert not np.any(np.asarray(full.overflow))
+    for a, p in zip(jax.tree.leaves(full), jax.tree.leaves(packed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(p))
+    k = 2
+    assert_matches(jax.tree.map(lambda a: a[k], packed), np.where(masks[k][:, None], xs[k], 0.0),
+                   masks[k], float(radii[k]), 32)
+
+
 # ----------------------------------------------------------------------------- hashing, batching
 
 
@@ -283,7 +344,7 @@ def test_jit_vmap_batch_equals_loop():
             jnp.asarray(xs[k]), jnp.asarray(masks[k]), radius=float(radii[k]), capacity=24,
             cell_capacity=32, table_size=1024,
         )
-        for field in ("idx", "count", "overflow", "cell_overflow", "max_cell_count"):
+        for field in ("idx", "count", "overflow", "cell_overflow", "max_cell_count", "max_candidates"):
             np.testing.assert_array_equal(
                 np.asarray(getattr(out, field))[k], np.asarray(getattr(one, field))
             )
@@ -318,6 +379,7 @@ def test_check_overflow_batched_message():
         overflow=jnp.array([False, True]),
         cell_overflow=jnp.array([False, False]),
         max_cell_count=jnp.array([2, 3], jnp.int32),
+        max_candidates=jnp.array([5, 12], jnp.int32),
     )
     with pytest.raises(ValueError, match="largest neighbour count 9 > capacity 4"):
         check_overflow(nl, 4)

@@ -236,9 +236,9 @@ def test_gradients_through_contact_are_finite():
 
 def test_config_validation_names_every_bad_field():
     with pytest.raises(ValueError) as err:
-        xpbd.SolverConfig(frame_dt=-1.0, substeps=0, method="newton")
+        xpbd.SolverConfig(frame_dt=-1.0, substeps=0, method="newton", candidate_capacity=0)
     text = str(err.value)
-    assert "frame_dt" in text and "substeps" in text and "method" in text
+    assert "frame_dt" in text and "substeps" in text and "method" in text and "candidate_capacity" in text
 
 
 def test_mesh_collider_holds_cloth_in_a_non_convex_bowl():
@@ -265,8 +265,9 @@ def test_without_cloth_friction_a_fine_layer_sinks_into_the_one_below():
     assert gap.figure < 0.9 * val.SELF_COLLISION_KEEP * config.self_collision_distance, gap.row()
 
 
-def test_a_truncated_neighbour_list_is_reported_and_check_rollout_raises():
-    crowded_config = xpbd.SolverConfig(damping=2.0, self_collision=True, cell_capacity=2)
+@pytest.mark.parametrize("budget", ["cell_capacity", "candidate_capacity"])
+def test_a_truncated_neighbour_list_is_reported_and_check_rollout_raises(budget):
+    crowded_config = xpbd.SolverConfig(damping=2.0, self_collision=True, **{budget: 2})
     gap, _ = val.stacked_layers(n=13, seconds=0.1, config=crowded_config)
     assert gap.details["neighbor_overflow"] and not gap.passed
     config = xpbd.SolverConfig(self_collision=True)
@@ -276,7 +277,7 @@ def test_a_truncated_neighbour_list_is_reported_and_check_rollout_raises():
     final, out = jax.jit(lambda s: xpbd.rollout(model, None, s, path, config=config))(state)
     crowded = out.replace(neighbor_overflow=out.neighbor_overflow.at[1].set(True))
     assert xpbd.check_rollout(final, out, config) == {"scenes": 1, "blown_up": 0, "blown_up_scenes": []}
-    with pytest.raises(xpbd.SimulationError, match=r"1 frame\(s\).*cell_capacity=2\b"):
+    with pytest.raises(xpbd.SimulationError, match=rf"1 frame\(s\).*\b{budget}=2\b"):
         xpbd.check_rollout(final, crowded, crowded_config)
 
 

@@ -1,7 +1,8 @@
 """Fixed-capacity particle neighbour lists (cell grid + spatial hash) for cloth self-collision.
 
 Shape glossary: P particles (padded; ``mask`` marks the real ones), K neighbour ``capacity``,
-C ``cell_capacity`` (particles read per hash bucket), T ``table_size`` (hash buckets).
+C ``cell_capacity`` (particles read per hash bucket), T ``table_size`` (hash buckets), L
+``candidate_capacity`` (candidates read per particle, at most 27 C).
 
 In the style of jax-md's neighbour lists: every shape is fixed by the static arguments, and
 nothing is truncated silently; ``NeighborList.overflow`` says when a list or a bucket was cut,
@@ -24,11 +25,21 @@ Construction (:func:`neighbor_list`):
      keeps those within ``radius`` (and not excluded at rest), and compacts the K smallest
      indices, in increasing order, padded with the sentinel P.
 
-Cost per particle: 27 * C candidate reads and a sort of those 27 * C keys; memory
-O(P * 27 * C) int32 at peak (vmap materialises the candidates of all particles at once), so
-the time grows linearly in C: keep C near the real occupancy (``max_cell_count``). Measured on
-one H100 (jit + vmap, K = 32, C = 8, T = 2 P, a wavy noisy sheet): 256 scenes x 2500 particles
-in 7.3 ms, 64 x 5000 in 3.7 ms (C = 16 doubles both); the brute-force path took 93 ms / 144 ms.
+Cost per particle: 27 * C candidate slots (gathered, tested and sorted), of which a cloth fills
+few: C must cover the fullest bucket (a gown bunched at the elbow put 23 particles in one), but
+a particle's 27 buckets hold a few dozen in all. With ``candidate_capacity`` L < 27 C the
+kernel instead reads only the occupied slots, packed into L: a running sum of the 27 bucket
+occupancies maps candidate t to its bucket and slot (a binary search over 27 sums), so the
+gathers, distance tests and the final sort run over L slots, not 27 C. A particle whose buckets
+hold more than L sets the overflow (``max_candidates`` says how many), like a full bucket.
+On a CPU, paper-sized gown states from a rollout (K = 64, C = 32: 864 slots; at most 171
+candidates) took 1.35x less time at L = 416 and 2.3x less at L = 256 (RESULTS.md).
+
+Memory O(P * L) at peak (vmap materialises the candidates of all particles at once), so the
+time grows linearly in L (or C): keep them near the real occupancy (``max_candidates``,
+``max_cell_count``). Measured on one H100 (jit + vmap, K = 32, C = 8, T = 2 P, no L, a wavy
+noisy sheet): 256 scenes x 2500 particles in 7.3 ms, 64 x 5000 in 3.7 ms (C = 16 doubles both);
+the brute-force path took 93 ms / 144 ms.
 
 Distances are compared squared (``d^2 < radius^2``): no square root, hence no norm to guard.
 The outputs are integers; positions go through ``stop_gradient``.
@@ -72,6 +83,9 @@ class NeighborList:
       cell_overflow: () bool, some hash bucket held more than C particles (C too small, or
         ``table_size`` too small so that many cells collide).
       max_cell_count: () int32 largest bucket occupancy (0 for the brute-force path).
+      max_candidates: () int32 most candidates one particle read: the particles, at most C
+        per bucket, of its distinct neighbour buckets (0 for the brute-force path). Above
+        ``candidate_capacity`` the list is incomplete (``overflow``).
     """
 
     idx: jax.Array
@@ -79,6 +93,7 @@ class NeighborList:
     overflow: jax.Array
     cell_overflow: jax.Array
     max_cell_count: jax.Array
+    max_candidates: jax.Array
 
     @property
     def capacity(self) -> int:
@@ -127,7 +142,7 @@ def _check_args(x, mask, capacity, rest_positions):
         raise ValueError(f"rest_positions must be {x.shape}, got {rest_positions.shape}")
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "cell_capacity", "table_size"))
+@functools.partial(jax.jit, static_argnames=("capacity", "cell_capacity", "table_size", "candidate_capacity"))
 def neighbor_list(
     x: jax.Array,
     mask: jax.Array,
@@ -138,16 +153,17 @@ def neighbor_list(
     table_size: int,
     rest_positions: jax.Array | None = None,
     exclusion_radius=0.0,
+    candidate_capacity: int | None = None,
 ) -> NeighborList:
     """Neighbour lists of all particles from a hashed cell grid.
 
     Pairs (i, j), i != j, both valid, with ``|x_i - x_j| < radius`` and (when ``rest_positions``
     is given) ``|rest_i - rest_j| >= exclusion_radius``; listed in both directions.
 
-    Static (changing them recompiles): ``capacity``, ``cell_capacity``, ``table_size``, the
-    shapes, and whether ``rest_positions`` is given. Dynamic (may be traced, batched under
-    vmap): ``x``, ``mask``, ``radius`` (the cell edge follows it, so the grid is rebuilt from
-    it each call), ``rest_positions``, ``exclusion_radius``.
+    Static (changing them recompiles): ``capacity``, ``cell_capacity``, ``table_size``,
+    ``candidate_capacity``, the shapes, and whether ``rest_positions`` is given. Dynamic (may
+    be traced, batched under vmap): ``x``, ``mask``, ``radius`` (the cell edge follows it, so
+    the grid is rebuilt from it each call), ``rest_positions``, ``exclusion_radius``.
 
     Args:
       x: (P, 3) positions [m].
@@ -162,6 +178,9 @@ def neighbor_list(
       rest_positions: optional (P, 3) rest positions [m] for the exclusion test.
       exclusion_radius: pairs closer than this at rest are dropped [m]; ignored without
         ``rest_positions``.
+      candidate_capacity: L, candidates read per particle (module docstring, step 4); None
+        (or >= 27 C) reads all 27 C slots. The same list either way unless a particle has more
+        than L candidates, which sets ``overflow``.
 
     Returns:
       the :class:`NeighborList`.
@@ -171,6 +190,10 @@ def neighbor_list(
         raise ValueError(
             f"cell_capacity and table_size must be >= 1, got {cell_capacity}, {table_size}"
         )
+    if candidate_capacity is not None and candidate_capacity < 1:
+        raise ValueError(f"candidate_capacity must be >= 1 or None, got {candidate_capacity}")
+    slots = 27 * cell_capacity
+    packed = candidate_capacity is not None and candidate_capacity < slots
     n = x.shape[0]
     mask = mask.astype(bool)
     x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0)
@@ -201,32 +224,46 @@ def neighbor_list(
     slot = jnp.arange(cell_capacity, dtype=jnp.int32)
     earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)  # earlier[o, p]: p < o
 
+    def candidates(b, repeated):
+        """Sorted slots (S,) of one particle's candidates, which of them to read, their count."""
+        held = jnp.where(repeated, 0, jnp.minimum(occupancy[b], cell_capacity))  # (27,)
+        if not packed:
+            s = (start[b][:, None] + slot).reshape(-1)  # (27 C,)
+            return s, (slot < held[:, None]).reshape(-1), jnp.sum(held)
+        ends = jnp.cumsum(held)  # candidate t lies in bucket o with ends[o-1] <= t < ends[o]
+        t = jnp.arange(candidate_capacity, dtype=jnp.int32)
+        o = jnp.minimum(jnp.searchsorted(ends, t, side="right"), 26)
+        return start[b[o]] + t - (ends[o] - held[o]), t < ends[-1], ends[-1]
+
     def kernel(i, xi, cell_i, valid_i, rest_i):
-        """Neighbours of one particle: (K,) indices and the true count."""
+        """Neighbours of one particle: (K,) indices, the true count and its candidate count."""
         b = _cell_hash(cell_i + offsets, table_size)  # (27,)
         repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # bucket seen before
-        s = start[b][:, None] + slot  # (27, C) sorted slots
-        read = (slot < occupancy[b][:, None]) & ~repeated[:, None]
-        s = jnp.minimum(s, max(n - 1, 0)).reshape(-1)
+        s, read, read_count = candidates(b, repeated)
+        s = jnp.minimum(s, max(n - 1, 0))
         j = order[s]
         d = x_sorted[s] - xi
-        hit = read.reshape(-1) & (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i
+        hit = read & (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i
         if rest_sorted is not None:
             hit = hit & ~_excluded(rest_i, rest_sorted[s], exclusion_radius)
         count = jnp.sum(hit, dtype=jnp.int32)
-        return _first_k(jnp.where(hit, j, n), capacity, n), count
+        return _first_k(jnp.where(hit, j, n), capacity, n), count, jnp.where(valid_i, read_count, 0)
 
     rest_q = jnp.zeros_like(x) if rest_positions is None else rest_positions
-    idx, count = jax.vmap(kernel)(jnp.arange(n, dtype=jnp.int32), x, cell, mask, rest_q)
+    idx, count, read_count = jax.vmap(kernel)(jnp.arange(n, dtype=jnp.int32), x, cell, mask, rest_q)
     max_cell_count = jnp.max(occupancy)
+    max_candidates = jnp.max(read_count).astype(jnp.int32)
     cell_overflow = max_cell_count > cell_capacity
     overflow = jnp.any(count > capacity) | cell_overflow
+    if packed:
+        overflow = overflow | (max_candidates > candidate_capacity)
     return NeighborList(
         idx=idx,
         count=count,
         overflow=overflow,
         cell_overflow=cell_overflow,
         max_cell_count=max_cell_count.astype(jnp.int32),
+        max_candidates=max_candidates,
     )
 
 
@@ -242,7 +279,7 @@ def neighbor_list_brute_force(
     """Same result as :func:`neighbor_list` by testing all P^2 pairs; for small P (a few hundred).
 
     Static: ``capacity``, shapes, whether ``rest_positions`` is given. Memory O(P^2).
-    ``cell_overflow`` is always False and ``max_cell_count`` 0.
+    ``cell_overflow`` is always False, ``max_cell_count`` and ``max_candidates`` 0.
     """
     _check_args(x, mask, capacity, rest_positions)
     n = x.shape[0]
@@ -267,15 +304,17 @@ def neighbor_list_brute_force(
         overflow=jnp.any(count > capacity),
         cell_overflow=jnp.zeros((), bool),
         max_cell_count=jnp.zeros((), jnp.int32),
+        max_candidates=jnp.zeros((), jnp.int32),
     )
 
 
-def check_overflow(nl: NeighborList, capacity: int) -> None:
+def check_overflow(nl: NeighborList, capacity: int, candidate_capacity: int | None = None) -> None:
     """Host check: raise ``ValueError`` if the list (or any list of a batch) was truncated.
 
     The message names the largest neighbour count against ``capacity`` and, when a bucket
-    overflowed, the largest bucket occupancy. Forces a device-to-host transfer; call it
-    outside jit (e.g. once per frame or per rollout).
+    overflowed, the largest bucket occupancy, and when a particle read more candidates than
+    ``candidate_capacity`` (pass the one the list was built with), their largest number.
+    Forces a device-to-host transfer; call it outside jit (e.g. once per frame or per rollout).
     """
     overflow = bool(np.any(np.asarray(nl.overflow)))
     if not overflow:
@@ -289,5 +328,11 @@ def check_overflow(nl: NeighborList, capacity: int) -> None:
         msg += (
             f"; a hash bucket held {max_cell} particles > cell_capacity (raise cell_capacity "
             "or table_size; counts may then be underestimated)"
+        )
+    max_candidates = int(np.max(np.asarray(nl.max_candidates)))
+    if candidate_capacity is not None and max_candidates > candidate_capacity:
+        msg += (
+            f"; a particle had {max_candidates} candidates > candidate_capacity {candidate_capacity} "
+            "(raise candidate_capacity; counts may then be underestimated)"
         )
     raise ValueError(msg)

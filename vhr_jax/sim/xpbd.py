@@ -95,6 +95,9 @@ class SolverConfig:
       self_collision_margin: the neighbour list is built once per frame with radius
         distance + margin, so a pair may close in by up to the margin within a frame [m].
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
+      candidate_capacity: candidates a particle reads when its list is built (None: all 27
+        cell_capacity slots of its neighbour cells; ``neighbors.neighbor_list``): the list's
+        time grows with it, and a particle with more is an overflow.
       pair_capacity: None: the self-collision solve runs over the (P, neighbor_capacity)
         neighbour table, every slot, each pair twice (once from each end). An int M: the
         frame's distinct pairs are packed once into a list of M (i < j) and the solve runs over
@@ -142,6 +145,7 @@ class SolverConfig:
     neighbor_capacity: int = 16
     pair_capacity: int | None = None
     cell_capacity: int = 16
+    candidate_capacity: int | None = None
     hash_table_size: int = 4096
     blowup_speed: float = 50.0
     grasp_force_limit: float | None = None
@@ -181,6 +185,8 @@ class SolverConfig:
             errors.append(f"grasp_force_limit must be > 0 N or None, got {self.grasp_force_limit}")
         if self.pair_capacity is not None and self.pair_capacity < 1:
             errors.append(f"pair_capacity must be >= 1 or None, got {self.pair_capacity}")
+        if self.candidate_capacity is not None and self.candidate_capacity < 1:
+            errors.append(f"candidate_capacity must be >= 1 or None, got {self.candidate_capacity}")
         if self.self_collision_friction < 0:
             errors.append(f"self_collision_friction must be >= 0, got {self.self_collision_friction}")
         if len(self.gravity) != 3:
@@ -650,6 +656,7 @@ def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Arr
         capacity=config.neighbor_capacity,
         cell_capacity=config.cell_capacity,
         table_size=config.hash_table_size,
+        candidate_capacity=config.candidate_capacity,
         rest_positions=model.rest_positions,
         exclusion_radius=config.self_collision_exclusion,
     )
@@ -932,8 +939,9 @@ class Rollout:
       max_speed: (T,) fastest valid particle at each frame end [m/s].
       contacts: Contacts with a leading T axis.
       neighbor_overflow: (T,) bool, the frame's self-collision neighbour list was truncated
-        (some particle had more than ``neighbor_capacity`` candidates, a hash bucket more
-        than ``cell_capacity``, or the cloth more than ``pair_capacity`` distinct pairs):
+        (some particle had more than ``neighbor_capacity`` neighbours or ``candidate_capacity``
+        candidates, a hash bucket more than ``cell_capacity``, or the cloth more than
+        ``pair_capacity`` distinct pairs):
         pairs were missed; raise the capacities. Always False
         without self-collision. ``check_rollout`` turns it into an error on the host.
     """
@@ -998,9 +1006,12 @@ def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seed
             f"neighbor_capacity={config.neighbor_capacity} candidates within "
             f"{config.self_collision_distance + config.self_collision_margin:.4g} m of a particle "
             f"or more than cell_capacity={config.cell_capacity} particles in a hash bucket"
+            + ("" if config.candidate_capacity is None else
+               f", or more than candidate_capacity={config.candidate_capacity} candidates in a particle's cells")
             + ("" if config.pair_capacity is None else
                f", or more than pair_capacity={config.pair_capacity} pairs in the cloth")
-            + "; raise neighbor_capacity / cell_capacity / pair_capacity (or lower self_collision_margin)"
+            + "; raise neighbor_capacity / cell_capacity / candidate_capacity / pair_capacity"
+            " (or lower self_collision_margin)"
         )
     bad = [(names[i].item(), int(frames[i])) for i in np.flatnonzero(blown)]
     return {"scenes": int(blown.size), "blown_up": len(bad), "blown_up_scenes": bad}

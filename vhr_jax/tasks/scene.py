@@ -468,9 +468,14 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
     about pi (R / s)^2 particles within R and (R / s)^2 per grid cell, and a gown bunched at
     the elbow stacks several layers (the full-size gown, R / s = 1.75, reached 56 neighbours
     and 23 per cell with the old fixed budgets of 16), so ``NEIGHBOR_LAYERS`` and
-    ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8. The solve runs
-    over a list of ``PAIRS_PER_PARTICLE`` distinct pairs per particle (``pair_capacity``, in
-    multiples of 1024), not over the neighbour table's P K slots.
+    ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8. A particle reads
+    the particles of its 27 neighbour cells, not all 27 ``cell_capacity`` slots: as many as
+    fill its 27 cells (a cube of edge 3 R) at the density of ``neighbor_capacity`` particles
+    in a ball of radius R (``candidate_capacity`` = 27 / (4 pi / 3) K, about 6.4 K), which a
+    sheet's layers, at most sqrt(2) 9 (R / s)^2 particles each in the cube against pi (R / s)^2
+    in the ball, reach only past the neighbour budget. The solve runs over a list of
+    ``PAIRS_PER_PARTICLE`` distinct pairs per particle (``pair_capacity``, in multiples of
+    1024), not over the neighbour table's P K slots.
     """
     if not self_collision:
         return dataclasses.replace(base, self_collision=False)
@@ -478,14 +483,18 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
     distance = SELF_COLLISION_SPACINGS * spacing_m
     ratio = (distance + base.self_collision_margin) / spacing_m
     budget = lambda count: int(8 * np.ceil(max(16.0, count) / 8))  # noqa: E731
+    neighbor_capacity = budget(NEIGHBOR_LAYERS * np.pi * ratio**2)
+    cell_capacity = budget(CELL_LAYERS * ratio**2)
+    candidates = budget(27.0 / (4.0 * np.pi / 3.0) * neighbor_capacity)
     return dataclasses.replace(
         base,
         self_collision=True,
         self_collision_distance=distance,
         self_collision_exclusion=SELF_COLLISION_EXCLUSION_SPACINGS * spacing_m,
         hash_table_size=table,
-        neighbor_capacity=budget(NEIGHBOR_LAYERS * np.pi * ratio**2),
-        cell_capacity=budget(CELL_LAYERS * ratio**2),
+        neighbor_capacity=neighbor_capacity,
+        cell_capacity=cell_capacity,
+        candidate_capacity=candidates if candidates < 27 * cell_capacity else None,
         pair_capacity=int(1024 * np.ceil(PAIRS_PER_PARTICLE * particle_count / 1024)),
     )
 
