@@ -242,7 +242,8 @@ def test_hash_is_the_same_in_another_process(spec):
     code = ("from vhr_jax.data import splits; from vhr_jax.tasks import Task, Split; "
             "print(splits.spec_hash(splits.smoke_spec(Task.BATHING, Split.VALIDATION)))")
     env = dict(os.environ, PYTHONHASHSEED="12345", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, f"the other process failed ({out.returncode}):\n{out.stderr[-4000:]}"
     assert out.stdout.strip() == splits.spec_hash(spec)
 
 
