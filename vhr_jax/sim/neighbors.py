@@ -232,7 +232,7 @@ def neighbor_list(
             return s, (slot < held[:, None]).reshape(-1), jnp.sum(held)
         ends = jnp.cumsum(held)  # candidate t lies in bucket o with ends[o-1] <= t < ends[o]
         t = jnp.arange(candidate_capacity, dtype=jnp.int32)
-        o = jnp.minimum(jnp.searchsorted(ends, t, side="right"), 26)
+        o = jnp.minimum(jnp.searchsorted(ends, t, side="right", method="scan_unrolled"), 26)  # 5 steps, no loop
         return start[b[o]] + t - (ends[o] - held[o]), t < ends[-1], ends[-1]
 
     def kernel(i, xi, cell_i, valid_i, rest_i):
