@@ -7,7 +7,10 @@ at the start of every ``--stride``-th frame are kept. On those states:
 1. Occupancy (one ``"kind": "occupancy"`` line): per state the largest neighbour count, bucket
    occupancy and candidate count (``NeighborList.max_candidates``: the particles, at most C per
    bucket, of a particle's distinct neighbour buckets), as the maximum and quantiles over states,
-   with the task's budgets (K, C, 27 C and the ``candidate_capacity`` the task uses).
+   with the task's budgets (K, C, 27 C and the ``candidate_capacity`` the task uses);
+   ``candidates_per_count`` is the largest ratio, over states, of a state's most candidates to its
+   most neighbours (large where a state has few neighbours: the particle's own layer, excluded at
+   rest, is read too).
 2. Timing (one ``"kind": "timing"`` line per candidate capacity L): the list of a batch of
    ``--batch`` states under ``jax.vmap``, compile time apart, median of ``--repeats`` calls;
    how many of all states overflow at that L, and whether every state that does not gives the
