@@ -75,6 +75,15 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
+# The kernel row with an older package (BASE: a folder holding an exported vhr_jax/, e.g.
+# `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
+if has gen_base; then
+  if [ -n "${BASE:-}" ] && [ -d "$BASE/vhr_jax" ]; then
+    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel
+  else
+    echo "== gen_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
+  fi
+fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
 has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile
