@@ -33,6 +33,8 @@ CLOSED_FORM_ATOL = 1e-10
 #: Against the optimisation-based ellipsoid reference (converged to ~1e-12 m in practice).
 ELLIPSOID_PHI_ATOL = 1e-9
 ELLIPSOID_NORMAL_ATOL = 1e-6
+#: Halvings of the float64 bisection reference for ellipsoid normals (its bracket spans < 1 m^2).
+ELLIPSOID_REFERENCE_HALVINGS = 200
 #: Float32 ellipsoid against float64 [m] (~1e-5 of the 0.1 m scale).
 FLOAT32_ATOL = 1e-6
 #: Dense surface samples of the ellipsoid reference (its local refinement starts).
@@ -280,6 +282,55 @@ def test_primitive_matches_numpy_reference(geom_type):
         phi_atol = normal_atol = CLOSED_FORM_ATOL
     np.testing.assert_allclose(phi, phi_ref, rtol=0, atol=phi_atol)
     np.testing.assert_allclose(normal, normal_ref, rtol=0, atol=normal_atol)
+
+
+def _ref_ellipsoid_normal(x, size, halvings=ELLIPSOID_REFERENCE_HALVINGS):
+    """Normals from the Lagrange condition, its root bracketed by plain float64 bisection.
+
+    The closest point y of x satisfies y_i = a_i^2 x_i / (a_i^2 - b^2 + u) with
+    sum (y_i / a_i)^2 = 1 (b the smallest semi-axis, u > 0 the multiplier shifted by b^2, so that
+    the thin axis' denominator is u itself, without cancellation); the left side decreases in u,
+    so halving [0, u_hi] converges. Needs x off the smallest axis' plane (a root exists there).
+    """
+    a = np.asarray(size, dtype=np.float64)
+    shift = a**2 - np.min(a) ** 2
+    u_lo = np.zeros(len(x))
+    u_hi = np.linalg.norm(a * x, axis=1) + np.max(a) ** 2  # every term below (a_i x_i / |a x|)^2
+
+    def excess(u):
+        return np.sum((a * x / (shift + u[:, None])) ** 2, axis=1) - 1.0
+
+    for _ in range(halvings):
+        mid = 0.5 * (u_lo + u_hi)
+        above = excess(mid) > 0
+        u_lo, u_hi = np.where(above, mid, u_lo), np.where(above, u_hi, mid)
+    y = a**2 * x / (shift + 0.5 * (u_lo + u_hi)[:, None])
+    gradient = y / a**2
+    return gradient / np.linalg.norm(gradient, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("size", [(0.3, 0.05, 0.003), (0.2, 0.2, 0.01), (0.01, 0.4, 0.01)],
+                         ids=["ratio-100", "oblate-20", "prolate-40"])
+def test_eccentric_ellipsoid_matches_reference(size):
+    """The fixed Newton count holds where it converges slowest: eccentric, near the thin plane.
+
+    Distances against the optimisation reference; normals against a bisection of the Lagrange
+    condition (the optimisation's normals are only good to ~1e-6 this close to a thin plane).
+    """
+    rng = np.random.default_rng(11)
+    size = np.asarray(size)
+    x = _sample_points(rng, GeomType.ELLIPSOID, size)
+    thin = int(np.argmin(size))
+    x[:100, thin] = np.copysign(10.0 ** rng.uniform(-9, -3, 100), rng.normal(size=100)) * size[thin]
+    on_surface = rng.normal(size=(50, 3))
+    on_surface /= np.linalg.norm(on_surface, axis=1, keepdims=True)
+    x[100:150] = size * on_surface * (1.0 + 10.0 ** rng.uniform(-6, -1, (50, 1)) * rng.choice([-1, 1], (50, 1)))
+    assert np.all(x[:, np.isclose(size, size[thin])] != 0)
+    with jax.enable_x64(True):
+        phi, normal, _, _ = _kernel_on_points(GeomType.ELLIPSOID, x, size)
+    phi_ref, _ = _ref_ellipsoid(x, size)
+    np.testing.assert_allclose(phi, phi_ref, rtol=0, atol=ELLIPSOID_PHI_ATOL)
+    np.testing.assert_allclose(normal, _ref_ellipsoid_normal(x, size), rtol=0, atol=ELLIPSOID_PHI_ATOL)
 
 
 def test_ellipsoid_float32_matches_float64():

@@ -131,18 +131,15 @@ class Colliders:
 #: Local axis indices.
 _X, _Z = 0, 2
 
-#: Ellipsoid root bracketing steps. Geometric halving (used while the bracket spans more than a
-#: factor ``_GEOMETRIC_BISECTION_RATIO``) shrinks any float32/float64 ratio to < 2 in ~11 steps;
-#: the remaining arithmetic halvings leave a relative bracket of ~2^-21, float32 resolution.
-ELLIPSOID_BISECTION_STEPS = 32
-#: Newton steps after bisection, started from the bracket's lower end where F >= 0: F is convex
-#: and decreasing, so they climb monotonically to the root; quadratic convergence takes ~2^-21
-#: to float64 resolution in 2 steps, the rest is margin for near-degenerate (near-axis) points.
-ELLIPSOID_NEWTON_STEPS = 4
-#: Bracket ratio hi / lo above which the ellipsoid bisection splits geometrically, so that roots
-#: many orders of magnitude below the upper bound (points very close to a symmetry plane) are
-#: still found to relative precision.
-_GEOMETRIC_BISECTION_RATIO = 2.0
+#: Newton steps on h(sigma) = 1 / |w(sigma)| = 1 from Eberly's lower bound. h is exactly linear
+#: for a sphere and close to linear for any ellipsoid, so the iterates climb to the root in 2
+#: steps for most points; points near the thin axis' plane, or near two planes, take the
+#: longest. `experiments/ellipsoid_steps.py` (the kernel in float64 against a 200-halving
+#: bisection, 20,000 points per eccentricity): with 16 steps the largest distance error is
+#: 7e-15 m up to semi-axis ratio 100 and 6e-12 m at 500; 14 steps leave 2e-9 m (ratio 100) and
+#: 4e-7 m (500), 12 steps 3e-6 m already at ratio 3. The bisection this replaced took 32 + 4
+#: evaluations of the secular function.
+ELLIPSOID_NEWTON_STEPS = 16
 
 #: Default mesh grid nodes per axis.
 DEFAULT_GRID_RESOLUTION = 32
@@ -369,21 +366,15 @@ def _ellipsoid_root(n, rm1):
     )
     hi = safe_norm(scaled)
 
-    def bisect(_, bracket):
-        lo, hi = bracket
-        geometric = (lo > 0) & (hi > _GEOMETRIC_BISECTION_RATIO * lo)
-        mid = jnp.where(geometric, jnp.sqrt(lo * jnp.where(geometric, hi, 1.0)), 0.5 * (lo + hi))
-        f, _, _ = _ellipsoid_secular(mid, n, rm1)
-        above = f > 0
-        return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
-
-    lo, hi = jax.lax.fori_loop(0, ELLIPSOID_BISECTION_STEPS, bisect, (lo, hi))
-
     def newton(_, sigma):
-        f, fprime, _ = _ellipsoid_secular(sigma, n, rm1)
-        return jnp.clip(sigma - safe_div(f, fprime), lo, hi)
+        # Newton on h = g^-1/2 = 1 with g = |w|^2 = F + 1: sigma - (h - 1) / h' =
+        # sigma + 2 g (1 - sqrt(g)) / F'. Clipped to the bracket (F' = 0 only where w = 0). g is
+        # written out (fuses on a GPU; as accurate here as the reduction F keeps, measured).
+        _, fprime, w = _ellipsoid_secular(sigma, n, rm1)
+        g = _sum3(w * w)
+        return jnp.clip(sigma + safe_div(2.0 * g * (1.0 - jnp.sqrt(g)), fprime), lo, hi)
 
-    sigma = jax.lax.fori_loop(0, ELLIPSOID_NEWTON_STEPS, newton, lo)
+    sigma = jax.lax.fori_loop(0, ELLIPSOID_NEWTON_STEPS, newton, lo, unroll=True)
     return jnp.where(_ellipsoid_degenerate(n, rm1), 0.0, sigma)
 
 
