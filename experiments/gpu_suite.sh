@@ -26,9 +26,10 @@ has sim && step sim 170 $PY experiments/bench_sim.py --sizes 25,50,100 --batches
 # The colour update as a scatter (the default) against the gather, with each program's top ops.
 has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --sizes 25,100 --batches 1,1024 --methods gauss_seidel --color-update gather --frames 2 --max-particles 0 --profile
 # The Pallas kernels' equality tests run on the GPU too (compiled by Triton there, against XLA on the
-# same GPU; pytest travels as a wheel in .whl).
-has gpu_tests && step gpu_tests 150 $PY -m pytest -q -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "${GPU_TESTS_K:-kernel or fps}"
-has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -p no:cacheprovider tests/sim/test_coalesced.py
+# same GPU; pytest travels as a wheel in .whl). One process: `-o addopts=` drops pyproject's
+# pytest-xdist options (parallel workers would each take the GPU's memory), so xdist need not travel.
+has gpu_tests && step gpu_tests 150 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "${GPU_TESTS_K:-kernel or fps}"
+has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_coalesced.py
 # The particle-major batched sweep against the scatter (and the kernel), each program's top ops.
 has coalesced && XLA_FLAGS=$NOCB step coalesced ${COALESCED_LIMIT:-200} $PY experiments/bench_sim.py --sizes ${COALESCED_SIZES:-25,100} --batches ${COALESCED_BATCHES:-64,1024} --methods gauss_seidel --color-update ${COALESCED_UPDATES:-scatter,coalesced} --frames 2 --max-particles 0 --profile
 # The whole Gauss-Seidel sweep as one Pallas (Triton) kernel per scene, two chunk shapes, profiled.
