@@ -53,6 +53,8 @@ has models_rest && VHR_JAX_GPU_AUTOTUNE=1 step models_rest ${MODELS_REST_LIMIT:-
 has models_gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step models_gns_autotune 240 $PY experiments/bench_models.py --models gns --gns-dtype float32,bfloat16 --peer .peers/torch_models --peer-python $PY --peer-args "--tf32 on"
 # task_stats in two steps (on a GPU every trajectory is observed inside the statistics pass).
 has tasks && step tasks 220 $PY experiments/task_stats.py --tasks dressing --trajectories 50 --out "$OUT"
+# The same 50 dressing trajectories at fewer substeps (40 is the default): do the labels hold?
+has tasks_substeps && step tasks_substeps 220 $PY experiments/task_stats.py --tasks dressing --trajectories 50 --substeps ${TASK_SUBSTEPS:-20} --out "$OUT/substeps"
 has tasks_dish && step tasks_dish 150 $PY experiments/task_stats.py --tasks dish_washing --trajectories ${DISH_TRAJ:-50} --out "$OUT"
 has tasks_other && step tasks_other 220 $PY experiments/task_stats.py --tasks bathing,dish_washing,primitive_shapes --trajectories 50 --out "$OUT"
 # The training stream with the kernel sweep, and the models with XLA's autotuner on and with cuBLAS
