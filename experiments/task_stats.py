@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vhr_jax import config as config_lib
 from vhr_jax import tasks
 from vhr_jax.sense import observe as observe_lib
 from vhr_jax.sense import scene_view
@@ -75,7 +76,8 @@ def frame_counts(sense, scene, view, x, contacts, frame):
     return {"cloth": info.cloth_count, "object": info.object_kept, "object_before_crop": info.object_count,
             "overflow": overflow, "label_force": labels.total_force - labels.unassigned_force,
             "total_force": labels.total_force, "contact_points": jnp.sum(labels.contact & labels.mask),
-            "in_trajectory": scene.frame_mask[frame]}
+            "in_trajectory": scene.frame_mask[frame], "raster_pairs": info.raster_pair_count,
+            "cloth_pixels": info.cloth_pixel_count}
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
@@ -95,6 +97,11 @@ def table1_columns(counts, used, trajectories, sense, args) -> dict:
                                     / max(float(counts["contact_points"][used].sum()), 1.0)),
         "mean_contact_points": float(counts["contact_points"][used].mean()),
         "camera_px": [intr.width, intr.height],
+        # What the render and the voxel filter must hold (camera.raster_pair_capacity, cloth_pixel_capacity).
+        "max_raster_pairs": int(counts["raster_pairs"][used].max(initial=0)),
+        "mean_raster_pairs": float(counts["raster_pairs"][used].mean()) if used.any() else 0.0,
+        "max_cloth_pixels": int(counts["cloth_pixels"][used].max(initial=0)),
+        "mean_cloth_pixels": float(counts["cloth_pixels"][used].mean()) if used.any() else 0.0,
         # Per trajectory (the mean over its observed frames), to compare runs trajectory by trajectory.
         "object_points_per_trajectory": [round(float(o[u].mean()), 1) if u.any() else None
                                          for o, u in zip(counts["object"], used)],
@@ -197,8 +204,11 @@ def run_task(task, args):
 
 
 def sense_config(args) -> observe_lib.SenseConfig:
-    """The observation settings of the Table 1 pass: CPU-sized for smoke scenes, else the default."""
-    return scene_view.smoke_config() if args.config == "smoke" else observe_lib.SenseConfig()
+    """The observation settings of the Table 1 pass: CPU-sized for smoke scenes, else the paper preset's
+    (``vhr_jax.config.sense_config``: the 320 x 240 camera and its raster window, as in training)."""
+    if args.config == "smoke":
+        return scene_view.smoke_config()
+    return config_lib.sense_config(config_lib.DataConfig(preset=config_lib.Preset.PAPER))
 
 
 def observe_task(task, args):

@@ -78,6 +78,10 @@ class DataConfig:
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
+      raster_pair_capacity: (triangle, pixel) pairs the cloth render tests per frame
+        (``camera.raster_pair_capacity``; 0: the preset's; None: every triangle's whole window).
+      cloth_pixel_capacity: cloth pixels packed before the voxel filter
+        (``SenseConfig.cloth_pixel_capacity``; 0: the preset's; None: filter every pixel).
       envs: scenes of each task simulated together.
       frame_stride: frames simulated per observed frame.
       resets_per_step: the most fresh scenes per task and generation step.
@@ -102,6 +106,8 @@ class DataConfig:
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
+    raster_pair_capacity: int | None = 0
+    cloth_pixel_capacity: int | None = 0
     envs: int = 8
     frame_stride: int = 2
     resets_per_step: int = 2
@@ -126,6 +132,9 @@ class DataConfig:
         for name in ("capacity", "val_trajectories", "test_trajectories", "min_buffer_frames"):
             if int(getattr(self, name)) < 0:
                 errors.append(f"data.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("raster_pair_capacity", "cloth_pixel_capacity"):
+            if getattr(self, name) is not None and int(getattr(self, name)) < 0:
+                errors.append(f"data.{name} must be >= 0 (0: the preset's) or none, got {getattr(self, name)}")
         if self.resets_per_step > self.envs:
             errors.append(f"data.resets_per_step ({self.resets_per_step}) cannot exceed data.envs ({self.envs})")
         if self.max_frames is not None and self.max_frames < 2:
@@ -329,6 +338,15 @@ def check_task_configs(data: DataConfig) -> list[str]:
 #: Raster window of the full-size cloths [px]: a stretched full-size gown triangle near the camera
 #: spans more than the camera's default 16 px at 320 x 240 (seen in a dressing trajectory).
 PAPER_RASTER_WINDOW_PX = 24
+#: (triangle, pixel) pairs the full-size cloth render tests per frame (``camera.raster_pair_capacity``)
+#: instead of every triangle's whole 24 x 24 window (the gown's 5 million): the paper's dressing
+#: frames needed at most 35,715 (mean 24,896), primitive shapes 15,835, bathing 3,544, dish washing
+#: 6,239 (2 trajectories each, every 8th frame; ``experiments/task_stats.py`` prints
+#: ``max_raster_pairs``). A frame past it is flagged as overflowing, never silently cut.
+PAPER_RASTER_PAIR_CAPACITY = 65536
+#: Cloth pixels packed before the voxel filter (``SenseConfig.cloth_pixel_capacity``) instead of all
+#: 76,800 of the 320 x 240 image: the same frames held at most 10,219 (dressing; mean 5,108).
+PAPER_CLOTH_PIXEL_CAPACITY = 20000
 
 
 def sense_config(data: DataConfig) -> observe_lib.SenseConfig:
@@ -337,12 +355,19 @@ def sense_config(data: DataConfig) -> observe_lib.SenseConfig:
         base = scene_view.smoke_config()
     else:
         base = observe_lib.SenseConfig()
-        base = dataclasses.replace(base, camera=dataclasses.replace(base.camera, raster_window_px=PAPER_RASTER_WINDOW_PX))
+        camera = dataclasses.replace(base.camera, raster_window_px=PAPER_RASTER_WINDOW_PX,
+                                     raster_pair_capacity=PAPER_RASTER_PAIR_CAPACITY)
+        base = dataclasses.replace(base, camera=camera, cloth_pixel_capacity=PAPER_CLOTH_PIXEL_CAPACITY)
     capacity = data.capacity
     if capacity == 0:
         capacity = (max(SMOKE_CAPACITY[t] for t in data.task.tasks) if data.preset is Preset.SMOKE
                     else base.capacity)
-    return dataclasses.replace(base, capacity=capacity, cloth_source="particles" if data.particles else "depth")
+    camera = base.camera
+    if data.raster_pair_capacity != 0:
+        camera = dataclasses.replace(camera, raster_pair_capacity=data.raster_pair_capacity)
+    pixels = base.cloth_pixel_capacity if data.cloth_pixel_capacity == 0 else data.cloth_pixel_capacity
+    return dataclasses.replace(base, camera=camera, capacity=capacity, cloth_pixel_capacity=pixels,
+                               cloth_source="particles" if data.particles else "depth")
 
 
 def label_config(data: DataConfig) -> labels_lib.LabelConfig:

@@ -35,6 +35,8 @@ ELLIPSOID_PHI_ATOL = 1e-9
 ELLIPSOID_NORMAL_ATOL = 1e-6
 #: Halvings of the float64 bisection reference for ellipsoid normals (its bracket spans < 1 m^2).
 ELLIPSOID_REFERENCE_HALVINGS = 200
+#: Unit normals against that bisection reference [-] (it resolves the multiplier to float64 rounding).
+ELLIPSOID_BISECTION_NORMAL_ATOL = 1e-9
 #: Float32 ellipsoid against float64 [m] (~1e-5 of the 0.1 m scale).
 FLOAT32_ATOL = 1e-6
 #: Dense surface samples of the ellipsoid reference (its local refinement starts).
@@ -330,7 +332,7 @@ def test_eccentric_ellipsoid_matches_reference(size):
         phi, normal, _, _ = _kernel_on_points(GeomType.ELLIPSOID, x, size)
     phi_ref, _ = _ref_ellipsoid(x, size)
     np.testing.assert_allclose(phi, phi_ref, rtol=0, atol=ELLIPSOID_PHI_ATOL)
-    np.testing.assert_allclose(normal, _ref_ellipsoid_normal(x, size), rtol=0, atol=ELLIPSOID_PHI_ATOL)
+    np.testing.assert_allclose(normal, _ref_ellipsoid_normal(x, size), rtol=0, atol=ELLIPSOID_BISECTION_NORMAL_ATOL)
 
 
 def test_ellipsoid_float32_matches_float64():

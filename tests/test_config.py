@@ -1,0 +1,37 @@
+"""The run config's observation settings: what the presets and the data overrides give the camera."""
+
+import pytest
+
+from vhr_jax import cli
+from vhr_jax import config as config_lib
+
+
+def _sense(preset, *overrides):
+    return config_lib.sense_config(cli.apply_overrides(config_lib.preset(preset, "dressing"), list(overrides)).data)
+
+
+def test_paper_preset_packs_the_render_and_the_cloth_pixels():
+    sense = _sense("paper")
+    assert sense.camera.raster_window_px == config_lib.PAPER_RASTER_WINDOW_PX
+    assert sense.camera.raster_pair_capacity == config_lib.PAPER_RASTER_PAIR_CAPACITY
+    assert sense.cloth_pixel_capacity == config_lib.PAPER_CLOTH_PIXEL_CAPACITY
+    # Packing is worth it only below the full windows and the full image.
+    intr = sense.camera.intrinsics
+    assert config_lib.PAPER_CLOTH_PIXEL_CAPACITY < intr.width * intr.height
+
+
+@pytest.mark.parametrize("preset", ["smoke", "paper"])
+def test_data_overrides_set_or_clear_the_capacities(preset):
+    base = _sense(preset)
+    assert _sense(preset, "data.raster_pair_capacity=0", "data.cloth_pixel_capacity=0") == base
+    off = _sense(preset, "data.raster_pair_capacity=none", "data.cloth_pixel_capacity=none")
+    assert off.camera.raster_pair_capacity is None and off.cloth_pixel_capacity is None
+    set_ = _sense(preset, "data.raster_pair_capacity=1234", "data.cloth_pixel_capacity=567")
+    assert set_.camera.raster_pair_capacity == 1234 and set_.cloth_pixel_capacity == 567
+    assert set_.camera.raster_window_px == base.camera.raster_window_px
+
+
+@pytest.mark.parametrize("field", ["raster_pair_capacity", "cloth_pixel_capacity"])
+def test_negative_capacity_is_refused_naming_the_field(field):
+    with pytest.raises(cli.ConfigError, match=f"data.{field}"):
+        cli.apply_overrides(config_lib.preset("paper", "dressing"), [f"data.{field}=-1"])
