@@ -93,6 +93,16 @@ has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $P
 # The self-collision neighbour list on real full-size gown states: occupancy, and its time reading all
 # 27 C slots against the task's candidate_capacity and smaller ones (same lists checked bit for bit).
 has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates none,task,320,256
+# The old observation path (whole raster windows, every pixel voxel filtered) beside the default packed one.
+has gen_windows && step gen_windows ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.raster_pair_capacity=none --override data.cloth_pixel_capacity=none
+# The sweep kernel's chunk rows / warps on a gown-sized sheet (68 x 68, 256 scenes), one process each.
+if has kernel_chunks; then
+  for rw in ${KERNEL_CHUNKS:-1024:4 1024:8 512:4 512:2 256:2 256:1 2048:8 2048:16}; do
+    XLA_FLAGS=$NOCB step "kernel_${rw%:*}_${rw#*:}" 60 $PY experiments/bench_sim.py --sizes 68 --batches 256 --methods gauss_seidel --color-update kernel --kernel-rows ${rw%:*} --kernel-warps ${rw#*:} --frames 2 --max-particles 0 --profile
+  done
+fi
+# The GNS batched at 32 (and 16) in bfloat16 and float32, autotuner on: per-frame inference.
+has gns_b32 && VHR_JAX_GPU_AUTOTUNE=1 step gns_b32 ${GNS_B32_LIMIT:-150} $PY experiments/bench_models.py --models gns --gns-dtype bfloat16,float32 --sizes dressing --batches 32,16 --modes infer_model,infer
 has gen_substeps && step gen_substeps ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}
 has gen_envs && step gen_envs ${GEN_ENVS_LIMIT:-110} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_MORE_ENVS:-512} --repeats 1 --override data.color_update=kernel
 # How much of a task's labels a k-NN median on a few geometric features explains, on full-size sets.

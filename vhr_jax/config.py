@@ -340,12 +340,13 @@ def check_task_configs(data: DataConfig) -> list[str]:
 PAPER_RASTER_WINDOW_PX = 24
 #: (triangle, pixel) pairs the full-size cloth render tests per frame (``camera.raster_pair_capacity``)
 #: instead of every triangle's whole 24 x 24 window (the gown's 5 million): the paper's dressing
-#: frames needed at most 35,715 (mean 24,896), primitive shapes 15,835, bathing 3,544, dish washing
-#: 6,239 (2 trajectories each, every 8th frame; ``experiments/task_stats.py`` prints
-#: ``max_raster_pairs``). A frame past it is flagged as overflowing, never silently cut.
+#: frames needed at most 38,802 (16 trajectories, every 20th frame, on a GPU; mean 26,128), primitive
+#: shapes 15,835, bathing 3,544, dish washing 6,239 (2 trajectories each, every 8th frame;
+#: ``experiments/task_stats.py`` prints ``max_raster_pairs``). A frame past it is flagged as
+#: overflowing, never silently cut.
 PAPER_RASTER_PAIR_CAPACITY = 65536
 #: Cloth pixels packed before the voxel filter (``SenseConfig.cloth_pixel_capacity``) instead of all
-#: 76,800 of the 320 x 240 image: the same frames held at most 10,219 (dressing; mean 5,108).
+#: 76,800 of the 320 x 240 image: the same frames held at most 11,625 (dressing; mean 5,310).
 PAPER_CLOTH_PIXEL_CAPACITY = 20000
 
 

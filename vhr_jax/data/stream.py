@@ -340,11 +340,8 @@ def add(buffer: Buffer, frames: Frames) -> Buffer:
     if count > slots:
         raise ValueError(f"{count} frames per write exceed the buffer's {slots} slots: grow the buffer")
     rank = jnp.cumsum(frames.valid.astype(jnp.int32)) - 1
-    # Invalid frames go to slots C, C + 1, ... past the end (dropped), so every index is distinct and
-    # the scatter can say so (`unique_indices`): XLA then need not order writes to a repeated index.
-    position = jnp.where(frames.valid, (buffer.written + rank) % slots, slots + jnp.arange(count, dtype=jnp.int32))
-    stored = jax.tree.map(lambda old, new: old.at[position].set(new, mode="drop", unique_indices=True),
-                          buffer.frames, frames)
+    position = jnp.where(frames.valid, (buffer.written + rank) % slots, slots)  # slot C = dropped
+    stored = jax.tree.map(lambda old, new: old.at[position].set(new, mode="drop"), buffer.frames, frames)
     return Buffer(frames=stored, written=buffer.written + jnp.sum(frames.valid).astype(jnp.int32))
 
 
