@@ -4,8 +4,8 @@
 Newton steps (`colliders.ELLIPSOID_NEWTON_STEPS`). This script runs the real kernel in float64
 with 4 to 24 steps on random points around ellipsoids of growing eccentricity (in and outside,
 near the surface, near the thin axis' plane down to 1e-12 of its semi-axis, far out) and
-compares its distance with a 200-halving float64 bisection of the Lagrange condition in the
-multiplier shifted by b^2 (no cancellation at the thin axis). One JSON line per (eccentricity,
+compares its distance with `sim.validation.ellipsoid_closest_reference` (a 200-halving float64
+bisection of the Lagrange condition in the multiplier shifted by b^2: no cancellation at the thin axis). One JSON line per (eccentricity,
 steps) with the largest and the 99.9th-percentile distance error in metres; a table on stderr.
 
     JAX_PLATFORMS=cpu python experiments/ellipsoid_steps.py --points 20000
@@ -20,30 +20,12 @@ import sys
 import jax
 import numpy as np
 
-from vhr_jax.sim import colliders
+from vhr_jax.sim import colliders, validation
 
 #: Largest semi-axis [m]; the smallest is this over the ratio.
 LARGEST_SEMI_AXIS_M = 0.5
 #: Eccentricity classes: the largest semi-axis ratio a_max / a_min of the sampled ellipsoids.
 RATIOS = (3, 10, 100, 500)
-#: Halvings of the reference bisection (its bracket is below 1 m^2 wide).
-REFERENCE_HALVINGS = 200
-
-
-def reference_distance(x, a):
-    """Signed distance by bisection of sum (a_i x_i / (a_i^2 - b^2 + u))^2 = 1 over u > 0."""
-    shift = a**2 - np.min(a, axis=1, keepdims=True) ** 2
-    lo = np.zeros(len(x))
-    hi = np.linalg.norm(a * x, axis=1) + np.max(a, axis=1) ** 2
-    for _ in range(REFERENCE_HALVINGS):
-        mid = 0.5 * (lo + hi)
-        above = np.sum((a * x / (shift + mid[:, None])) ** 2, axis=1) > 1.0
-        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
-    closest = a**2 * x / (shift + 0.5 * (lo + hi)[:, None])
-    inside = np.sum((x / a) ** 2, axis=1) < 1.0
-    return np.where(inside, -1.0, 1.0) * np.linalg.norm(x - closest, axis=1)
-
-
 def sample(rng, count, ratio):
     """Ellipsoids with a_max / a_min = ratio (random middle axis, random order) and test points."""
     a_max = LARGEST_SEMI_AXIS_M
@@ -78,7 +60,7 @@ def main(argv=None) -> int:
     with jax.enable_x64(True):
         for ratio in RATIOS:
             x, a = sample(rng, args.points, ratio)
-            ref = reference_distance(x, a)
+            ref = validation.ellipsoid_closest_reference(x, a)[1]
             for k in steps:
                 colliders.ELLIPSOID_NEWTON_STEPS = k  # read when the kernel is traced
                 try:

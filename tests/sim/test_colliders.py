@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from vhr_jax.sim import colliders as C
+from vhr_jax.sim import validation
 from vhr_jax.sim.colliders import GeomType
 
 # Sizes of the test primitives (MuJoCo convention) [m].
@@ -33,9 +34,7 @@ CLOSED_FORM_ATOL = 1e-10
 #: Against the optimisation-based ellipsoid reference (converged to ~1e-12 m in practice).
 ELLIPSOID_PHI_ATOL = 1e-9
 ELLIPSOID_NORMAL_ATOL = 1e-6
-#: Halvings of the float64 bisection reference for ellipsoid normals (its bracket spans < 1 m^2).
-ELLIPSOID_REFERENCE_HALVINGS = 200
-#: Unit normals against that bisection reference [-] (it resolves the multiplier to float64 rounding).
+#: Unit normals against the bisection reference (``validation.ellipsoid_closest_reference``) [-].
 ELLIPSOID_BISECTION_NORMAL_ATOL = 1e-9
 #: Float32 ellipsoid against float64 [m] (~1e-5 of the 0.1 m scale).
 FLOAT32_ATOL = 1e-6
@@ -286,28 +285,10 @@ def test_primitive_matches_numpy_reference(geom_type):
     np.testing.assert_allclose(normal, normal_ref, rtol=0, atol=normal_atol)
 
 
-def _ref_ellipsoid_normal(x, size, halvings=ELLIPSOID_REFERENCE_HALVINGS):
-    """Normals from the Lagrange condition, its root bracketed by plain float64 bisection.
-
-    The closest point y of x satisfies y_i = a_i^2 x_i / (a_i^2 - b^2 + u) with
-    sum (y_i / a_i)^2 = 1 (b the smallest semi-axis, u > 0 the multiplier shifted by b^2, so that
-    the thin axis' denominator is u itself, without cancellation); the left side decreases in u,
-    so halving [0, u_hi] converges. Needs x off the smallest axis' plane (a root exists there).
-    """
-    a = np.asarray(size, dtype=np.float64)
-    shift = a**2 - np.min(a) ** 2
-    u_lo = np.zeros(len(x))
-    u_hi = np.linalg.norm(a * x, axis=1) + np.max(a) ** 2  # every term below (a_i x_i / |a x|)^2
-
-    def excess(u):
-        return np.sum((a * x / (shift + u[:, None])) ** 2, axis=1) - 1.0
-
-    for _ in range(halvings):
-        mid = 0.5 * (u_lo + u_hi)
-        above = excess(mid) > 0
-        u_lo, u_hi = np.where(above, mid, u_lo), np.where(above, u_hi, mid)
-    y = a**2 * x / (shift + 0.5 * (u_lo + u_hi)[:, None])
-    gradient = y / a**2
+def _ref_ellipsoid_normal(x, size):
+    """Unit normals at the bisection reference's closest points (the gradient y / a^2 there)."""
+    closest, _ = validation.ellipsoid_closest_reference(x, size)
+    gradient = closest / np.asarray(size, np.float64) ** 2
     return gradient / np.linalg.norm(gradient, axis=1, keepdims=True)
 
 

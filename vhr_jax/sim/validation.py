@@ -35,6 +35,39 @@ EULER_SLACK = 0.01
 FLOAT32_DRIFT = 1e-4
 
 
+#: Halvings of the ellipsoid reference's bisection (its bracket is below 1 m^2 wide: float64 rounding).
+ELLIPSOID_REFERENCE_HALVINGS = 200
+
+
+def ellipsoid_closest_reference(x: np.ndarray, semi_axes: np.ndarray, halvings: int = ELLIPSOID_REFERENCE_HALVINGS):
+    """Closest surface points and signed distances of an axis-aligned ellipsoid, in float64 NumPy.
+
+    An independent reference for ``colliders.ellipsoid_sdf`` (which runs Newton steps from Eberly's
+    bound): the closest point y of x satisfies y_i = a_i^2 x_i / (a_i^2 - b^2 + u) with
+    sum (y_i / a_i)^2 = 1, b the smallest semi-axis and u > 0 the Lagrange multiplier shifted by b^2
+    (so the thin axis' denominator is u itself, without cancellation). The left side decreases in u,
+    so plain bisection of [0, |a x| + max a^2] converges. Needs x off the smallest axis' plane.
+
+    Args:
+      x: (n, 3) points in the ellipsoid's frame [m]. semi_axes: (3,) or (n, 3) semi-axes a [m].
+
+    Returns:
+      (closest (n, 3) [m], phi (n,) signed distance [m], negative inside).
+    """
+    x = np.asarray(x, np.float64)
+    a = np.broadcast_to(np.asarray(semi_axes, np.float64), x.shape)
+    shift = a**2 - np.min(a, axis=1, keepdims=True) ** 2
+    lo = np.zeros(len(x))
+    hi = np.linalg.norm(a * x, axis=1) + np.max(a, axis=1) ** 2  # every term below (a_i x_i / |a x|)^2
+    for _ in range(halvings):
+        mid = 0.5 * (lo + hi)
+        above = np.sum((a * x / (shift + mid[:, None])) ** 2, axis=1) > 1.0
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    closest = a**2 * x / (shift + 0.5 * (lo + hi)[:, None])
+    inside = np.sum((x / a) ** 2, axis=1) < 1.0
+    return closest, np.where(inside, -1.0, 1.0) * np.linalg.norm(x - closest, axis=1)
+
+
 @dataclasses.dataclass
 class Result:
     """One scenario's outcome: `figure` against `target` (a readable condition)."""
