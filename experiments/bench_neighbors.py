@@ -14,7 +14,8 @@ at the start of every ``--stride``-th frame are kept. On those states:
 2. Timing (one ``"kind": "timing"`` line per candidate capacity L): the list of a batch of
    ``--batch`` states under ``jax.vmap``, compile time apart, median of ``--repeats`` calls;
    how many of all states overflow at that L, and whether every state that does not gives the
-   same list, bit for bit, as the all-slots read (the baseline of the same run, ``L = none``).
+   same list, bit for bit, as the all-slots read (the baseline of the same run, ``L = none``);
+   each L with every ``--selections`` (how the K neighbours are picked: ``neighbors.SELECTIONS``).
 
     python experiments/bench_neighbors.py                                 # GPU: dressing, paper size
     JAX_PLATFORMS=cpu python experiments/bench_neighbors.py --trajectories 1 --frames 160 --batch 4
@@ -58,6 +59,8 @@ def parse_args(argv=None):
     p.add_argument("--stride", type=int, default=4, help="keep the state of every stride-th frame")
     p.add_argument("--candidates", default="none,task,256,192",
                    help="candidate capacities L to time: none (all 27 C slots), task (the task's), integers")
+    p.add_argument("--selections", default="compact,sort",
+                   help="how a particle's K neighbours are picked from its candidates (neighbors.SELECTIONS)")
     p.add_argument("--batch", type=int, default=0, help="states per timed call (0: 256 on a GPU, 4 on a CPU)")
     p.add_argument("--repeats", type=int, default=5)
     return p.parse_args(argv)
@@ -86,9 +89,9 @@ def cloth_states(task, config, args) -> tuple[xpbd.ClothModel, np.ndarray]:
     return cloth, np.concatenate(states)
 
 
-def builder(cloth, solver, candidate_capacity):
+def builder(cloth, solver, candidate_capacity, selection="compact"):
     config = dataclasses.replace(solver, candidate_capacity=candidate_capacity)
-    return jax.jit(jax.vmap(lambda x: xpbd.self_collision_neighbors(cloth, config, x)))
+    return jax.jit(jax.vmap(lambda x: xpbd.self_collision_neighbors(cloth, config, x, selection=selection)))
 
 
 def main(argv=None) -> int:
@@ -120,9 +123,10 @@ def main(argv=None) -> int:
               candidates_per_count=round(float(np.max(stats["max_candidates"] / np.maximum(stats["count"], 1))), 2)))
 
     x = jnp.asarray(states[:batch])
-    for name in args.candidates.split(","):
+    runs = [(name, selection) for name in args.candidates.split(",") for selection in args.selections.split(",")]
+    for name, selection in runs:
         cap = None if name == "none" else solver.candidate_capacity if name == "task" else int(name)
-        build = builder(cloth, solver, cap)
+        build = builder(cloth, solver, cap, selection)
         t = time.perf_counter()
         compiled = build.lower(x).compile()
         compile_s = time.perf_counter() - t
@@ -141,10 +145,10 @@ def main(argv=None) -> int:
             same = np.all(np.asarray(got.idx) == np.asarray(ref.idx), axis=(1, 2)) & np.all(
                 np.asarray(got.count) == np.asarray(ref.count), axis=1)
             unequal += int(np.sum(~same & ~over))
-        emit(dict(info, kind="timing", candidate_capacity=cap if cap is not None else "none", batch=batch,
+        emit(dict(info, kind="timing", candidate_capacity=cap if cap is not None else "none", selection=selection, batch=batch,
                   ms_per_call=round(ms, 3), lists_per_s=round(batch / ms * 1e3, 1), compile_s=round(compile_s, 2),
                   overflow_states=overflow, unequal_states=unequal, states=int(len(stats["count"]))))
-        log(f"L={name:>5}: {ms:9.2f} ms per {batch} lists  overflow {overflow}  unequal {unequal}  "
+        log(f"L={name:>5} {selection:>7}: {ms:9.2f} ms per {batch} lists  overflow {overflow}  unequal {unequal}  "
             f"(compile {compile_s:.1f} s)")
     return 0
 

@@ -123,6 +123,26 @@ if has task_models; then
     cp runs/$run/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$run/" 2>/dev/null
   done
 fi
+# Per task a force run and a contact run of one model family (PAIR_MODEL) on the same cached sets, then
+# `python -m vhr_jax.evaluate` of the two: the paper's table with contact F1 and the combined estimate.
+# FORCE_ARGS go to the force run only (e.g. the gripper offset and the Huber loss); TASK_ARGS to both.
+if has task_pairs; then
+  for task in ${MODEL_TASKS:-dressing bathing dish_washing primitive_shapes}; do
+    for target in force contact; do
+      if [ $target = force ]; then steps=${FORCE_STEPS:-2000} extra=${FORCE_ARGS:-}; else steps=${CONTACT_STEPS:-1000} extra=; fi
+      run="$task-${PAIR_MODEL:-pointnet2}-$target"
+      step "pair_$run" ${PAIR_LIMIT:-300} $PY -m vhr_jax.train --task "$task" --model ${PAIR_MODEL:-pointnet2} --target $target \
+        --preset paper --steps $steps --out "runs/$run" data.val_trajectories=${EVAL_TRAJ:-10} \
+        data.test_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5 data.buffer_frames=16384 \
+        data.min_buffer_frames=2048 train.checkpoint_every=$steps train.learning_rate=${TASK_LR:-1e-3} \
+        train.progress=false data.eval_dir=runs/eval_sets ${TASK_ARGS:-} $extra
+      mkdir -p "$OUT/runs/$run"
+      cp runs/$run/{config.json,metrics.jsonl,eval.json,eval.md} "$OUT/runs/$run/" 2>/dev/null
+    done
+    step "pair_eval_$task" ${PAIR_EVAL_LIMIT:-120} $PY -m vhr_jax.evaluate "runs/$task-${PAIR_MODEL:-pointnet2}-force" \
+      "runs/$task-${PAIR_MODEL:-pointnet2}-contact" --out "$OUT/runs/$task-${PAIR_MODEL:-pointnet2}-table"
+  done
+fi
 # The device returns at most 8 files: pack every step's output into one archive beside the summary.
 tmp=$(mktemp -d) && tar czf "$tmp/suite.tgz" -C "$OUT" --exclude ./suite.txt --exclude ./gpu.txt . \
   && find "$OUT" -mindepth 1 ! -name suite.txt ! -name gpu.txt -delete && mv "$tmp/suite.tgz" "$OUT/"

@@ -223,7 +223,9 @@ def test_a_process_that_never_comes_stops_the_run_with_a_message(eval_dir, tmp_p
 
 
 def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eval_dir, tmp_path, compile_cache):
-    """4 devices (killed), then 2 processes of 1 device (one killed: the other stops), then to the end."""
+    """4 devices (killed), then 2 processes of 1 device (one killed: the other stops), then one
+    process of 1 device to the end: three layouts of one global program, ending where the
+    uninterrupted run ends."""
     config = config_of(eval_dir)
     run_dir = tmp_path / "force"
     four = launch(run_dir, eval_dir, devices=4, log_name="four", cache=compile_cache)
@@ -251,10 +253,10 @@ def test_saved_on_4_devices_resumed_by_2_processes_after_one_dies(reference, eva
         assert "another task died" in text or "heartbeat" in text
     lost_at = max(committed_steps(run_dir))
 
-    if lost_at < 30:
-        second = pair("again")
-        assert [finish(p) for p in second] == [0, 0], log_text(run_dir, "again0")[-2000:]
-        assert f"resumed from step {lost_at}" in log_text(run_dir, "again1")
+    if lost_at < 30:  # one process (a pair of them resumed above; two on 2 cores take twice as long)
+        last = launch(run_dir, eval_dir, log_name="again", cache=compile_cache)
+        assert finish(last) == 0, log_text(run_dir, "again")[-2000:]
+        assert f"resumed from step {lost_at}" in log_text(run_dir, "again")
     # One global program: the numbers do not depend on the device count, up to reduction order
     # (Adam turns last-bit differences of tiny gradients into steps of up to a few learning rates,
     # so the parameters are compared as a whole; the losses line by line: to 1e-3 up to the

@@ -191,27 +191,37 @@ def _star(k_neighbors, n=300, seed=5):
     return x.astype(np.float32), hub, nbrs
 
 
-@pytest.mark.parametrize("extra", [0, 1])
-def test_exact_capacity_and_overflow(extra):
+@pytest.mark.parametrize("selection", ["compact", "sort"])
+@pytest.mark.parametrize("extra", [0, 1, 5])
+def test_exact_capacity_and_overflow(extra, selection):
+    """A hub with exactly K neighbours fills its row; with more, the row is flagged and holds K
+    of them, ascending: the K of smallest index ("sort", as the brute force) or K true
+    neighbours ("compact"); every row that is not full equals the brute force's."""
     k = 12
     x, hub, nbrs = _star(k + extra)
     n = x.shape[0]
     mask = jnp.ones(n, bool)
-    kw = dict(radius=1.0, capacity=k, cell_capacity=16, table_size=512)
+    kw = dict(radius=1.0, capacity=k, cell_capacity=32, table_size=512, selection=selection)
     nl = neighbor_list(jnp.asarray(x), mask, **kw)
     bf = neighbor_list_brute_force(jnp.asarray(x), mask, 1.0, k)
     check_structure(nl, n, k)
     for out in (nl, bf):
         assert int(out.count[hub]) == k + extra
         assert bool(out.overflow) == bool(extra)
-        np.testing.assert_array_equal(np.asarray(out.idx[hub]), nbrs[:k])  # K smallest indices
+        row = np.asarray(out.idx[hub])
+        if out is bf or selection == "sort" or not extra:
+            np.testing.assert_array_equal(row, nbrs[:k])  # K smallest indices
+        else:
+            assert np.all(np.diff(row) > 0) and set(row.tolist()) <= set(nbrs.tolist())
         unfull = nbrs[np.asarray(out.count)[nbrs] <= k]
         assert np.all(np.any(np.asarray(out.idx)[unfull] == hub, axis=1))  # they see the hub
     assert not bool(nl.cell_overflow)
-    np.testing.assert_array_equal(np.asarray(nl.idx), np.asarray(bf.idx))
+    others = np.asarray(bf.count) <= k
+    assert others.sum() >= n - (k + extra + 1)  # at least the far, isolated particles
+    np.testing.assert_array_equal(np.asarray(nl.idx)[others], np.asarray(bf.idx)[others])
     np.testing.assert_array_equal(np.asarray(nl.count), np.asarray(bf.count))
     if extra:
-        with pytest.raises(ValueError, match=rf"\b{k + 1}\b.*capacity {k}\b"):
+        with pytest.raises(ValueError, match=rf"\b{k + extra}\b.*capacity {k}\b"):
             check_overflow(nl, k)
     else:
         check_overflow(nl, k)

@@ -22,8 +22,10 @@ Construction (:func:`neighbor_list`):
   3. Particles are sorted by bucket and bucket starts found with ``searchsorted``.
   4. A per-particle kernel (lifted with ``vmap``) reads the first C particles of each of its 27
      neighbour cells' buckets, dropping repeated buckets (27 cells may hash to one bucket),
-     keeps those within ``radius`` (and not excluded at rest), and compacts the K smallest
-     indices, in increasing order, padded with the sentinel P.
+     keeps those within ``radius`` (and not excluded at rest), and packs them (a running sum
+     over the candidates places each, so only K keys are sorted), in increasing order, padded
+     with the sentinel P. Positions, rest positions and indices are read as one 8-float row per
+     candidate from a table in bucket order.
 
 Cost per particle: 27 * C candidate slots (gathered, tested and sorted), of which a cloth fills
 few: C must cover the fullest bucket (a gown bunched at the elbow put 23 particles in one), but
@@ -75,7 +77,8 @@ class NeighborList:
     Attributes:
       idx: (P, K) int32 neighbour indices, in increasing order, padded with the sentinel P
         (so ``x_padded = concat([x, far_point])`` can be gathered without a mask). When a
-        particle has more than K neighbours, the K kept are those of smallest index.
+        particle has more than K neighbours (an overflow), the K kept are the first found
+        (``selection="compact"``, the default) or those of smallest index (``"sort"``).
       count: (P,) int32 true number of neighbours within ``radius`` (may exceed K); 0 for
         masked particles. Exact unless ``cell_overflow`` (then a lower bound).
       overflow: () bool, some particle had more than K neighbours or some bucket more than C
@@ -118,6 +121,18 @@ def _first_k(key: jax.Array, k: int, sentinel: int) -> jax.Array:
     return jnp.sort(key)[:k]
 
 
+def _compact_k(hit: jax.Array, j: jax.Array, k: int, sentinel: int) -> jax.Array:
+    """The entries of j where hit, at most k of them in the order found, then sorted ascending;
+    unused slots hold ``sentinel``. The same as ``_first_k`` of ``where(hit, j, sentinel)``
+    whenever at most k entries hit (distinct j); with more (an overflow) it keeps the first k
+    found. A running sum places each hit and a dropped scatter packs them, so the sort runs over
+    k keys instead of all candidates."""
+    slot = jnp.cumsum(hit, dtype=jnp.int32) - 1
+    slot = jnp.where(hit & (slot < k), slot, k)  # k: past the end, dropped
+    out = jnp.full((k,), sentinel, jnp.int32).at[slot].set(j.astype(jnp.int32), mode="drop")
+    return jnp.sort(out)
+
+
 def _excluded(rest_i, rest_j, exclusion_radius):
     """Whether candidate pairs are mesh neighbours at rest (closer than ``exclusion_radius``)."""
     d = rest_j - rest_i
@@ -142,7 +157,14 @@ def _check_args(x, mask, capacity, rest_positions):
         raise ValueError(f"rest_positions must be {x.shape}, got {rest_positions.shape}")
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "cell_capacity", "table_size", "candidate_capacity"))
+#: How a particle's neighbours are picked from its candidates: "compact" packs the hits with a
+#: running sum and sorts K keys (``_compact_k``); "sort" sorts all its candidate keys
+#: (``_first_k``). The same list unless a particle has more than K neighbours (an overflow).
+SELECTIONS = ("compact", "sort")
+
+
+@functools.partial(jax.jit, static_argnames=("capacity", "cell_capacity", "table_size", "candidate_capacity",
+                                             "selection"))
 def neighbor_list(
     x: jax.Array,
     mask: jax.Array,
@@ -154,6 +176,7 @@ def neighbor_list(
     rest_positions: jax.Array | None = None,
     exclusion_radius=0.0,
     candidate_capacity: int | None = None,
+    selection: str = "compact",
 ) -> NeighborList:
     """Neighbour lists of all particles from a hashed cell grid.
 
@@ -181,6 +204,8 @@ def neighbor_list(
       candidate_capacity: L, candidates read per particle (module docstring, step 4); None
         (or >= 27 C) reads all 27 C slots. The same list either way unless a particle has more
         than L candidates, which sets ``overflow``.
+      selection: ``SELECTIONS``; which K neighbours a particle with more than K keeps (an
+        overflow): "compact" the first K found, "sort" the K of smallest index.
 
     Returns:
       the :class:`NeighborList`.
@@ -192,6 +217,8 @@ def neighbor_list(
         )
     if candidate_capacity is not None and candidate_capacity < 1:
         raise ValueError(f"candidate_capacity must be >= 1 or None, got {candidate_capacity}")
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
     slots = 27 * cell_capacity
     packed = candidate_capacity is not None and candidate_capacity < slots
     n = x.shape[0]
@@ -215,10 +242,15 @@ def neighbor_list(
     start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
     start = start.astype(jnp.int32)
     occupancy = start[1:] - start[:-1]  # (T,) particles per bucket (masked bucket excluded)
-    x_sorted = x[order]
+    # One gather table in bucket order, a row per particle: position, rest position (if any) and
+    # the particle's index (its int32 bits), padded to 8 floats: a candidate is one 32-byte load.
+    columns = [x, jax.lax.bitcast_convert_type(jnp.arange(n, dtype=jnp.int32), x.dtype)[:, None]]
     if rest_positions is not None:
         rest_positions = jax.lax.stop_gradient(rest_positions)
-    rest_sorted = None if rest_positions is None else rest_positions[order]
+        columns.insert(1, rest_positions.astype(x.dtype))
+    width = sum(c.shape[1] for c in columns)
+    columns.append(jnp.zeros((n, -width % 8), x.dtype))
+    table = jnp.concatenate(columns, axis=1)[order]  # (P, 8)
 
     offsets = jnp.asarray(_OFFSETS, jnp.int32)
     slot = jnp.arange(cell_capacity, dtype=jnp.int32)
@@ -241,13 +273,18 @@ def neighbor_list(
         repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # bucket seen before
         s, read, read_count = candidates(b, repeated)
         s = jnp.minimum(s, max(n - 1, 0))
-        j = order[s]
-        d = x_sorted[s] - xi
+        row = table[s]  # (S, 8)
+        j = jax.lax.bitcast_convert_type(row[:, 6 if rest_positions is not None else 3], jnp.int32)
+        d = row[:, :3] - xi
         hit = read & (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i
-        if rest_sorted is not None:
-            hit = hit & ~_excluded(rest_i, rest_sorted[s], exclusion_radius)
+        if rest_positions is not None:
+            hit = hit & ~_excluded(rest_i, row[:, 3:6], exclusion_radius)
         count = jnp.sum(hit, dtype=jnp.int32)
-        return _first_k(jnp.where(hit, j, n), capacity, n), count, jnp.where(valid_i, read_count, 0)
+        if selection == "compact":
+            picked = _compact_k(hit, j, capacity, n)
+        else:
+            picked = _first_k(jnp.where(hit, j, n), capacity, n)
+        return picked, count, jnp.where(valid_i, read_count, 0)
 
     rest_q = jnp.zeros_like(x) if rest_positions is None else rest_positions
     idx, count, read_count = jax.vmap(kernel)(jnp.arange(n, dtype=jnp.int32), x, cell, mask, rest_q)

@@ -647,8 +647,9 @@ def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     return dx + vel, shift
 
 
-def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Array):
-    """The neighbour list a frame starting at positions x (P, 3) builds for self-collision."""
+def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Array, *, selection: str = "compact"):
+    """The neighbour list a frame starting at positions x (P, 3) builds for self-collision
+    (``selection``: ``neighbors.SELECTIONS``, for benchmarks; the same list without overflow)."""
     return neighbors_lib.neighbor_list(
         x,
         model.mask,
@@ -659,6 +660,7 @@ def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Arr
         candidate_capacity=config.candidate_capacity,
         rest_positions=model.rest_positions,
         exclusion_radius=config.self_collision_exclusion,
+        selection=selection,
     )
 
 
