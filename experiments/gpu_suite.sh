@@ -91,8 +91,8 @@ fi
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
 has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile
 # The self-collision neighbour list on real full-size gown states: occupancy, and its time reading all
-# 27 C slots against the task's candidate_capacity and smaller ones (same lists checked bit for bit).
-has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates none,task,320,256
+# 27 C slots against the task's candidate_capacity and smaller ones, each with both selections (same lists checked bit for bit).
+has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates ${NEIGHBORS_L:-none,task,320,256} --selections ${NEIGHBORS_SELECTIONS:-compact,sort}
 # The old observation path (whole raster windows, every pixel voxel filtered) beside the default packed one.
 has gen_windows && step gen_windows ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.raster_pair_capacity=none --override data.cloth_pixel_capacity=none
 # The sweep kernel's chunk rows / warps on a gown-sized sheet (68 x 68, 256 scenes), one process each.

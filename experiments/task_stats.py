@@ -25,7 +25,9 @@ rolls out the first ``--observe-trajectories`` scenes. Columns: `mean_cloth_poin
 (share of the contact force the labels put on observed points), `mean_label_force_n` (mean force
 label of the observed object points in contact: the paper's "mean ground-truth force", implied
 0.57 / 0.08 / 0.15 / 1.4 N for dressing / bathing / dish washing / primitive shapes),
-`mean_contact_points` (observed object points in contact per frame), the camera size and, per
+`mean_contact_points` (observed object points in contact per frame), `max/mean_raster_pairs`,
+`max/mean_cloth_pixels` and `max/mean_label_contacts` (the packed observation's and labels' counts
+against their capacities), the camera size and, per
 trajectory, the mean object points after and before the crop (`object_points_per_trajectory`,
 `object_points_before_crop_per_trajectory`). A plot of the total contact force over time of trajectory 0 of
 every task goes to ``--out``.
@@ -77,7 +79,7 @@ def frame_counts(sense, scene, view, x, contacts, frame):
             "overflow": overflow, "label_force": labels.total_force - labels.unassigned_force,
             "total_force": labels.total_force, "contact_points": jnp.sum(labels.contact & labels.mask),
             "in_trajectory": scene.frame_mask[frame], "raster_pairs": info.raster_pair_count,
-            "cloth_pixels": info.cloth_pixel_count}
+            "cloth_pixels": info.cloth_pixel_count, "label_contacts": labels.contact_count}
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
@@ -102,6 +104,8 @@ def table1_columns(counts, used, trajectories, sense, args) -> dict:
         "mean_raster_pairs": float(counts["raster_pairs"][used].mean()) if used.any() else 0.0,
         "max_cloth_pixels": int(counts["cloth_pixels"][used].max(initial=0)),
         "mean_cloth_pixels": float(counts["cloth_pixels"][used].mean()) if used.any() else 0.0,
+        "max_label_contacts": int(counts["label_contacts"][used].max(initial=0)),
+        "mean_label_contacts": float(counts["label_contacts"][used].mean()) if used.any() else 0.0,
         # Per trajectory (the mean over its observed frames), to compare runs trajectory by trajectory.
         "object_points_per_trajectory": [round(float(o[u].mean()), 1) if u.any() else None
                                          for o, u in zip(counts["object"], used)],

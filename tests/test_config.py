@@ -35,3 +35,17 @@ def test_data_overrides_set_or_clear_the_capacities(preset):
 def test_negative_capacity_is_refused_naming_the_field(field):
     with pytest.raises(cli.ConfigError, match=f"data.{field}"):
         cli.apply_overrides(config_lib.preset("paper", "dressing"), [f"data.{field}=-1"])
+
+
+def _labels(preset, *overrides):
+    return config_lib.label_config(cli.apply_overrides(config_lib.preset(preset, "dressing"), list(overrides)).data)
+
+
+def test_label_contact_capacity_of_the_presets_and_its_override():
+    assert _labels("paper").contact_capacity == config_lib.PAPER_LABEL_CONTACT_CAPACITY
+    assert _labels("smoke").contact_capacity is None
+    for preset in ("smoke", "paper"):
+        assert _labels(preset, "data.label_contact_capacity=none").contact_capacity is None
+        assert _labels(preset, "data.label_contact_capacity=77").contact_capacity == 77
+    with pytest.raises(cli.ConfigError, match="data.label_contact_capacity"):
+        cli.apply_overrides(config_lib.preset("paper", "dressing"), ["data.label_contact_capacity=-1"])

@@ -113,6 +113,38 @@ def test_labels_of_an_observation_only_reach_object_points():
     assert not bool(overflowed.valid) and not bool(blown_up.valid)
 
 
+def test_packed_contacts_give_the_same_labels_up_to_the_exact_capacity():
+    """With contact_capacity M the touching particles are packed before the test: the labels
+    equal the unpacked ones (and the NumPy reference) whenever at most M touch, M included; one
+    contact more flags the frame and takes it out of the valid ones."""
+    rng = np.random.default_rng(4)
+    n, p = 96, 200
+    points = rng.uniform(0, 0.1, (n, 3))
+    kind = np.where(rng.random(n) < 0.7, int(PointKind.OBJECT), int(PointKind.CLOTH))
+    obs = make_observation(points, kind, np.ones(n, bool), overflow=False)
+    cp = rng.uniform(-0.02, 0.12, (p, 3))
+    cf = np.where(rng.random(p) < 0.1, 0.0, rng.uniform(0, 1, p))  # some touching with zero force
+    touching = rng.random(p) < 0.3
+    real = touching & (cf > 0)
+    m = int(real.sum())
+    assert 20 < m < p // 2
+    contacts = _contacts(touching, cp, cf)
+    dense = jax.jit(make_labels)(obs, contacts)
+    on_object = kind == int(PointKind.OBJECT)
+    expected, unassigned = numpy_distribute(points[on_object], cp[real], cf[real])
+    assert int(dense.contact_count) == m and not bool(dense.contact_overflow)
+    for capacity in (m, m + 5, p - 1):
+        packed = jax.jit(lambda o, c, k=capacity: make_labels(o, c, LabelConfig(contact_capacity=k)))(obs, contacts)
+        np.testing.assert_allclose(np.asarray(packed.force), np.asarray(dense.force), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(packed.force)[on_object], expected, atol=FORCE_ATOL)
+        np.testing.assert_array_equal(np.asarray(packed.contact), np.asarray(dense.contact))
+        assert float(packed.unassigned_force) == pytest.approx(unassigned, abs=1e-6)
+        assert float(packed.total_force) == pytest.approx(float(dense.total_force), rel=1e-6)
+        assert bool(packed.valid) and not bool(packed.contact_overflow) and int(packed.contact_count) == m
+    short = make_labels(obs, contacts, LabelConfig(contact_capacity=m - 1))
+    assert bool(short.contact_overflow) and not bool(short.valid) and int(short.contact_count) == m
+
+
 def test_no_contacts_and_no_points_give_zero_finite_labels():
     obs = make_observation(np.zeros((8, 3)), np.zeros(8, int), np.zeros(8, bool))
     contacts = _contacts(np.ones(3, bool), np.zeros((3, 3)), np.ones(3))
@@ -126,6 +158,8 @@ def test_label_config_validation():
         LabelConfig(radius_m=31.2)
     with pytest.raises(ValueError, match="exponent"):
         LabelConfig(exponent=-1.0)
+    with pytest.raises(ValueError, match="contact_capacity"):
+        LabelConfig(contact_capacity=0)
 
 
 def test_labels_of_a_simulated_drape_conserve_force():

@@ -82,6 +82,8 @@ class DataConfig:
         (``camera.raster_pair_capacity``; 0: the preset's; None: every triangle's whole window).
       cloth_pixel_capacity: cloth pixels packed before the voxel filter
         (``SenseConfig.cloth_pixel_capacity``; 0: the preset's; None: filter every pixel).
+      label_contact_capacity: contacts packed per frame before the labels spread them
+        (``LabelConfig.contact_capacity``; 0: the preset's; None: test every particle).
       envs: scenes of each task simulated together.
       frame_stride: frames simulated per observed frame.
       resets_per_step: the most fresh scenes per task and generation step.
@@ -108,6 +110,7 @@ class DataConfig:
     capacity: int = 0
     raster_pair_capacity: int | None = 0
     cloth_pixel_capacity: int | None = 0
+    label_contact_capacity: int | None = 0
     envs: int = 8
     frame_stride: int = 2
     resets_per_step: int = 2
@@ -132,7 +135,7 @@ class DataConfig:
         for name in ("capacity", "val_trajectories", "test_trajectories", "min_buffer_frames"):
             if int(getattr(self, name)) < 0:
                 errors.append(f"data.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("raster_pair_capacity", "cloth_pixel_capacity"):
+        for name in ("raster_pair_capacity", "cloth_pixel_capacity", "label_contact_capacity"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 errors.append(f"data.{name} must be >= 0 (0: the preset's) or none, got {getattr(self, name)}")
         if self.resets_per_step > self.envs:
@@ -371,10 +374,18 @@ def sense_config(data: DataConfig) -> observe_lib.SenseConfig:
                                cloth_source="particles" if data.particles else "depth")
 
 
+#: Contacts the full-size labels pack per frame (``LabelConfig.contact_capacity``) instead of
+#: testing all of a gown's 4,638 particles against the object points.
+PAPER_LABEL_CONTACT_CAPACITY = 1536
+
+
 def label_config(data: DataConfig) -> labels_lib.LabelConfig:
-    """The paper's labels (eps = 3.12 cm, xi = 0.5)."""
-    del data
-    return labels_lib.LabelConfig()
+    """The paper's labels (eps = 3.12 cm, xi = 0.5); the paper preset packs its contacts
+    (``PAPER_LABEL_CONTACT_CAPACITY``, overridden by ``data.label_contact_capacity``)."""
+    capacity = None if data.preset is Preset.SMOKE else PAPER_LABEL_CONTACT_CAPACITY
+    if data.label_contact_capacity != 0:
+        capacity = data.label_contact_capacity
+    return labels_lib.LabelConfig(contact_capacity=capacity)
 
 
 def eval_trajectories(data: DataConfig, task: tasks.Task, split: tasks.Split) -> int:

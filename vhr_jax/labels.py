@@ -15,7 +15,11 @@ reported as ``unassigned_force``, so that sum_i f_i + unassigned = total contact
 
 Cost: every (contact, point) pair is tested, P x N. ``make_labels`` with ``object_slots``
 (``SenseConfig.object_slots``: the gripper slot plus C_O) tests only the leading slots where
-``observe`` places every object point, a third of a dressing observation. For the paper's xi =
+``observe`` places every object point, a third of a dressing observation; with
+``LabelConfig.contact_capacity`` M it first packs the particles that touch (a running sum places
+each, in particle order) into M rows and tests only those, M x N: a frame of a full-size gown has a
+few hundred contacts among its 4,638 particles. A frame with more than M contacts is not cut: its
+``contact_overflow`` is set and it is not ``valid``. For the paper's xi =
 0.5 the weight (d^2)^(-1/4) is ``rsqrt(sqrt(d^2))`` (two cheap correctly rounded operations
 instead of ``pow``'s exp and log; the two agree to float32 rounding, ~1e-7 relative).
 
@@ -46,10 +50,14 @@ class LabelConfig:
     Attributes:
       radius_m: eps, a contact reaches object points closer than this [m].
       exponent: xi, weights are distance^-xi [-].
+      contact_capacity: None (every particle is tested against the object points) or M, the
+        contacts packed per frame before the test; a frame with more is flagged
+        (``Labels.contact_overflow``) and not valid. The same labels up to float32 rounding.
     """
 
     radius_m: float = PAPER_LABEL_RADIUS_M
     exponent: float = PAPER_LABEL_EXPONENT
+    contact_capacity: int | None = None
 
     def __post_init__(self):
         errors = []
@@ -58,6 +66,8 @@ class LabelConfig:
                           + ("; this looks like millimetres" if self.radius_m > 1 else ""))
         if not self.exponent >= 0:
             errors.append(f"exponent must be >= 0, got {self.exponent}")
+        if self.contact_capacity is not None and int(self.contact_capacity) < 1:
+            errors.append(f"contact_capacity must be >= 1 or None, got {self.contact_capacity}")
         if errors:
             raise ValueError("invalid LabelConfig: " + "; ".join(errors))
 
@@ -73,7 +83,9 @@ class Labels:
       unassigned_force: () force of contacts with no object point within eps [N].
       total_force: () sum of all contact forces of the frame [N].
       valid: () bool, the frame's simulation and observation are usable (not blown up, no
-        overflow, no object point past ``object_slots``).
+        overflow, no object point past ``object_slots``, no ``contact_overflow``).
+      contact_count: () int32 particles in contact (with a positive force).
+      contact_overflow: () bool, contact_count > ``LabelConfig.contact_capacity``.
     """
 
     force: jax.Array
@@ -82,6 +94,8 @@ class Labels:
     unassigned_force: jax.Array
     total_force: jax.Array
     valid: jax.Array
+    contact_count: jax.Array
+    contact_overflow: jax.Array
 
 
 def _inverse_distance_weight(d2, exponent: float):
@@ -89,6 +103,24 @@ def _inverse_distance_weight(d2, exponent: float):
     if exponent == PAPER_LABEL_EXPONENT:
         return jax.lax.rsqrt(jnp.sqrt(d2))
     return jnp.power(d2, -0.5 * exponent)
+
+
+def pack_contacts(contact_points, contact_forces, contact_mask, capacity: int):
+    """The contacts where contact_mask, in particle order, packed into `capacity` rows.
+
+    Returns:
+      (points (M, 3), forces (M,), mask (M,) bool, overflow () bool: more than M contacts, those
+      past M dropped).
+    """
+    p = contact_mask.shape[0]
+    slot = jnp.cumsum(contact_mask, dtype=jnp.int32) - 1
+    slot = jnp.where(contact_mask & (slot < capacity), slot, capacity)  # capacity: dropped
+    index = jnp.full((capacity,), p, jnp.int32).at[slot].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
+    taken = index < p
+    index = jnp.minimum(index, p - 1)
+    points = jnp.where(taken[:, None], contact_points[index], 0.0)
+    forces = jnp.where(taken, contact_forces[index], 0.0)
+    return points, forces, taken, jnp.sum(contact_mask) > capacity
 
 
 def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
@@ -148,8 +180,12 @@ def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
     if particle_mask is not None:
         contact_mask = contact_mask & particle_mask
     forces = jnp.where(contact_mask, contacts.force, 0.0)
+    points, tested, tested_mask = contacts.point, forces, contact_mask
+    overflow = jnp.zeros((), bool)
+    if config.contact_capacity is not None and config.contact_capacity < contact_mask.shape[0]:
+        points, tested, tested_mask, overflow = pack_contacts(points, forces, contact_mask, int(config.contact_capacity))
     force, unassigned = distribute_forces(
-        obs.points[:slots], on_object[:slots], contacts.point, forces, contact_mask,
+        obs.points[:slots], on_object[:slots], points, tested, tested_mask,
         radius=config.radius_m, exponent=config.exponent,
     )
     force = jnp.where(on_object, jnp.pad(force, (0, n - slots)), 0.0)
@@ -159,5 +195,7 @@ def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
         mask=on_object,
         unassigned_force=unassigned,
         total_force=jnp.sum(forces),
-        valid=jnp.asarray(contacts.valid, bool) & ~obs.overflow & ~stray,
+        valid=jnp.asarray(contacts.valid, bool) & ~obs.overflow & ~stray & ~overflow,
+        contact_count=jnp.sum(contact_mask, dtype=jnp.int32),
+        contact_overflow=overflow,
     )
