@@ -250,12 +250,13 @@ def env_info():
 # --------------------------------------------------------------------------------------------
 # rows
 # --------------------------------------------------------------------------------------------
-def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32"):
+def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32", edge_block="xla", edge_rows=None):
     if name == "gns":
         counting = gns.GNSConfig(edge_capacity=1, graph_method=graph.GraphMethod.BRUTE_FORCE)
         count = jax.jit(lambda o: jax.lax.map(lambda f: gns.count_edges(counting, f).count, o))(obs_batch)
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
-        config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype)
+        config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype, edge_block=edge_block,
+                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS)
         return config, int(np.max(np.asarray(count)))
     if name == "pointnet2":
         return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
@@ -275,17 +276,19 @@ def train_step_fn(model, tx):
     return step
 
 
-def bench_model(name, size, batch, data, args, base, emit, dtype="float32"):
+def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge_block="xla", edge_rows=None):
     obs = observations(data)
     n = obs.points.shape[1]
-    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype)
+    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype, edge_block, edge_rows)
     model = make_model(name, config)
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
     params = jax.jit(model.init)(jax.random.key(args.seed), first)
     rec = dict(base, model=name, size=size, batch=batch, n_points=n, params=count_params(params), inputs=data["source"])
     if name == "gns":
         rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
-                   dtype=config.dtype)
+                   dtype=config.dtype, edge_block=config.edge_block)
+        if config.edge_block == "kernel":
+            rec.update(edge_block_rows=config.edge_block_rows)
     modes = args.modes
     if "infer" in modes:
         stats, out = compile_and_time(model.apply_batch, (params, obs), args.warmup, args.iters)
@@ -382,7 +385,8 @@ def ratios(ours, peer):
         for mine in index.get(key, []):  # one ratio per GNS dtype
             out.append(dict(source="ratio", model=key[0], size=key[1], batch=key[2], mode=key[3], peer_compiled=p.get("compiled", False),
                             peer_median_ms=p["median_ms"], jax_median_ms=mine["median_ms"], speedup=p["median_ms"] / mine["median_ms"],
-                            jax_dtype=mine.get("dtype", "float32"), jax_device=mine["device_name"],
+                            jax_dtype=mine.get("dtype", "float32"), jax_edge_block=mine.get("edge_block"),
+                            jax_device=mine["device_name"],
                             peer_device=p.get("device_name"), peer_tf32=p.get("matmul_tf32")))
     return out
 
@@ -392,12 +396,13 @@ def table_line(r):
     if r.get("source") == "ratio":
         tag = "compiled" if r["peer_compiled"] else "eager"
         return (f"ratio  {r['model']:9s} {r['size']:9s} B={r['batch']:<4d} {r['mode']:11s} peer({tag}) {r['peer_median_ms']:10.2f} ms"
-                f" / jax {r['jax_dtype']} {r['jax_median_ms']:10.2f} ms = {r['speedup']:7.2f}x")
+                f" / jax {r['jax_dtype']} {r.get('jax_edge_block') or ''} {r['jax_median_ms']:10.2f} ms = {r['speedup']:7.2f}x")
     if r.get("mode") == "error":
         return f"{r.get('source', ''):8s} {r.get('model', ''):9s} {r.get('size', ''):9s} B={r.get('batch', '')} ERROR {r.get('error', '')[:120]}"
     rate = r.get("frames_per_s") or r.get("samples_per_s")
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
-    extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else r.get("dtype", "")
+    extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else (
+        r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}" if r.get("edge_block") == "kernel" else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -424,6 +429,10 @@ def main():
                    help="FPS of the PointNet++ model rows (PointNet2Config.fps_method; the fps rows time both)")
     p.add_argument("--gns-dtype", default="float32",
                    help="comma list of the GNS computation dtypes timed, each a row set (float32, bfloat16)")
+    p.add_argument("--gns-edge-block", default="xla",
+                   help="comma list of the GNS edge updates timed (GNSConfig.edge_block: xla, kernel), each a row set")
+    p.add_argument("--gns-edge-rows", default=str(gns.edge_kernel.ROWS),
+                   help="comma list of edges per kernel program timed with --gns-edge-block kernel (GNSConfig.edge_block_rows)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -444,6 +453,11 @@ def main():
     for dtype in args.gns_dtype:
         if dtype not in gns.DTYPES:
             p.error(f"--gns-dtype: {dtype!r} is not one of {sorted(gns.DTYPES)}")
+    args.gns_edge_block = args.gns_edge_block.split(",")
+    for block in args.gns_edge_block:
+        if block not in gns.edge_kernel.EDGE_BLOCKS:
+            p.error(f"--gns-edge-block: {block!r} is not one of {list(gns.edge_kernel.EDGE_BLOCKS)}")
+    args.gns_edge_rows = [int(r) for r in args.gns_edge_rows.split(",")]
     sizes = args.sizes.split(",")
     batches = [int(b) for b in args.batches.split(",")]
     base = env_info()
@@ -468,11 +482,14 @@ def main():
             for batch in batches:
                 data = peer_batch(inputs_dir, size, batch) if inputs_dir else None
                 data = data or synthetic_batch(size, batch, args.seed)
-                for dtype in (args.gns_dtype if name == "gns" else ["float32"]):
+                variants = ([(d, b, r) for d in args.gns_dtype for b in args.gns_edge_block
+                             for r in (args.gns_edge_rows if b == "kernel" else [None])]
+                            if name == "gns" else [("float32", "xla", None)])
+                for dtype, block, block_rows in variants:
                     try:
-                        bench_model(name, size, batch, data, args, base, emit, dtype)
+                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows)
                     except Exception as exc:  # report and go on (e.g. out of memory at large batch)
-                        emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype,
+                        emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype, edge_block=block,
                                   error=f"{type(exc).__name__}: {exc}"[:2000]))
     for r in ratios(rows, peer_rows):
         emit(r)

@@ -29,6 +29,8 @@ has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --siz
 # same GPU; pytest travels as a wheel in .whl). One process: `-o addopts=` drops pyproject's
 # pytest-xdist options (parallel workers would each take the GPU's memory), so xdist need not travel.
 has gpu_tests && step gpu_tests 150 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "${GPU_TESTS_K:-kernel or fps}"
+# The fused GNS edge update (models/edge_kernel.py) compiled by Triton against its references.
+has gpu_tests_edge && step gpu_tests_edge ${GPU_TESTS_EDGE_LIMIT:-90} $PY -m pytest -q -o addopts= -p no:cacheprovider tests/models/test_edge_kernel.py
 has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_coalesced.py
 # The particle-major batched sweep against the scatter (and the kernel), each program's top ops.
 has coalesced && XLA_FLAGS=$NOCB step coalesced ${COALESCED_LIMIT:-200} $PY experiments/bench_sim.py --sizes ${COALESCED_SIZES:-25,100} --batches ${COALESCED_BATCHES:-64,1024} --methods gauss_seidel --color-update ${COALESCED_UPDATES:-scatter,coalesced} --frames 2 --max-particles 0 --profile
@@ -71,6 +73,9 @@ has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_
 (has autotune_gemm_only || has autotune_train) && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
 (has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
 (has autotune_gemm_only || has autotune_gns) && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
+# The GNS with its edge update fused into one kernel per block of edges beside the XLA ops (the baseline of
+# the same process), autotuner on by default; each variant compiles its programs (3-20 s each).
+has gns_edge && VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE:-1} step gns_edge ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_EDGE_SIZES:-dressing} --batches ${GNS_EDGE_BATCHES:-1,8} --modes ${GNS_EDGE_MODES:-infer_model,train} --gns-dtype ${GNS_EDGE_DTYPES:-float32} --gns-edge-block xla,kernel --gns-edge-rows ${GNS_EDGE_ROWS:-64,128}
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 # Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
 if has gen_updates; then

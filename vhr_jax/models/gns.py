@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import jraph
 
-from vhr_jax.models import common
+from vhr_jax.models import common, edge_kernel
 from vhr_jax.models import graph as graph_lib
 from vhr_jax.models.common import MLP, Model, Target
 from vhr_jax.sense.observation import Observation
@@ -85,6 +85,11 @@ class GNSConfig:
         checkpoint serves both.
       gripper_offset: force models also see each point's offset from the gripper point
         (``common.point_inputs``; not in the paper, off by default).
+      edge_block: how a processor step's edge update runs: ``"xla"`` (XLA ops, the default)
+        or ``"kernel"`` (one Pallas kernel per block of edges, :mod:`vhr_jax.models.edge_kernel`;
+        the same function and parameters, float32 rounding apart; needs ``layer_norm`` and
+        power-of-two widths).
+      edge_block_rows: edges per kernel program (``edge_block="kernel"``).
     """
 
     target: Target = Target.FORCE
@@ -100,12 +105,22 @@ class GNSConfig:
     cell_capacity: int = 32
     dtype: str = "float32"
     gripper_offset: bool = False
+    edge_block: str = "xla"
+    edge_block_rows: int = edge_kernel.ROWS
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         object.__setattr__(self, "graph_method", graph_lib.GraphMethod(self.graph_method))
+        if self.edge_block not in edge_kernel.EDGE_BLOCKS:
+            raise ValueError(f"edge_block must be one of {list(edge_kernel.EDGE_BLOCKS)}, got {self.edge_block!r}")
+        if self.edge_block == "kernel":
+            if not self.layer_norm:
+                raise ValueError("edge_block='kernel' needs layer_norm=True (the kernel ends in the LayerNorm)")
+            edge_kernel.check_widths(self.latent_size, self.hidden_size)
+            if self.edge_block_rows < 16 or self.edge_block_rows & (self.edge_block_rows - 1):
+                raise ValueError(f"edge_block_rows must be a power of two >= 16, got {self.edge_block_rows}")
         for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point"):
             common.check_positive(name, getattr(self, name))
         common.check_positive("message_passing_steps", self.message_passing_steps, allow_zero=True)
@@ -127,6 +142,40 @@ class _Kernel(nn.Module):
         return self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
 
 
+class _DenseParams(nn.Module):
+    """``nn.Dense``'s parameters alone (same names, shapes and initialisers), for the kernel path."""
+
+    shape: tuple[int, int]
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
+        return kernel, self.param("bias", nn.initializers.zeros_init(), self.shape[1:], jnp.float32)
+
+
+class _EdgeMLPParams(nn.Module):
+    """The parameters of ``MLP(widths, layer_norm=True)`` alone (same tree), for the kernel path."""
+
+    shapes: tuple[tuple[int, int], ...]
+
+    @nn.compact
+    def __call__(self):
+        layers = [_DenseParams(shape, name=f"dense_{i}")() for i, shape in enumerate(self.shapes)]
+        norm = _LayerNormParams(self.shapes[-1][1], name="layer_norm")()
+        return layers, norm
+
+
+class _LayerNormParams(nn.Module):
+    """``nn.LayerNorm``'s parameters alone (``scale``, ``bias``)."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        scale = self.param("scale", nn.initializers.ones_init(), (self.width,), jnp.float32)
+        return scale, self.param("bias", nn.initializers.zeros_init(), (self.width,), jnp.float32)
+
+
 class InteractionStep(nn.Module):
     """One processor step: an interaction network with residual node and edge updates."""
 
@@ -135,9 +184,13 @@ class InteractionStep(nn.Module):
     hidden_layers: int
     layer_norm: bool
     dtype: object = jnp.float32
+    edge_block: str = "xla"
+    edge_block_rows: int = edge_kernel.ROWS
 
     @nn.compact
     def __call__(self, graph: jraph.GraphsTuple) -> jraph.GraphsTuple:
+        if self.edge_block == "kernel":
+            return self._kernel_step(graph)
         dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
         edge_in = nn.Dense(self.hidden_size, dtype=dtype, name="edge_in_edge")
@@ -177,6 +230,31 @@ class InteractionStep(nn.Module):
         edges = graph.edges + update.edges.astype(graph.edges.dtype)
         return graph._replace(nodes=nodes, edges=edges)
 
+    def _kernel_step(self, graph: jraph.GraphsTuple) -> jraph.GraphsTuple:
+        """The same step with the edge update in one kernel (``edge_block="kernel"``); same parameter tree."""
+        dtype = self.dtype
+        width = graph.nodes.shape[-1]
+        h, latent = self.hidden_size, self.latent_size
+        first_kernel, first_bias = _DenseParams((graph.edges.shape[-1], h), name="edge_in_edge")()
+        blocks = [_Kernel((width, h), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
+        shapes = ((h, h),) * (self.hidden_layers - 1) + ((h, latent),)
+        layers, (scale, offset) = _EdgeMLPParams(shapes, name="edge_mlp")()
+        node_mlp = MLP((h,) * self.hidden_layers + (latent,), layer_norm=self.layer_norm, dtype=dtype, name="node_mlp")
+        weights = edge_kernel.EdgeWeights(
+            kernels=tuple(k.astype(dtype) for k in (first_kernel, *(k for k, _ in layers))),
+            biases=tuple(b.astype(dtype) for b in (first_bias, *(b for _, b in layers))),
+            scale=scale,
+            offset=offset,
+        )
+        projected = jnp.dot(graph.nodes.astype(dtype), jnp.concatenate(blocks, axis=1).astype(dtype))
+        messages, edges = edge_kernel.edge_block(
+            graph.edges.astype(dtype), projected, graph.senders, graph.receivers, weights, rows=self.edge_block_rows
+        )
+        received = jax.ops.segment_sum(messages.astype(jnp.float32), graph.receivers, graph.nodes.shape[0])
+        update = node_mlp(jnp.concatenate([graph.nodes.astype(dtype), received.astype(dtype)], axis=-1))
+        nodes = graph.nodes + update.astype(graph.nodes.dtype)
+        return graph._replace(nodes=nodes, edges=edges.astype(graph.edges.dtype))
+
 
 class EncodeProcessDecode(nn.Module):
     """graph (N nodes x F, E edges x 4) -> (N, 1) per-node output (Sanchez-Gonzalez et al. 2020).
@@ -205,7 +283,8 @@ class EncodeProcessDecode(nn.Module):
         with jax.named_scope("process"):
             for k in range(c.message_passing_steps):
                 latent_graph = InteractionStep(
-                    c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype, name=f"processor_{k}"
+                    c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype,
+                    edge_block=c.edge_block, edge_block_rows=c.edge_block_rows, name=f"processor_{k}",
                 )(latent_graph)
         with jax.named_scope("decode"):
             return MLP(widths + (1,), dtype=jnp.float32, name="decoder")(latent_graph.nodes.astype(jnp.float32))

@@ -1,0 +1,159 @@
+"""The fused GNS edge update (``edge_block="kernel"``) against a NumPy float64 reference, its
+hand-written backward pass against autodiff of the XLA ops, and the GNS with it against the GNS without.
+
+On this CPU the kernel runs in Pallas' interpret mode (the same kernel body as XLA ops); on a GPU
+the same tests compare the Triton-compiled kernel (``gpu_suite.sh gpu_tests``)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from model_fixtures import init_params, padded_observation, random_cloud, small_gns, stack
+
+from vhr_jax.models import edge_kernel, gns
+
+
+@pytest.fixture(autouse=True)
+def full_precision_matmuls():
+    """float32 products in float32: on a GPU both the kernel's and XLA's would be TF32 by default
+    (10-bit mantissas), which the float64 reference would not match; on the CPU this changes nothing."""
+    with jax.default_matmul_precision("highest"):
+        yield
+
+
+def _random_block(rng, e, n, latent, hidden, layers):
+    widths = [latent] + [hidden] * (layers - 1) + [latent]
+    kernels = tuple(jnp.asarray(rng.normal(size=(a, b)) / np.sqrt(a), jnp.float32) for a, b in zip(widths[:-1], widths[1:]))
+    biases = tuple(jnp.asarray(0.1 * rng.normal(size=(b,)), jnp.float32) for b in widths[1:])
+    weights = edge_kernel.EdgeWeights(kernels, biases, jnp.asarray(1 + 0.1 * rng.normal(size=latent), jnp.float32),
+                                      jnp.asarray(0.1 * rng.normal(size=latent), jnp.float32))
+    edges = jnp.asarray(rng.normal(size=(e, latent)), jnp.float32)
+    projected = jnp.asarray(rng.normal(size=(n, 2 * widths[1])), jnp.float32)  # the first layer's width
+    senders = jnp.asarray(rng.integers(0, n, e), jnp.int32)
+    receivers = jnp.asarray(rng.integers(0, n, e), jnp.int32)
+    return edges, projected, senders, receivers, weights
+
+
+def _numpy_block(edges, projected, senders, receivers, weights, eps=1e-6):
+    f = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    e, p, s, r = f(edges), f(projected), np.asarray(senders), np.asarray(receivers)
+    h = p.shape[1] // 2
+    z = e @ f(weights.kernels[0]) + f(weights.biases[0]) + p[s, :h] + p[r, h:]
+    for k, b in zip(weights.kernels[1:], weights.biases[1:]):
+        z = np.maximum(z, 0.0) @ f(k) + f(b)
+    mu = z.mean(-1, keepdims=True)
+    var = ((z - mu) ** 2).mean(-1, keepdims=True)
+    m = (z - mu) / np.sqrt(var + eps) * f(weights.scale) + f(weights.offset)
+    return m, e + m
+
+
+@pytest.mark.parametrize("layers,e,rows", [(1, 64, 16), (2, 200, 64), (3, 37, 16)])
+def test_kernel_equals_numpy_reference(layers, e, rows):
+    """Messages and new edge latents, E a multiple of the rows and not (the kernel pads)."""
+    args = _random_block(np.random.default_rng(layers), e, 23, 32, 16, layers)
+    m, new = jax.jit(lambda *a: edge_kernel.edge_block(*a, rows=rows))(*args)
+    m_ref, new_ref = _numpy_block(*args)
+    np.testing.assert_allclose(np.asarray(m), m_ref, rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(new), new_ref, rtol=1e-5, atol=2e-5)
+    m_xla, new_xla = jax.jit(edge_kernel.edge_block_reference)(*args)
+    np.testing.assert_allclose(np.asarray(m_xla), m_ref, rtol=1e-5, atol=2e-5)
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_custom_backward_equals_autodiff_of_the_reference(layers):
+    """The hand-written backward pass (from the saved pre-activations) against jax.vjp of the XLA ops,
+    for a loss that mixes both outputs, with respect to the edges, the node projections and every weight."""
+    args = _random_block(np.random.default_rng(10 + layers), 90, 17, 32, 32, layers)
+    edges, projected, senders, receivers, weights = args
+    rng = np.random.default_rng(20 + layers)
+    w_m = jnp.asarray(rng.normal(size=edges.shape), jnp.float32)
+    w_n = jnp.asarray(rng.normal(size=edges.shape), jnp.float32)
+
+    def loss(fn):
+        def f(e, p, w):
+            m, new = fn(e, p, senders, receivers, w)
+            return jnp.sum(jnp.tanh(m) * w_m) + jnp.sum(new * new * w_n)
+        return f
+
+    kernel = jax.jit(jax.grad(loss(lambda *a: edge_kernel.edge_block(*a, rows=32)), argnums=(0, 1, 2)))(edges, projected, weights)
+    reference = jax.jit(jax.grad(loss(edge_kernel.edge_block_reference), argnums=(0, 1, 2)))(edges, projected, weights)
+    assert jax.tree_util.tree_structure(kernel) == jax.tree_util.tree_structure(reference)
+    for a, b in zip(jax.tree_util.tree_leaves(kernel), jax.tree_util.tree_leaves(reference)):
+        b = np.asarray(b)
+        assert np.any(b != 0)
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
+
+
+def test_kernel_under_vmap_equals_per_frame():
+    """Frames under jax.vmap (a second grid axis) give each frame's own result."""
+    rng = np.random.default_rng(30)
+    frames = [_random_block(rng, 48, 11, 16, 16, 2) for _ in range(3)]
+    batched = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
+    out = jax.jit(jax.vmap(lambda *a: edge_kernel.edge_block(*a, rows=16)))(*batched)
+    for b, frame in enumerate(frames):
+        m_ref, new_ref = _numpy_block(*frame)
+        np.testing.assert_allclose(np.asarray(out[0][b]), m_ref, rtol=1e-5, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(out[1][b]), new_ref, rtol=1e-5, atol=2e-5)
+
+
+def _kernel_config(**kw):
+    return dataclasses.replace(small_gns(), edge_block="kernel", edge_block_rows=64, **kw)
+
+
+def test_gns_with_the_kernel_equals_the_gns_without():
+    """Same parameter tree, same predictions (one frame, vmapped, and the flat batch), same gradients
+    with respect to the parameters and the input points."""
+    rng = np.random.default_rng(40)
+    obs = stack([padded_observation(*random_cloud(rng, 40, 20), capacity=64) for _ in range(2)])
+    first = jax.tree_util.tree_map(lambda x: x[0], obs)
+    xla, kern = gns.make_gns(small_gns()), gns.make_gns(_kernel_config())
+    params = init_params(xla)
+    params_k = jax.jit(kern.init)(jax.random.key(0), first)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(params_k)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(params_k)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+
+    ref = np.asarray(jax.jit(xla.apply)(params, first).value)
+    assert np.any(ref != 0)
+    np.testing.assert_allclose(np.asarray(jax.jit(kern.apply)(params, first).value), ref, rtol=1e-4, atol=1e-5)
+    batch_ref = np.asarray(jax.jit(xla.apply_batch)(params, obs).value)
+    np.testing.assert_allclose(np.asarray(jax.jit(kern.apply_batch)(params, obs).value), batch_ref, rtol=1e-4, atol=1e-5)
+    vmapped = jax.jit(jax.vmap(kern.apply, in_axes=(None, 0)))(params, obs)
+    np.testing.assert_allclose(np.asarray(vmapped.value), batch_ref, rtol=1e-4, atol=1e-5)
+
+    def loss(model):
+        return lambda p, pts: jnp.sum(model.apply_batch(p, obs.replace(points=pts)).value ** 2)
+
+    g_ref = jax.jit(jax.grad(loss(xla), argnums=(0, 1)))(params, obs.points)
+    g_k = jax.jit(jax.grad(loss(kern), argnums=(0, 1)))(params, obs.points)
+    for a, b in zip(jax.tree_util.tree_leaves(g_k), jax.tree_util.tree_leaves(g_ref)):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4 * max(np.abs(b).max(), 1e-12))
+
+
+def test_bfloat16_kernel_within_rounding_of_float32():
+    rng = np.random.default_rng(41)
+    first = padded_observation(*random_cloud(rng, 40, 20), capacity=64)
+    params = init_params(gns.make_gns(small_gns()))
+    ref = np.asarray(jax.jit(gns.make_gns(small_gns()).apply)(params, first).value)
+    out = jax.jit(gns.make_gns(_kernel_config(dtype="bfloat16")).apply)(params, first)
+    valid = np.asarray(out.valid)
+    err = np.linalg.norm(np.asarray(out.value)[valid] - ref[valid]) / np.linalg.norm(ref[valid])
+    assert 1e-5 < err < 3e-2, err
+
+
+def test_config_names_what_the_kernel_cannot_take():
+    with pytest.raises(ValueError, match="edge_block must be one of"):
+        gns.GNSConfig(edge_block="triton")
+    with pytest.raises(ValueError, match="layer_norm"):
+        gns.GNSConfig(edge_block="kernel", layer_norm=False)
+    with pytest.raises(ValueError, match="latent_size a power of two"):
+        gns.GNSConfig(edge_block="kernel", latent_size=96)
+    with pytest.raises(ValueError, match="edge_block_rows"):
+        gns.GNSConfig(edge_block="kernel", edge_block_rows=48)
+    edges, projected, senders, receivers, weights = _random_block(np.random.default_rng(0), 8, 4, 16, 16, 2)
+    with pytest.raises(ValueError, match="senders"):
+        edge_kernel.edge_block(edges, projected, senders[:5], receivers, weights)

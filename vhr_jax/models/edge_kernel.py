@@ -1,0 +1,269 @@
+"""A GNS processor step's edge update as one Pallas kernel per block of edges.
+
+The edge update of :class:`vhr_jax.models.gns.InteractionStep` (``GNSConfig.edge_block="xla"``)
+is some ten XLA kernels an edge-sized tensor each: the two gathers of the projected node
+latents, the first layer's GEMM and adds, ReLU, the second GEMM, the output GEMM, the LayerNorm's
+reductions and the residual add. Every one reads and writes E x 128 numbers, and at the paper's
+sizes (E about 36,000 to 98,000 slots a frame) a step is bound by that traffic and by the kernel
+count, not by its multiply-adds ("Models on the GPU" in ``experiments/RESULTS.md``). Here one
+program takes ``rows`` edges through the whole update with its intermediates in registers:
+
+    z_1 = e W_e + b_e + P_s[sender] + P_r[receiver]      (P = the node blocks, applied per node)
+    z_k = relu(z_{k-1}) W_k + b_k                         (k = 2 .. layers)
+    m = LayerNorm(z_layers)       (the message, summed per receiver outside)
+    e' = e + m                    (the residual edge latent)
+
+reading e and the two projected rows once and writing m and e' once. Under ``jax.vmap`` the
+frames become a second grid axis.
+
+Gradients: a ``jax.custom_vjp``. Its forward pass runs a variant of the kernel that also writes
+the pre-activations z_k (what XLA's own autodiff would keep), and its backward pass is XLA
+(transposed GEMMs over all edges, the two gathers' segment sums), checked against ``jax.vjp``
+of :func:`edge_block_reference` in the tests. So inference gains the whole fusion and training
+the forward half of it.
+
+On a GPU it compiles through Pallas' Triton backend; elsewhere it runs in Pallas' interpret mode
+(what the CPU tests compare against :func:`edge_block_reference`). Triton needs power-of-two
+block sizes: the latent and hidden widths must be powers of two (at least 16), and E is padded
+to a multiple of ``rows`` inside.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+#: Default edges per kernel program (a power of two).
+ROWS = 64
+#: flax's ``nn.LayerNorm`` epsilon, which the XLA path uses.
+LAYER_NORM_EPS = 1e-6
+
+
+class EdgeWeights(NamedTuple):
+    """The edge MLP of one processor step, in the computation dtype except the LayerNorm's.
+
+    Attributes:
+      kernels: per layer its (in, out) kernel; the first acts on the edge latent (L, H), the
+        last gives the latent (H, L).
+      biases: per layer its (out,) bias.
+      scale: (L,) float32 LayerNorm scale.
+      offset: (L,) float32 LayerNorm bias.
+    """
+
+    kernels: tuple[jax.Array, ...]
+    biases: tuple[jax.Array, ...]
+    scale: jax.Array
+    offset: jax.Array
+
+
+def _is_pow2(n: int) -> bool:
+    return n >= 16 and (n & (n - 1)) == 0
+
+
+def check_widths(latent_size: int, hidden_size: int) -> None:
+    """Raise if the kernel cannot take these widths (Triton: powers of two, at least 16)."""
+    for name, n in (("latent_size", latent_size), ("hidden_size", hidden_size)):
+        if not _is_pow2(n):
+            raise ValueError(f"edge_block='kernel' needs {name} a power of two >= 16, got {n}")
+
+
+def _layer_norm(z, scale, offset, eps):
+    """LayerNorm over the last axis in float32 (two-pass variance)."""
+    width = z.shape[-1]
+    mean = jnp.sum(z, axis=-1, keepdims=True) / width
+    centred = z - mean
+    var = jnp.sum(centred * centred, axis=-1, keepdims=True) / width
+    rstd = jax.lax.rsqrt(var + eps)
+    return centred * rstd * scale + offset, centred * rstd, rstd
+
+
+def edge_block_reference(edges, projected, senders, receivers, weights: EdgeWeights, eps=LAYER_NORM_EPS):
+    """The edge update in plain XLA ops (the kernel's reference): (messages, new edges).
+
+    Args:
+      edges: (E, L) edge latents in the computation dtype.
+      projected: (N, 2 H) per node its sender block then its receiver block (``nodes @ [W_s, W_r]``).
+      senders, receivers: (E,) int32 node indices.
+      weights: the step's :class:`EdgeWeights`.
+    Returns (E, L) messages and (E, L) new edge latents ``edges + messages``, in ``edges.dtype``.
+    """
+    dtype = edges.dtype
+    h = projected.shape[1] // 2
+    z = (jnp.dot(edges, weights.kernels[0], preferred_element_type=jnp.float32) + weights.biases[0].astype(jnp.float32)
+         + projected[senders, :h].astype(jnp.float32) + projected[receivers, h:].astype(jnp.float32))
+    for kernel, bias in zip(weights.kernels[1:], weights.biases[1:]):
+        z = jnp.dot(jnp.maximum(z, 0.0).astype(dtype), kernel, preferred_element_type=jnp.float32) + bias.astype(jnp.float32)
+    m, _, _ = _layer_norm(z, weights.scale, weights.offset, eps)
+    return m.astype(dtype), (edges.astype(jnp.float32) + m).astype(dtype)
+
+
+def _kernel(layers: int, eps: float, residuals: bool):
+    def kernel(s_ref, r_ref, e_ref, p_ref, *refs):
+        w_refs, b_refs = refs[:layers], refs[layers:2 * layers]
+        scale_ref, offset_ref = refs[2 * layers], refs[2 * layers + 1]
+        m_ref, new_ref = refs[2 * layers + 2], refs[2 * layers + 3]
+        z_refs = refs[2 * layers + 4:]
+        dtype = e_ref.dtype
+        h = p_ref.shape[1] // 2
+        e = e_ref[...]
+        s, r = s_ref[...], r_ref[...]
+        z = (jnp.dot(e, w_refs[0][...], preferred_element_type=jnp.float32) + b_refs[0][...].astype(jnp.float32)[None, :]
+             + p_ref[s, pl.ds(0, h)].astype(jnp.float32) + p_ref[r, pl.ds(h, h)].astype(jnp.float32))
+        for k in range(1, layers):
+            if residuals:
+                z_refs[k - 1][...] = z.astype(z_refs[k - 1].dtype)
+            z = (jnp.dot(jnp.maximum(z, 0.0).astype(dtype), w_refs[k][...], preferred_element_type=jnp.float32)
+                 + b_refs[k][...].astype(jnp.float32)[None, :])
+        if residuals:
+            z_refs[layers - 1][...] = z
+        m, _, _ = _layer_norm(z, scale_ref[...][None, :], offset_ref[...][None, :], eps)
+        m_ref[...] = m.astype(m_ref.dtype)
+        new_ref[...] = (e.astype(jnp.float32) + m).astype(new_ref.dtype)
+
+    return kernel
+
+
+def _call(edges, projected, senders, receivers, weights: EdgeWeights, *, rows, eps, residuals, num_warps, interpret):
+    """The kernel over E padded to a multiple of `rows`; returns (m, e', z_1 .. z_layers) unpadded."""
+    e_count, latent = edges.shape
+    layers = len(weights.kernels)
+    pad = (-e_count) % rows
+    if pad:
+        edges = jnp.pad(edges, ((0, pad), (0, 0)))
+        senders = jnp.pad(senders, (0, pad))
+        receivers = jnp.pad(receivers, (0, pad))
+    padded = e_count + pad
+    dtype = edges.dtype
+    row_spec = pl.BlockSpec((rows,), lambda i: (i,))
+
+    def whole(x):
+        return pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd)
+
+    def block(width):
+        return pl.BlockSpec((rows, width), lambda i: (i, 0))
+
+    operands = [senders.astype(jnp.int32), receivers.astype(jnp.int32), edges, projected,
+                *weights.kernels, *weights.biases, weights.scale, weights.offset]
+    in_specs = [row_spec, row_spec, block(latent), whole(projected)] + [whole(x) for x in operands[4:]]
+    widths = [k.shape[1] for k in weights.kernels]
+    out_shape = [jax.ShapeDtypeStruct((padded, latent), dtype)] * 2
+    out_specs = [block(latent)] * 2
+    if residuals:
+        # The hidden pre-activations in the computation dtype, the last (LayerNorm's input) in float32.
+        out_shape += [jax.ShapeDtypeStruct((padded, w), dtype) for w in widths[:-1]]
+        out_shape += [jax.ShapeDtypeStruct((padded, widths[-1]), jnp.float32)]
+        out_specs += [block(w) for w in widths]
+    extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
+    out = pl.pallas_call(
+        _kernel(layers, eps, residuals),
+        grid=(padded // rows,),
+        in_specs=in_specs,
+        out_specs=out_specs,
+        out_shape=out_shape,
+        interpret=interpret,
+        name="gns_edge_block",
+        **extra,
+    )(*operands)
+    return [o[:e_count] for o in out]
+
+
+def _backward(edges, projected, senders, receivers, weights: EdgeWeights, zs, d_m, d_new, eps):
+    """Cotangents of (edges, projected, weights) from the saved pre-activations (XLA ops)."""
+    dtype = edges.dtype
+    f32 = jnp.float32
+    n, h2 = projected.shape
+    g = d_m.astype(f32) + d_new.astype(f32)
+    z_last = zs[-1]
+    _, normed, rstd = _layer_norm(z_last, weights.scale, weights.offset, eps)
+    d_scale = jnp.sum(g * normed, axis=0)
+    d_offset = jnp.sum(g, axis=0)
+    d_normed = g * weights.scale
+    width = z_last.shape[-1]
+    dz = rstd * (d_normed - jnp.sum(d_normed, axis=-1, keepdims=True) / width
+                 - normed * jnp.sum(d_normed * normed, axis=-1, keepdims=True) / width)
+    layers = len(weights.kernels)
+    d_kernels, d_biases = [None] * layers, [None] * layers
+    for k in range(layers - 1, 0, -1):
+        a = jnp.maximum(zs[k - 1].astype(f32), 0.0).astype(dtype)  # the layer's input
+        dz_c = dz.astype(dtype)
+        d_kernels[k] = jnp.dot(a.T, dz_c, preferred_element_type=f32).astype(weights.kernels[k].dtype)
+        d_biases[k] = jnp.sum(dz, axis=0).astype(weights.biases[k].dtype)
+        da = jnp.dot(dz_c, weights.kernels[k].T, preferred_element_type=f32)
+        dz = jnp.where(zs[k - 1].astype(f32) > 0, da, 0.0)
+    dz_c = dz.astype(dtype)
+    d_kernels[0] = jnp.dot(edges.T, dz_c, preferred_element_type=f32).astype(weights.kernels[0].dtype)
+    d_biases[0] = jnp.sum(dz, axis=0).astype(weights.biases[0].dtype)
+    d_edges = (jnp.dot(dz_c, weights.kernels[0].T, preferred_element_type=f32) + d_new.astype(f32)).astype(dtype)
+    d_send = jax.ops.segment_sum(dz, senders, n)
+    d_recv = jax.ops.segment_sum(dz, receivers, n)
+    d_projected = jnp.concatenate([d_send, d_recv], axis=1).astype(projected.dtype)
+    d_weights = EdgeWeights(tuple(d_kernels), tuple(d_biases), d_scale.astype(weights.scale.dtype),
+                            d_offset.astype(weights.offset.dtype))
+    return d_edges, d_projected, d_weights
+
+
+def _int_zero(x):
+    return np.zeros(x.shape, dtype=jax.dtypes.float0)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _edge_block(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret):
+    m, new = _call(edges, projected, senders, receivers, weights, rows=rows, eps=eps, residuals=False,
+                   num_warps=num_warps, interpret=interpret)
+    return m, new
+
+
+def _edge_block_fwd(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret):
+    m, new, *zs = _call(edges, projected, senders, receivers, weights, rows=rows, eps=eps, residuals=True,
+                        num_warps=num_warps, interpret=interpret)
+    return (m, new), (edges, projected, senders, receivers, weights, tuple(zs))
+
+
+def _edge_block_bwd(rows, eps, num_warps, interpret, saved, cotangents):
+    edges, projected, senders, receivers, weights, zs = saved
+    d_m, d_new = cotangents
+    d_edges, d_projected, d_weights = _backward(edges, projected, senders, receivers, weights, zs, d_m, d_new, eps)
+    return d_edges, d_projected, _int_zero(senders), _int_zero(receivers), d_weights
+
+
+_edge_block.defvjp(_edge_block_fwd, _edge_block_bwd)
+
+
+def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, receivers: jax.Array,
+               weights: EdgeWeights, *, rows: int = ROWS, eps: float = LAYER_NORM_EPS, num_warps: int = 4,
+               interpret: bool | None = None) -> tuple[jax.Array, jax.Array]:
+    """The fused edge update: (messages, new edge latents), as :func:`edge_block_reference`.
+
+    Args:
+      edges: (E, L) edge latents (the computation dtype: float32 or bfloat16).
+      projected: (N, 2 H) the node blocks of the first layer, applied per node.
+      senders, receivers: (E,) int node indices in [0, N).
+      weights: :class:`EdgeWeights` (kernels and biases in ``edges.dtype``; LayerNorm float32).
+      rows: edges per kernel program (a power of two).
+      eps: the LayerNorm epsilon.
+      num_warps: GPU warps per program.
+      interpret: run as XLA ops (default: unless the default backend is a GPU).
+    """
+    if edges.ndim != 2 or projected.ndim != 2 or projected.shape[1] % 2:
+        raise ValueError(f"edges must be (E, L) and projected (N, 2H); got {edges.shape} and {projected.shape}")
+    if senders.shape != edges.shape[:1] or receivers.shape != edges.shape[:1]:
+        raise ValueError(f"senders {senders.shape} and receivers {receivers.shape} must be ({edges.shape[0]},)")
+    if not _is_pow2(rows):
+        raise ValueError(f"rows must be a power of two >= 16, got {rows}")
+    if len(weights.kernels) != len(weights.biases) or len(weights.kernels) < 1:
+        raise ValueError("weights need one bias per kernel and at least one layer")
+    check_widths(edges.shape[1], projected.shape[1] // 2)
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    return _edge_block(edges, projected, senders, receivers, weights, int(rows), float(eps), int(num_warps),
+                       bool(interpret))
+
+
+#: ``GNSConfig.edge_block`` values.
+EDGE_BLOCKS: Sequence[str] = ("xla", "kernel")
