@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from vhr_jax import safe
+from vhr_jax.packing import pack_slots
 from vhr_jax.sense.observation import Observation, PointKind
 
 #: The VHR paper's label radius eps [m] and distance exponent xi.
@@ -113,8 +114,7 @@ def pack_contacts(contact_points, contact_forces, contact_mask, capacity: int):
       past M dropped).
     """
     p = contact_mask.shape[0]
-    slot = jnp.cumsum(contact_mask, dtype=jnp.int32) - 1
-    slot = jnp.where(contact_mask & (slot < capacity), slot, capacity)  # capacity: dropped
+    slot = pack_slots(contact_mask, capacity)
     index = jnp.full((capacity,), p, jnp.int32).at[slot].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
     taken = index < p
     index = jnp.minimum(index, p - 1)

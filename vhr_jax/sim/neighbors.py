@@ -56,6 +56,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vhr_jax.packing import pack_slots
+
 #: Relative enlargement of the cell edge over ``radius`` [-]. It absorbs the rounding of
 #: ``x / cell`` (relative error ~1e-7 per cell coordinate, with coordinates taken from the
 #: cloud's corner), so a pair with ``|x_i - x_j| < radius`` never lands two cells apart.
@@ -127,8 +129,7 @@ def _compact_k(hit: jax.Array, j: jax.Array, k: int, sentinel: int) -> jax.Array
     whenever at most k entries hit (distinct j); with more (an overflow) it keeps the first k
     found. A running sum places each hit and a dropped scatter packs them, so the sort runs over
     k keys instead of all candidates."""
-    slot = jnp.cumsum(hit, dtype=jnp.int32) - 1
-    slot = jnp.where(hit & (slot < k), slot, k)  # k: past the end, dropped
+    slot = pack_slots(hit, k)
     out = jnp.full((k,), sentinel, jnp.int32).at[slot].set(j.astype(jnp.int32), mode="drop")
     return jnp.sort(out)
 

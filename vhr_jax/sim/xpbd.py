@@ -60,6 +60,7 @@ import numpy as np
 from flax import struct
 
 from vhr_jax import safe
+from vhr_jax.packing import pack_slots
 from vhr_jax.safe import EXACT
 from vhr_jax.sim import colliders as colliders_lib
 from vhr_jax.sim import gs_kernel
@@ -676,7 +677,7 @@ def pair_list(nl, capacity: int):
     second = nl.idx.reshape(-1)
     keep = (second < p) & (first < second)
     count = jnp.sum(keep, dtype=jnp.int32)
-    slot = jnp.where(keep, jnp.cumsum(keep, dtype=jnp.int32) - 1, capacity)
+    slot = pack_slots(keep, capacity)
     pack = lambda v: jnp.full((capacity,), p, jnp.int32).at[slot].set(v, mode="drop")  # noqa: E731
     return pack(first), pack(second), count, count > capacity
 
