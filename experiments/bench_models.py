@@ -250,13 +250,14 @@ def env_info():
 # --------------------------------------------------------------------------------------------
 # rows
 # --------------------------------------------------------------------------------------------
-def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32", edge_block="xla", edge_rows=None):
+def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32", edge_block="xla", edge_rows=None,
+                 edge_backward="xla"):
     if name == "gns":
         counting = gns.GNSConfig(edge_capacity=1, graph_method=graph.GraphMethod.BRUTE_FORCE)
         count = jax.jit(lambda o: jax.lax.map(lambda f: gns.count_edges(counting, f).count, o))(obs_batch)
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
         config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype, edge_block=edge_block,
-                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS)
+                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS, edge_block_backward=edge_backward)
         return config, int(np.max(np.asarray(count)))
     if name == "pointnet2":
         return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
@@ -276,10 +277,12 @@ def train_step_fn(model, tx):
     return step
 
 
-def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge_block="xla", edge_rows=None):
+def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge_block="xla", edge_rows=None,
+                edge_backward="xla"):
     obs = observations(data)
     n = obs.points.shape[1]
-    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype, edge_block, edge_rows)
+    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype, edge_block, edge_rows,
+                                     edge_backward)
     model = make_model(name, config)
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
     params = jax.jit(model.init)(jax.random.key(args.seed), first)
@@ -288,8 +291,10 @@ def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge
         rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
                    dtype=config.dtype, edge_block=config.edge_block)
         if config.edge_block == "kernel":
-            rec.update(edge_block_rows=config.edge_block_rows)
+            rec.update(edge_block_rows=config.edge_block_rows, edge_block_backward=config.edge_block_backward)
     modes = args.modes
+    if name == "gns" and config.edge_block_backward == "kernel":
+        modes = modes & {"train"}  # the backward is all that differs: inference is the other kernel row's
     if "infer" in modes:
         stats, out = compile_and_time(model.apply_batch, (params, obs), args.warmup, args.iters)
         finite = bool(np.all(np.isfinite(np.asarray(out.value))))
@@ -402,7 +407,8 @@ def table_line(r):
     rate = r.get("frames_per_s") or r.get("samples_per_s")
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
     extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else (
-        r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}" if r.get("edge_block") == "kernel" else ""))
+        r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}" + ("+bwd" if r.get("edge_block_backward") == "kernel" else "")
+                              if r.get("edge_block") == "kernel" else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -433,6 +439,9 @@ def main():
                    help="comma list of the GNS edge updates timed (GNSConfig.edge_block: xla, kernel), each a row set")
     p.add_argument("--gns-edge-rows", default=str(gns.edge_kernel.ROWS),
                    help="comma list of edges per kernel program timed with --gns-edge-block kernel (GNSConfig.edge_block_rows)")
+    p.add_argument("--gns-edge-backward", default="xla",
+                   help="comma list of the kernel rows' backward chains (GNSConfig.edge_block_backward: xla, kernel); "
+                        "the backward kernel's rows time training only")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -458,6 +467,10 @@ def main():
         if block not in gns.edge_kernel.EDGE_BLOCKS:
             p.error(f"--gns-edge-block: {block!r} is not one of {list(gns.edge_kernel.EDGE_BLOCKS)}")
     args.gns_edge_rows = [int(r) for r in args.gns_edge_rows.split(",")]
+    args.gns_edge_backward = args.gns_edge_backward.split(",")
+    for backward in args.gns_edge_backward:
+        if backward not in gns.edge_kernel.EDGE_BACKWARDS:
+            p.error(f"--gns-edge-backward: {backward!r} is not one of {list(gns.edge_kernel.EDGE_BACKWARDS)}")
     sizes = args.sizes.split(",")
     batches = [int(b) for b in args.batches.split(",")]
     base = env_info()
@@ -482,12 +495,13 @@ def main():
             for batch in batches:
                 data = peer_batch(inputs_dir, size, batch) if inputs_dir else None
                 data = data or synthetic_batch(size, batch, args.seed)
-                variants = ([(d, b, r) for d in args.gns_dtype for b in args.gns_edge_block
-                             for r in (args.gns_edge_rows if b == "kernel" else [None])]
-                            if name == "gns" else [("float32", "xla", None)])
-                for dtype, block, block_rows in variants:
+                variants = ([(d, b, r, bw) for d in args.gns_dtype for b in args.gns_edge_block
+                             for r in (args.gns_edge_rows if b == "kernel" else [None])
+                             for bw in (args.gns_edge_backward if b == "kernel" else ["xla"])]
+                            if name == "gns" else [("float32", "xla", None, "xla")])
+                for dtype, block, block_rows, backward in variants:
                     try:
-                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows)
+                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows, backward)
                     except Exception as exc:  # report and go on (e.g. out of memory at large batch)
                         emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype, edge_block=block,
                                   error=f"{type(exc).__name__}: {exc}"[:2000]))

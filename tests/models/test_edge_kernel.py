@@ -61,10 +61,11 @@ def test_kernel_equals_numpy_reference(layers, e, rows):
     np.testing.assert_allclose(np.asarray(m_xla), m_ref, rtol=1e-5, atol=2e-5)
 
 
-@pytest.mark.parametrize("layers", [1, 2, 3])
-def test_custom_backward_equals_autodiff_of_the_reference(layers):
-    """The hand-written backward pass (from the saved pre-activations) against jax.vjp of the XLA ops,
-    for a loss that mixes both outputs, with respect to the edges, the node projections and every weight."""
+@pytest.mark.parametrize("layers,backward", [(1, "xla"), (2, "xla"), (3, "xla"), (2, "kernel"), (3, "kernel")])
+def test_custom_backward_equals_autodiff_of_the_reference(layers, backward):
+    """The hand-written backward pass (from the saved pre-activations; its per-edge chain in XLA ops or
+    as a kernel) against jax.grad of the XLA ops, for a loss that mixes both outputs, with respect to
+    the edges, the node projections and every weight. E = 90 is not a multiple of the 32 rows."""
     args = _random_block(np.random.default_rng(10 + layers), 90, 17, 32, 32, layers)
     edges, projected, senders, receivers, weights = args
     rng = np.random.default_rng(20 + layers)
@@ -77,7 +78,8 @@ def test_custom_backward_equals_autodiff_of_the_reference(layers):
             return jnp.sum(jnp.tanh(m) * w_m) + jnp.sum(new * new * w_n)
         return f
 
-    kernel = jax.jit(jax.grad(loss(lambda *a: edge_kernel.edge_block(*a, rows=32)), argnums=(0, 1, 2)))(edges, projected, weights)
+    fused = lambda *a: edge_kernel.edge_block(*a, rows=32, backward=backward)  # noqa: E731
+    kernel = jax.jit(jax.grad(loss(fused), argnums=(0, 1, 2)))(edges, projected, weights)
     reference = jax.jit(jax.grad(loss(edge_kernel.edge_block_reference), argnums=(0, 1, 2)))(edges, projected, weights)
     assert jax.tree_util.tree_structure(kernel) == jax.tree_util.tree_structure(reference)
     for a, b in zip(jax.tree_util.tree_leaves(kernel), jax.tree_util.tree_leaves(reference)):
@@ -102,13 +104,14 @@ def _kernel_config(**kw):
     return dataclasses.replace(small_gns(), edge_block="kernel", edge_block_rows=64, **kw)
 
 
-def test_gns_with_the_kernel_equals_the_gns_without():
+@pytest.mark.parametrize("backward", ["xla", "kernel"])
+def test_gns_with_the_kernel_equals_the_gns_without(backward):
     """Same parameter tree, same predictions (one frame, vmapped, and the flat batch), same gradients
     with respect to the parameters and the input points."""
     rng = np.random.default_rng(40)
     obs = stack([padded_observation(*random_cloud(rng, 40, 20), capacity=64) for _ in range(2)])
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
-    xla, kern = gns.make_gns(small_gns()), gns.make_gns(_kernel_config())
+    xla, kern = gns.make_gns(small_gns()), gns.make_gns(_kernel_config(edge_block_backward=backward))
     params = init_params(xla)
     params_k = jax.jit(kern.init)(jax.random.key(0), first)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(params_k)
@@ -152,6 +155,8 @@ def test_config_names_what_the_kernel_cannot_take():
         gns.GNSConfig(edge_block="kernel", layer_norm=False)
     with pytest.raises(ValueError, match="latent_size a power of two"):
         gns.GNSConfig(edge_block="kernel", latent_size=96)
+    with pytest.raises(ValueError, match="edge_block_backward must be one of"):
+        gns.GNSConfig(edge_block="kernel", edge_block_backward="pallas")
     with pytest.raises(ValueError, match="edge_block_rows"):
         gns.GNSConfig(edge_block="kernel", edge_block_rows=48)
     edges, projected, senders, receivers, weights = _random_block(np.random.default_rng(0), 8, 4, 16, 16, 2)

@@ -17,10 +17,12 @@ reading e and the two projected rows once and writing m and e' once. Under ``jax
 frames become a second grid axis.
 
 Gradients: a ``jax.custom_vjp``. Its forward pass runs a variant of the kernel that also writes
-the pre-activations z_k (what XLA's own autodiff would keep), and its backward pass is XLA
-(transposed GEMMs over all edges, the two gathers' segment sums), checked against ``jax.vjp``
-of :func:`edge_block_reference` in the tests. So inference gains the whole fusion and training
-the forward half of it.
+the pre-activations z_k (what XLA's own autodiff would keep). Its backward pass has a per-edge
+chain (the LayerNorm's backward, the transposed GEMMs dz_k W_k^T, the ReLU masks, the edges'
+cotangent), in XLA ops or (``backward="kernel"``) as one more kernel per block of edges, and
+then, in XLA either way, the weight products a_k^T dz_k over all edges (large GEMMs) and the
+two gathers' segment sums. Both are checked against ``jax.vjp`` of :func:`edge_block_reference`
+in the tests.
 
 On a GPU it compiles through Pallas' Triton backend; elsewhere it runs in Pallas' interpret mode
 (what the CPU tests compare against :func:`edge_block_reference`). Triton needs power-of-two
@@ -173,38 +175,111 @@ def _call(edges, projected, senders, receivers, weights: EdgeWeights, *, rows, e
     return [o[:e_count] for o in out]
 
 
-def _backward(edges, projected, senders, receivers, weights: EdgeWeights, zs, d_m, d_new, eps):
-    """Cotangents of (edges, projected, weights) from the saved pre-activations (XLA ops)."""
-    dtype = edges.dtype
-    f32 = jnp.float32
-    n, h2 = projected.shape
-    g = d_m.astype(f32) + d_new.astype(f32)
-    z_last = zs[-1]
-    _, normed, rstd = _layer_norm(z_last, weights.scale, weights.offset, eps)
-    d_scale = jnp.sum(g * normed, axis=0)
-    d_offset = jnp.sum(g, axis=0)
-    d_normed = g * weights.scale
+def _layer_norm_backward(g, z_last, scale, eps):
+    """d LayerNorm(z) / dz applied to the cotangent g (float32), with the normalised z."""
     width = z_last.shape[-1]
+    centred = z_last - jnp.sum(z_last, axis=-1, keepdims=True) / width
+    rstd = jax.lax.rsqrt(jnp.sum(centred * centred, axis=-1, keepdims=True) / width + eps)
+    normed = centred * rstd
+    d_normed = g * scale
     dz = rstd * (d_normed - jnp.sum(d_normed, axis=-1, keepdims=True) / width
                  - normed * jnp.sum(d_normed * normed, axis=-1, keepdims=True) / width)
-    layers = len(weights.kernels)
-    d_kernels, d_biases = [None] * layers, [None] * layers
-    for k in range(layers - 1, 0, -1):
-        a = jnp.maximum(zs[k - 1].astype(f32), 0.0).astype(dtype)  # the layer's input
-        dz_c = dz.astype(dtype)
-        d_kernels[k] = jnp.dot(a.T, dz_c, preferred_element_type=f32).astype(weights.kernels[k].dtype)
-        d_biases[k] = jnp.sum(dz, axis=0).astype(weights.biases[k].dtype)
-        da = jnp.dot(dz_c, weights.kernels[k].T, preferred_element_type=f32)
+    return dz, normed
+
+
+def _chain_xla(weights: EdgeWeights, zs, d_m, d_new, eps):
+    """The cotangents of every layer's pre-activation (layer 1 first) and of the edges (XLA ops)."""
+    f32 = jnp.float32
+    dtype = d_new.dtype
+    g = d_m.astype(f32) + d_new.astype(f32)
+    dz, _ = _layer_norm_backward(g, zs[-1], weights.scale, eps)
+    dzs = [dz]
+    for k in range(len(weights.kernels) - 1, 0, -1):
+        da = jnp.dot(dz.astype(dtype), weights.kernels[k].T, preferred_element_type=f32)
         dz = jnp.where(zs[k - 1].astype(f32) > 0, da, 0.0)
-    dz_c = dz.astype(dtype)
-    d_kernels[0] = jnp.dot(edges.T, dz_c, preferred_element_type=f32).astype(weights.kernels[0].dtype)
-    d_biases[0] = jnp.sum(dz, axis=0).astype(weights.biases[0].dtype)
-    d_edges = (jnp.dot(dz_c, weights.kernels[0].T, preferred_element_type=f32) + d_new.astype(f32)).astype(dtype)
-    d_send = jax.ops.segment_sum(dz, senders, n)
-    d_recv = jax.ops.segment_sum(dz, receivers, n)
-    d_projected = jnp.concatenate([d_send, d_recv], axis=1).astype(projected.dtype)
-    d_weights = EdgeWeights(tuple(d_kernels), tuple(d_biases), d_scale.astype(weights.scale.dtype),
-                            d_offset.astype(weights.offset.dtype))
+        dzs.append(dz)
+    d_edges = jnp.dot(dz.astype(dtype), weights.kernels[0].T, preferred_element_type=f32) + d_new.astype(f32)
+    return [d.astype(dtype) for d in dzs[::-1]], d_edges.astype(dtype)
+
+
+def _dot_t(a, b):
+    """a @ b.T in float32 (Triton transposes b in registers)."""
+    return jax.lax.dot_general(a, b, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
+
+
+def _backward_kernel_body(layers: int, eps: float):
+    def kernel(dm_ref, dnew_ref, *refs):
+        z_refs, w_refs, scale_ref = refs[:layers], refs[layers:2 * layers], refs[2 * layers]
+        dz_refs, de_ref = refs[2 * layers + 1:3 * layers + 1], refs[3 * layers + 1]
+        dtype = dnew_ref.dtype
+        d_new = dnew_ref[...].astype(jnp.float32)
+        g = dm_ref[...].astype(jnp.float32) + d_new
+        dz, _ = _layer_norm_backward(g, z_refs[layers - 1][...], scale_ref[...][None, :], eps)
+        dz_refs[layers - 1][...] = dz.astype(dz_refs[layers - 1].dtype)
+        for k in range(layers - 1, 0, -1):
+            da = _dot_t(dz.astype(dtype), w_refs[k][...])
+            dz = jnp.where(z_refs[k - 1][...].astype(jnp.float32) > 0, da, 0.0)
+            dz_refs[k - 1][...] = dz.astype(dz_refs[k - 1].dtype)
+        de_ref[...] = (_dot_t(dz.astype(dtype), w_refs[0][...]) + d_new).astype(de_ref.dtype)
+
+    return kernel
+
+
+def _chain_kernel(weights: EdgeWeights, zs, d_m, d_new, eps, *, rows, num_warps, interpret):
+    """:func:`_chain_xla` as one kernel per block of edges (E padded to a multiple of `rows`)."""
+    e_count, latent = d_new.shape
+    layers = len(weights.kernels)
+    pad = (-e_count) % rows
+    if pad:
+        d_m, d_new = (jnp.pad(x, ((0, pad), (0, 0))) for x in (d_m, d_new))
+        zs = [jnp.pad(z, ((0, pad), (0, 0))) for z in zs]
+    dtype = d_new.dtype
+    widths = [k.shape[1] for k in weights.kernels]
+
+    def block(width):
+        return pl.BlockSpec((rows, width), lambda i: (i, 0))
+
+    def whole(x):
+        return pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd)
+
+    operands = [d_m, d_new, *zs, *weights.kernels, weights.scale]
+    in_specs = [block(latent), block(latent)] + [block(w) for w in widths] + [whole(x) for x in operands[2 + layers:]]
+    out_shape = [jax.ShapeDtypeStruct((e_count + pad, w), dtype) for w in widths]
+    out_shape += [jax.ShapeDtypeStruct((e_count + pad, latent), dtype)]
+    extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
+    out = pl.pallas_call(
+        _backward_kernel_body(layers, eps),
+        grid=((e_count + pad) // rows,),
+        in_specs=in_specs,
+        out_specs=[block(w) for w in widths] + [block(latent)],
+        out_shape=out_shape,
+        interpret=interpret,
+        name="gns_edge_block_backward",
+        **extra,
+    )(*operands)
+    out = [o[:e_count] for o in out]
+    return out[:layers], out[layers]
+
+
+def _backward(edges, projected, senders, receivers, weights: EdgeWeights, zs, d_m, d_new, eps, chain):
+    """Cotangents of (edges, projected, weights) from the saved pre-activations: the per-edge chain
+    (``chain``: :func:`_chain_xla` or the kernel), then the weight products over all edges in XLA."""
+    dtype = edges.dtype
+    f32 = jnp.float32
+    n = projected.shape[0]
+    dzs, d_edges = chain(weights, zs, d_m, d_new, eps)
+    g = d_m.astype(f32) + d_new.astype(f32)
+    _, normed, _ = _layer_norm(zs[-1], 1.0, 0.0, eps)
+    d_scale = jnp.sum(g * normed, axis=0)
+    d_offset = jnp.sum(g, axis=0)
+    inputs = [edges] + [jnp.maximum(z, 0).astype(dtype) for z in zs[:-1]]  # each layer's input
+    d_kernels = tuple(jnp.dot(a.T, dz.astype(dtype), preferred_element_type=f32).astype(k.dtype)
+                      for a, dz, k in zip(inputs, dzs, weights.kernels))
+    d_biases = tuple(jnp.sum(dz.astype(f32), axis=0).astype(b.dtype) for dz, b in zip(dzs, weights.biases))
+    d_first = dzs[0].astype(f32)
+    d_projected = jnp.concatenate([jax.ops.segment_sum(d_first, senders, n), jax.ops.segment_sum(d_first, receivers, n)],
+                                  axis=1).astype(projected.dtype)
+    d_weights = EdgeWeights(d_kernels, d_biases, d_scale.astype(weights.scale.dtype), d_offset.astype(weights.offset.dtype))
     return d_edges, d_projected, d_weights
 
 
@@ -212,23 +287,28 @@ def _int_zero(x):
     return np.zeros(x.shape, dtype=jax.dtypes.float0)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
-def _edge_block(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8, 9))
+def _edge_block(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret, backward):
     m, new = _call(edges, projected, senders, receivers, weights, rows=rows, eps=eps, residuals=False,
                    num_warps=num_warps, interpret=interpret)
     return m, new
 
 
-def _edge_block_fwd(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret):
+def _edge_block_fwd(edges, projected, senders, receivers, weights, rows, eps, num_warps, interpret, backward):
     m, new, *zs = _call(edges, projected, senders, receivers, weights, rows=rows, eps=eps, residuals=True,
                         num_warps=num_warps, interpret=interpret)
     return (m, new), (edges, projected, senders, receivers, weights, tuple(zs))
 
 
-def _edge_block_bwd(rows, eps, num_warps, interpret, saved, cotangents):
+def _edge_block_bwd(rows, eps, num_warps, interpret, backward, saved, cotangents):
     edges, projected, senders, receivers, weights, zs = saved
     d_m, d_new = cotangents
-    d_edges, d_projected, d_weights = _backward(edges, projected, senders, receivers, weights, zs, d_m, d_new, eps)
+    if backward == "kernel":
+        chain = functools.partial(_chain_kernel, rows=rows, num_warps=num_warps, interpret=interpret)
+    else:
+        chain = _chain_xla
+    d_edges, d_projected, d_weights = _backward(edges, projected, senders, receivers, weights, list(zs), d_m, d_new,
+                                                eps, chain)
     return d_edges, d_projected, _int_zero(senders), _int_zero(receivers), d_weights
 
 
@@ -237,7 +317,7 @@ _edge_block.defvjp(_edge_block_fwd, _edge_block_bwd)
 
 def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, receivers: jax.Array,
                weights: EdgeWeights, *, rows: int = ROWS, eps: float = LAYER_NORM_EPS, num_warps: int = 4,
-               interpret: bool | None = None) -> tuple[jax.Array, jax.Array]:
+               interpret: bool | None = None, backward: str = "xla") -> tuple[jax.Array, jax.Array]:
     """The fused edge update: (messages, new edge latents), as :func:`edge_block_reference`.
 
     Args:
@@ -249,7 +329,12 @@ def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, recei
       eps: the LayerNorm epsilon.
       num_warps: GPU warps per program.
       interpret: run as XLA ops (default: unless the default backend is a GPU).
+      backward: the backward pass's per-edge chain (LayerNorm, the transposed GEMMs, ReLU masks):
+        ``"xla"`` or ``"kernel"`` (one more kernel per block of edges); the weight products over
+        all edges and the segment sums are XLA either way.
     """
+    if backward not in EDGE_BACKWARDS:
+        raise ValueError(f"backward must be one of {list(EDGE_BACKWARDS)}, got {backward!r}")
     if edges.ndim != 2 or projected.ndim != 2 or projected.shape[1] % 2:
         raise ValueError(f"edges must be (E, L) and projected (N, 2H); got {edges.shape} and {projected.shape}")
     if senders.shape != edges.shape[:1] or receivers.shape != edges.shape[:1]:
@@ -262,8 +347,10 @@ def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, recei
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     return _edge_block(edges, projected, senders, receivers, weights, int(rows), float(eps), int(num_warps),
-                       bool(interpret))
+                       bool(interpret), backward)
 
 
 #: ``GNSConfig.edge_block`` values.
 EDGE_BLOCKS: Sequence[str] = ("xla", "kernel")
+#: ``GNSConfig.edge_block_backward`` values (``edge_block(..., backward=)``).
+EDGE_BACKWARDS: Sequence[str] = ("xla", "kernel")

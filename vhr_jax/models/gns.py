@@ -90,6 +90,8 @@ class GNSConfig:
         the same function and parameters, float32 rounding apart; needs ``layer_norm`` and
         power-of-two widths).
       edge_block_rows: edges per kernel program (``edge_block="kernel"``).
+      edge_block_backward: with ``edge_block="kernel"``, the backward pass's per-edge chain in
+        XLA ops (``"xla"``) or as one more kernel (``"kernel"``); the same gradients.
     """
 
     target: Target = Target.FORCE
@@ -107,6 +109,7 @@ class GNSConfig:
     gripper_offset: bool = False
     edge_block: str = "xla"
     edge_block_rows: int = edge_kernel.ROWS
+    edge_block_backward: str = "xla"
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -115,6 +118,9 @@ class GNSConfig:
         object.__setattr__(self, "graph_method", graph_lib.GraphMethod(self.graph_method))
         if self.edge_block not in edge_kernel.EDGE_BLOCKS:
             raise ValueError(f"edge_block must be one of {list(edge_kernel.EDGE_BLOCKS)}, got {self.edge_block!r}")
+        if self.edge_block_backward not in edge_kernel.EDGE_BACKWARDS:
+            raise ValueError(f"edge_block_backward must be one of {list(edge_kernel.EDGE_BACKWARDS)}, "
+                             f"got {self.edge_block_backward!r}")
         if self.edge_block == "kernel":
             if not self.layer_norm:
                 raise ValueError("edge_block='kernel' needs layer_norm=True (the kernel ends in the LayerNorm)")
@@ -186,6 +192,7 @@ class InteractionStep(nn.Module):
     dtype: object = jnp.float32
     edge_block: str = "xla"
     edge_block_rows: int = edge_kernel.ROWS
+    edge_block_backward: str = "xla"
 
     @nn.compact
     def __call__(self, graph: jraph.GraphsTuple) -> jraph.GraphsTuple:
@@ -248,7 +255,8 @@ class InteractionStep(nn.Module):
         )
         projected = jnp.dot(graph.nodes.astype(dtype), jnp.concatenate(blocks, axis=1).astype(dtype))
         messages, edges = edge_kernel.edge_block(
-            graph.edges.astype(dtype), projected, graph.senders, graph.receivers, weights, rows=self.edge_block_rows
+            graph.edges.astype(dtype), projected, graph.senders, graph.receivers, weights, rows=self.edge_block_rows,
+            backward=self.edge_block_backward,
         )
         received = jax.ops.segment_sum(messages.astype(jnp.float32), graph.receivers, graph.nodes.shape[0])
         update = node_mlp(jnp.concatenate([graph.nodes.astype(dtype), received.astype(dtype)], axis=-1))
@@ -284,7 +292,8 @@ class EncodeProcessDecode(nn.Module):
             for k in range(c.message_passing_steps):
                 latent_graph = InteractionStep(
                     c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype,
-                    edge_block=c.edge_block, edge_block_rows=c.edge_block_rows, name=f"processor_{k}",
+                    edge_block=c.edge_block, edge_block_rows=c.edge_block_rows,
+                    edge_block_backward=c.edge_block_backward, name=f"processor_{k}",
                 )(latent_graph)
         with jax.named_scope("decode"):
             return MLP(widths + (1,), dtype=jnp.float32, name="decoder")(latent_graph.nodes.astype(jnp.float32))
