@@ -104,14 +104,13 @@ def _kernel_config(**kw):
     return dataclasses.replace(small_gns(), edge_block="kernel", edge_block_rows=64, **kw)
 
 
-@pytest.mark.parametrize("backward", ["xla", "kernel"])
-def test_gns_with_the_kernel_equals_the_gns_without(backward):
+def test_gns_with_the_kernel_equals_the_gns_without():
     """Same parameter tree, same predictions (one frame, vmapped, and the flat batch), same gradients
-    with respect to the parameters and the input points."""
+    with respect to the parameters and the input points, with either backward chain."""
     rng = np.random.default_rng(40)
     obs = stack([padded_observation(*random_cloud(rng, 40, 20), capacity=64) for _ in range(2)])
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
-    xla, kern = gns.make_gns(small_gns()), gns.make_gns(_kernel_config(edge_block_backward=backward))
+    xla, kern = gns.make_gns(small_gns()), gns.make_gns(_kernel_config())
     params = init_params(xla)
     params_k = jax.jit(kern.init)(jax.random.key(0), first)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(params_k)
@@ -130,11 +129,13 @@ def test_gns_with_the_kernel_equals_the_gns_without(backward):
         return lambda p, pts: jnp.sum(model.apply_batch(p, obs.replace(points=pts)).value ** 2)
 
     g_ref = jax.jit(jax.grad(loss(xla), argnums=(0, 1)))(params, obs.points)
-    g_k = jax.jit(jax.grad(loss(kern), argnums=(0, 1)))(params, obs.points)
-    for a, b in zip(jax.tree_util.tree_leaves(g_k), jax.tree_util.tree_leaves(g_ref)):
-        a, b = np.asarray(a), np.asarray(b)
-        assert np.all(np.isfinite(a))
-        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4 * max(np.abs(b).max(), 1e-12))
+    for backward in ("xla", "kernel"):
+        model = gns.make_gns(_kernel_config(edge_block_backward=backward))
+        g_k = jax.jit(jax.grad(loss(model), argnums=(0, 1)))(params, obs.points)
+        for a, b in zip(jax.tree_util.tree_leaves(g_k), jax.tree_util.tree_leaves(g_ref)):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.all(np.isfinite(a))
+            np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4 * max(np.abs(b).max(), 1e-12))
 
 
 def test_bfloat16_kernel_within_rounding_of_float32():
