@@ -251,13 +251,14 @@ def env_info():
 # rows
 # --------------------------------------------------------------------------------------------
 def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32", edge_block="xla", edge_rows=None,
-                 edge_backward="xla"):
+                 edge_backward="xla", edge_warps=None):
     if name == "gns":
         counting = gns.GNSConfig(edge_capacity=1, graph_method=graph.GraphMethod.BRUTE_FORCE)
         count = jax.jit(lambda o: jax.lax.map(lambda f: gns.count_edges(counting, f).count, o))(obs_batch)
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
         config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype, edge_block=edge_block,
-                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS, edge_block_backward=edge_backward)
+                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS, edge_block_backward=edge_backward,
+                               edge_block_warps=edge_warps or gns.edge_kernel.WARPS)
         return config, int(np.max(np.asarray(count)))
     if name == "pointnet2":
         return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
@@ -278,11 +279,11 @@ def train_step_fn(model, tx):
 
 
 def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge_block="xla", edge_rows=None,
-                edge_backward="xla"):
+                edge_backward="xla", edge_warps=None):
     obs = observations(data)
     n = obs.points.shape[1]
     config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype, edge_block, edge_rows,
-                                     edge_backward)
+                                     edge_backward, edge_warps)
     model = make_model(name, config)
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
     params = jax.jit(model.init)(jax.random.key(args.seed), first)
@@ -291,7 +292,8 @@ def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge
         rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
                    dtype=config.dtype, edge_block=config.edge_block)
         if config.edge_block == "kernel":
-            rec.update(edge_block_rows=config.edge_block_rows, edge_block_backward=config.edge_block_backward)
+            rec.update(edge_block_rows=config.edge_block_rows, edge_block_warps=config.edge_block_warps,
+                       edge_block_backward=config.edge_block_backward)
     modes = args.modes
     if name == "gns" and config.edge_block_backward == "kernel":
         modes = modes & {"train"}  # the backward is all that differs: inference is the other kernel row's
@@ -407,7 +409,7 @@ def table_line(r):
     rate = r.get("frames_per_s") or r.get("samples_per_s")
     rate_s = f"{rate:10.1f}/s" if rate else " " * 12
     extra = r.get("graph_method", "") if r.get("mode") == "graph_build" else (
-        r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}" + ("+bwd" if r.get("edge_block_backward") == "kernel" else "")
+        r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}w{r.get('edge_block_warps')}" + ("+bwd" if r.get("edge_block_backward") == "kernel" else "")
                               if r.get("edge_block") == "kernel" else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
@@ -439,6 +441,8 @@ def main():
                    help="comma list of the GNS edge updates timed (GNSConfig.edge_block: xla, kernel), each a row set")
     p.add_argument("--gns-edge-rows", default=str(gns.edge_kernel.ROWS),
                    help="comma list of edges per kernel program timed with --gns-edge-block kernel (GNSConfig.edge_block_rows)")
+    p.add_argument("--gns-edge-warps", default=str(gns.edge_kernel.WARPS),
+                   help="comma list of GPU warps per kernel program timed with --gns-edge-block kernel")
     p.add_argument("--gns-edge-backward", default="xla",
                    help="comma list of the kernel rows' backward chains (GNSConfig.edge_block_backward: xla, kernel); "
                         "the backward kernel's rows time training only")
@@ -467,6 +471,7 @@ def main():
         if block not in gns.edge_kernel.EDGE_BLOCKS:
             p.error(f"--gns-edge-block: {block!r} is not one of {list(gns.edge_kernel.EDGE_BLOCKS)}")
     args.gns_edge_rows = [int(r) for r in args.gns_edge_rows.split(",")]
+    args.gns_edge_warps = [int(w) for w in args.gns_edge_warps.split(",")]
     args.gns_edge_backward = args.gns_edge_backward.split(",")
     for backward in args.gns_edge_backward:
         if backward not in gns.edge_kernel.EDGE_BACKWARDS:
@@ -495,13 +500,14 @@ def main():
             for batch in batches:
                 data = peer_batch(inputs_dir, size, batch) if inputs_dir else None
                 data = data or synthetic_batch(size, batch, args.seed)
-                variants = ([(d, b, r, bw) for d in args.gns_dtype for b in args.gns_edge_block
+                variants = ([(d, b, r, w, bw) for d in args.gns_dtype for b in args.gns_edge_block
                              for r in (args.gns_edge_rows if b == "kernel" else [None])
+                             for w in (args.gns_edge_warps if b == "kernel" else [None])
                              for bw in (args.gns_edge_backward if b == "kernel" else ["xla"])]
-                            if name == "gns" else [("float32", "xla", None, "xla")])
-                for dtype, block, block_rows, backward in variants:
+                            if name == "gns" else [("float32", "xla", None, None, "xla")])
+                for dtype, block, block_rows, warps, backward in variants:
                     try:
-                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows, backward)
+                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows, backward, warps)
                     except Exception as exc:  # report and go on (e.g. out of memory at large batch)
                         emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype, edge_block=block,
                                   error=f"{type(exc).__name__}: {exc}"[:2000]))

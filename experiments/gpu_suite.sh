@@ -75,7 +75,7 @@ has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_
 (has autotune_gemm_only || has autotune_gns) && VHR_JAX_GPU_AUTOTUNE=1 XLA_FLAGS=--xla_gpu_experimental_enable_fusion_autotuner=false step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 # The GNS with its edge update fused into one kernel per block of edges beside the XLA ops (the baseline of
 # the same process), autotuner on by default; each variant compiles its programs (3-20 s each).
-has gns_edge && VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE:-1} step gns_edge ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_EDGE_SIZES:-dressing} --batches ${GNS_EDGE_BATCHES:-1,8} --modes ${GNS_EDGE_MODES:-infer_model,train} --gns-dtype ${GNS_EDGE_DTYPES:-float32} --gns-edge-block xla,kernel --gns-edge-rows ${GNS_EDGE_ROWS:-64,128} --gns-edge-backward ${GNS_EDGE_BACKWARD:-xla,kernel}
+has gns_edge && VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE:-1} step gns_edge ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_EDGE_SIZES:-dressing} --batches ${GNS_EDGE_BATCHES:-1,8} --modes ${GNS_EDGE_MODES:-infer_model,train} --gns-dtype ${GNS_EDGE_DTYPES:-float32} --gns-edge-block xla,kernel --gns-edge-rows ${GNS_EDGE_ROWS:-64,128} --gns-edge-warps ${GNS_EDGE_WARPS:-4} --gns-edge-backward ${GNS_EDGE_BACKWARD:-xla,kernel}
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 # Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
 if has gen_updates; then

@@ -43,6 +43,8 @@ from jax.experimental.pallas import triton as plt
 
 #: Default edges per kernel program (a power of two).
 ROWS = 64
+#: Default GPU warps per kernel program.
+WARPS = 4
 #: flax's ``nn.LayerNorm`` epsilon, which the XLA path uses.
 LAYER_NORM_EPS = 1e-6
 
@@ -316,7 +318,7 @@ _edge_block.defvjp(_edge_block_fwd, _edge_block_bwd)
 
 
 def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, receivers: jax.Array,
-               weights: EdgeWeights, *, rows: int = ROWS, eps: float = LAYER_NORM_EPS, num_warps: int = 4,
+               weights: EdgeWeights, *, rows: int = ROWS, eps: float = LAYER_NORM_EPS, num_warps: int = WARPS,
                interpret: bool | None = None, backward: str = "xla") -> tuple[jax.Array, jax.Array]:
     """The fused edge update: (messages, new edge latents), as :func:`edge_block_reference`.
 

@@ -88,8 +88,10 @@ class GNSConfig:
       edge_block: how a processor step's edge update runs: ``"xla"`` (XLA ops, the default)
         or ``"kernel"`` (one Pallas kernel per block of edges, :mod:`vhr_jax.models.edge_kernel`;
         the same function and parameters, float32 rounding apart; needs ``layer_norm`` and
-        power-of-two widths).
+        power-of-two widths). A GPU option: elsewhere the kernel runs in Pallas' interpret mode,
+        several times slower than the XLA ops.
       edge_block_rows: edges per kernel program (``edge_block="kernel"``).
+      edge_block_warps: GPU warps per kernel program (``edge_block="kernel"``).
       edge_block_backward: with ``edge_block="kernel"``, the backward pass's per-edge chain in
         XLA ops (``"xla"``) or as one more kernel (``"kernel"``); the same gradients.
     """
@@ -109,6 +111,7 @@ class GNSConfig:
     gripper_offset: bool = False
     edge_block: str = "xla"
     edge_block_rows: int = edge_kernel.ROWS
+    edge_block_warps: int = edge_kernel.WARPS
     edge_block_backward: str = "xla"
 
     def __post_init__(self):
@@ -127,7 +130,8 @@ class GNSConfig:
             edge_kernel.check_widths(self.latent_size, self.hidden_size)
             if self.edge_block_rows < 16 or self.edge_block_rows & (self.edge_block_rows - 1):
                 raise ValueError(f"edge_block_rows must be a power of two >= 16, got {self.edge_block_rows}")
-        for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point"):
+        for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point",
+                     "edge_block_warps"):
             common.check_positive(name, getattr(self, name))
         common.check_positive("message_passing_steps", self.message_passing_steps, allow_zero=True)
         if self.edge_capacity is not None:
@@ -192,6 +196,7 @@ class InteractionStep(nn.Module):
     dtype: object = jnp.float32
     edge_block: str = "xla"
     edge_block_rows: int = edge_kernel.ROWS
+    edge_block_warps: int = edge_kernel.WARPS
     edge_block_backward: str = "xla"
 
     @nn.compact
@@ -256,7 +261,7 @@ class InteractionStep(nn.Module):
         projected = jnp.dot(graph.nodes.astype(dtype), jnp.concatenate(blocks, axis=1).astype(dtype))
         messages, edges = edge_kernel.edge_block(
             graph.edges.astype(dtype), projected, graph.senders, graph.receivers, weights, rows=self.edge_block_rows,
-            backward=self.edge_block_backward,
+            num_warps=self.edge_block_warps, backward=self.edge_block_backward,
         )
         received = jax.ops.segment_sum(messages.astype(jnp.float32), graph.receivers, graph.nodes.shape[0])
         update = node_mlp(jnp.concatenate([graph.nodes.astype(dtype), received.astype(dtype)], axis=-1))
@@ -293,7 +298,8 @@ class EncodeProcessDecode(nn.Module):
                 latent_graph = InteractionStep(
                     c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype,
                     edge_block=c.edge_block, edge_block_rows=c.edge_block_rows,
-                    edge_block_backward=c.edge_block_backward, name=f"processor_{k}",
+                    edge_block_warps=c.edge_block_warps, edge_block_backward=c.edge_block_backward,
+                    name=f"processor_{k}",
                 )(latent_graph)
         with jax.named_scope("decode"):
             return MLP(widths + (1,), dtype=jnp.float32, name="decoder")(latent_graph.nodes.astype(jnp.float32))
