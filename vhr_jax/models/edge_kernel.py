@@ -70,6 +70,12 @@ def _is_pow2(n: int) -> bool:
     return n >= 16 and (n & (n - 1)) == 0
 
 
+def check_rows(rows: int) -> None:
+    """Raise if `rows` (edges per kernel program) is not a power of two >= 16."""
+    if not _is_pow2(rows):
+        raise ValueError(f"edge_block_rows must be a power of two >= 16, got {rows}")
+
+
 def check_widths(latent_size: int, hidden_size: int) -> None:
     """Raise if the kernel cannot take these widths (Triton: powers of two, at least 16)."""
     for name, n in (("latent_size", latent_size), ("hidden_size", hidden_size)):
@@ -107,6 +113,23 @@ def edge_block_reference(edges, projected, senders, receivers, weights: EdgeWeig
     return m.astype(dtype), (edges.astype(jnp.float32) + m).astype(dtype)
 
 
+def _whole(x):
+    """Every program reads all of `x` (weights, the node table)."""
+    return pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd)
+
+
+def _rows(rows: int, width: int | None = None):
+    """Program i reads rows [i * rows, (i + 1) * rows) of an (E,) or (E, width) array."""
+    if width is None:
+        return pl.BlockSpec((rows,), lambda i: (i,))
+    return pl.BlockSpec((rows, width), lambda i: (i, 0))
+
+
+def _pad_rows(x, pad: int):
+    """`x` with `pad` zero rows appended (E up to a multiple of the rows)."""
+    return jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1)) if pad else x
+
+
 def _kernel(layers: int, eps: float, residuals: bool):
     def kernel(s_ref, r_ref, e_ref, p_ref, *refs):
         w_refs, b_refs = refs[:layers], refs[layers:2 * layers]
@@ -138,31 +161,20 @@ def _call(edges, projected, senders, receivers, weights: EdgeWeights, *, rows, e
     e_count, latent = edges.shape
     layers = len(weights.kernels)
     pad = (-e_count) % rows
-    if pad:
-        edges = jnp.pad(edges, ((0, pad), (0, 0)))
-        senders = jnp.pad(senders, (0, pad))
-        receivers = jnp.pad(receivers, (0, pad))
+    edges, senders, receivers = (_pad_rows(x, pad) for x in (edges, senders, receivers))
     padded = e_count + pad
     dtype = edges.dtype
-    row_spec = pl.BlockSpec((rows,), lambda i: (i,))
-
-    def whole(x):
-        return pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd)
-
-    def block(width):
-        return pl.BlockSpec((rows, width), lambda i: (i, 0))
-
     operands = [senders.astype(jnp.int32), receivers.astype(jnp.int32), edges, projected,
                 *weights.kernels, *weights.biases, weights.scale, weights.offset]
-    in_specs = [row_spec, row_spec, block(latent), whole(projected)] + [whole(x) for x in operands[4:]]
+    in_specs = [_rows(rows), _rows(rows), _rows(rows, latent)] + [_whole(x) for x in operands[3:]]
     widths = [k.shape[1] for k in weights.kernels]
     out_shape = [jax.ShapeDtypeStruct((padded, latent), dtype)] * 2
-    out_specs = [block(latent)] * 2
+    out_specs = [_rows(rows, latent)] * 2
     if residuals:
         # The hidden pre-activations in the computation dtype, the last (LayerNorm's input) in float32.
         out_shape += [jax.ShapeDtypeStruct((padded, w), dtype) for w in widths[:-1]]
         out_shape += [jax.ShapeDtypeStruct((padded, widths[-1]), jnp.float32)]
-        out_specs += [block(w) for w in widths]
+        out_specs += [_rows(rows, w) for w in widths]
     extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
     out = pl.pallas_call(
         _kernel(layers, eps, residuals),
@@ -180,9 +192,7 @@ def _call(edges, projected, senders, receivers, weights: EdgeWeights, *, rows, e
 def _layer_norm_backward(g, z_last, scale, eps):
     """d LayerNorm(z) / dz applied to the cotangent g (float32), with the normalised z."""
     width = z_last.shape[-1]
-    centred = z_last - jnp.sum(z_last, axis=-1, keepdims=True) / width
-    rstd = jax.lax.rsqrt(jnp.sum(centred * centred, axis=-1, keepdims=True) / width + eps)
-    normed = centred * rstd
+    _, normed, rstd = _layer_norm(z_last, 1.0, 0.0, eps)
     d_normed = g * scale
     dz = rstd * (d_normed - jnp.sum(d_normed, axis=-1, keepdims=True) / width
                  - normed * jnp.sum(d_normed * normed, axis=-1, keepdims=True) / width)
@@ -232,20 +242,13 @@ def _chain_kernel(weights: EdgeWeights, zs, d_m, d_new, eps, *, rows, num_warps,
     e_count, latent = d_new.shape
     layers = len(weights.kernels)
     pad = (-e_count) % rows
-    if pad:
-        d_m, d_new = (jnp.pad(x, ((0, pad), (0, 0))) for x in (d_m, d_new))
-        zs = [jnp.pad(z, ((0, pad), (0, 0))) for z in zs]
+    d_m, d_new = _pad_rows(d_m, pad), _pad_rows(d_new, pad)
+    zs = [_pad_rows(z, pad) for z in zs]
     dtype = d_new.dtype
     widths = [k.shape[1] for k in weights.kernels]
-
-    def block(width):
-        return pl.BlockSpec((rows, width), lambda i: (i, 0))
-
-    def whole(x):
-        return pl.BlockSpec(x.shape, lambda i, nd=x.ndim: (0,) * nd)
-
     operands = [d_m, d_new, *zs, *weights.kernels, weights.scale]
-    in_specs = [block(latent), block(latent)] + [block(w) for w in widths] + [whole(x) for x in operands[2 + layers:]]
+    in_specs = ([_rows(rows, latent)] * 2 + [_rows(rows, w) for w in widths]
+                + [_whole(x) for x in operands[2 + layers:]])
     out_shape = [jax.ShapeDtypeStruct((e_count + pad, w), dtype) for w in widths]
     out_shape += [jax.ShapeDtypeStruct((e_count + pad, latent), dtype)]
     extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
@@ -253,7 +256,7 @@ def _chain_kernel(weights: EdgeWeights, zs, d_m, d_new, eps, *, rows, num_warps,
         _backward_kernel_body(layers, eps),
         grid=((e_count + pad) // rows,),
         in_specs=in_specs,
-        out_specs=[block(w) for w in widths] + [block(latent)],
+        out_specs=[_rows(rows, w) for w in widths] + [_rows(rows, latent)],
         out_shape=out_shape,
         interpret=interpret,
         name="gns_edge_block_backward",
@@ -341,8 +344,7 @@ def edge_block(edges: jax.Array, projected: jax.Array, senders: jax.Array, recei
         raise ValueError(f"edges must be (E, L) and projected (N, 2H); got {edges.shape} and {projected.shape}")
     if senders.shape != edges.shape[:1] or receivers.shape != edges.shape[:1]:
         raise ValueError(f"senders {senders.shape} and receivers {receivers.shape} must be ({edges.shape[0]},)")
-    if not _is_pow2(rows):
-        raise ValueError(f"rows must be a power of two >= 16, got {rows}")
+    check_rows(rows)
     if len(weights.kernels) != len(weights.biases) or len(weights.kernels) < 1:
         raise ValueError("weights need one bias per kernel and at least one layer")
     check_widths(edges.shape[1], projected.shape[1] // 2)

@@ -128,8 +128,7 @@ class GNSConfig:
             if not self.layer_norm:
                 raise ValueError("edge_block='kernel' needs layer_norm=True (the kernel ends in the LayerNorm)")
             edge_kernel.check_widths(self.latent_size, self.hidden_size)
-            if self.edge_block_rows < 16 or self.edge_block_rows & (self.edge_block_rows - 1):
-                raise ValueError(f"edge_block_rows must be a power of two >= 16, got {self.edge_block_rows}")
+            edge_kernel.check_rows(self.edge_block_rows)
         for name in ("latent_size", "hidden_size", "hidden_layers", "radius", "cell_capacity", "edges_per_point",
                      "edge_block_warps"):
             common.check_positive(name, getattr(self, name))
