@@ -250,19 +250,31 @@ def env_info():
 # --------------------------------------------------------------------------------------------
 # rows
 # --------------------------------------------------------------------------------------------
-def model_config(name: str, obs_batch: Observation, graph_method, dtype="float32", edge_block="xla", edge_rows=None,
-                 edge_backward="xla", edge_warps=None):
+def model_config(name: str, obs_batch: Observation, graph_method, gns_fields=None):
+    """The model's config; `gns_fields`: GNSConfig fields of the row (dtype, edge_block, ...)."""
     if name == "gns":
         counting = gns.GNSConfig(edge_capacity=1, graph_method=graph.GraphMethod.BRUTE_FORCE)
         count = jax.jit(lambda o: jax.lax.map(lambda f: gns.count_edges(counting, f).count, o))(obs_batch)
         capacity = graph.edge_capacity_for(np.asarray(count), multiple=EDGE_MULTIPLE)
-        config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, dtype=dtype, edge_block=edge_block,
-                               edge_block_rows=edge_rows or gns.edge_kernel.ROWS, edge_block_backward=edge_backward,
-                               edge_block_warps=edge_warps or gns.edge_kernel.WARPS)
+        config = gns.GNSConfig(edge_capacity=capacity, graph_method=graph_method, **(gns_fields or {}))
         return config, int(np.max(np.asarray(count)))
     if name == "pointnet2":
         return pointnet2.PointNet2Config(fps_method=FPS_METHOD), None
     return None, None
+
+
+def gns_variants(args) -> list[dict]:
+    """The GNSConfig fields of each GNS row set: every dtype, with the XLA edge update and with the
+    kernel at every rows / warps / backward asked for."""
+    out = []
+    for dtype in args.gns_dtype:
+        for block in args.gns_edge_block:
+            if block != "kernel":
+                out.append(dict(dtype=dtype, edge_block=block))
+                continue
+            out += [dict(dtype=dtype, edge_block=block, edge_block_rows=r, edge_block_warps=w, edge_block_backward=bw)
+                    for r in args.gns_edge_rows for w in args.gns_edge_warps for bw in args.gns_edge_backward]
+    return out
 
 
 def train_step_fn(model, tx):
@@ -278,12 +290,10 @@ def train_step_fn(model, tx):
     return step
 
 
-def bench_model(name, size, batch, data, args, base, emit, dtype="float32", edge_block="xla", edge_rows=None,
-                edge_backward="xla", edge_warps=None):
+def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
     obs = observations(data)
     n = obs.points.shape[1]
-    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), dtype, edge_block, edge_rows,
-                                     edge_backward, edge_warps)
+    config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), gns_fields)
     model = make_model(name, config)
     first = jax.tree_util.tree_map(lambda x: x[0], obs)
     params = jax.jit(model.init)(jax.random.key(args.seed), first)
@@ -500,16 +510,11 @@ def main():
             for batch in batches:
                 data = peer_batch(inputs_dir, size, batch) if inputs_dir else None
                 data = data or synthetic_batch(size, batch, args.seed)
-                variants = ([(d, b, r, w, bw) for d in args.gns_dtype for b in args.gns_edge_block
-                             for r in (args.gns_edge_rows if b == "kernel" else [None])
-                             for w in (args.gns_edge_warps if b == "kernel" else [None])
-                             for bw in (args.gns_edge_backward if b == "kernel" else ["xla"])]
-                            if name == "gns" else [("float32", "xla", None, None, "xla")])
-                for dtype, block, block_rows, warps, backward in variants:
+                for fields in (gns_variants(args) if name == "gns" else [{}]):
                     try:
-                        bench_model(name, size, batch, data, args, base, emit, dtype, block, block_rows, backward, warps)
+                        bench_model(name, size, batch, data, args, base, emit, fields)
                     except Exception as exc:  # report and go on (e.g. out of memory at large batch)
-                        emit(dict(base, model=name, size=size, batch=batch, mode="error", dtype=dtype, edge_block=block,
+                        emit(dict(base, model=name, size=size, batch=batch, mode="error", **fields,
                                   error=f"{type(exc).__name__}: {exc}"[:2000]))
     for r in ratios(rows, peer_rows):
         emit(r)
