@@ -194,3 +194,29 @@ def test_bfloat16_computes_in_bfloat16_with_float32_parameters(cloud):
     with pytest.raises(ValueError, match="dtype"):
         gns.GNSConfig(dtype="float16")
 
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_gather_rows_cotangent_is_a_float32_row_sum(dtype):
+    """gns.gather_rows is x[index] forward; its cotangent equals the NumPy float64 sum of the edges'
+    cotangents per row (np.add.at), rounded once to the dtype: no per-addition bfloat16 rounding."""
+    rng = np.random.default_rng(3)
+    n, e, h = 37, 900, 16
+    x = jnp.asarray(rng.normal(size=(n, h)), dtype)
+    index = jnp.asarray(rng.integers(0, n, size=e), jnp.int32)
+    cot = rng.normal(size=(e, h)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(gns.gather_rows(x, index)), np.asarray(x[index]))
+    _, vjp = jax.vjp(lambda v: gns.gather_rows(v, index), x)
+    (got,) = vjp(jnp.asarray(cot, dtype))
+    want = np.zeros((n, h))
+    np.add.at(want, np.asarray(index), np.asarray(jnp.asarray(cot, dtype), np.float64))
+    assert got.dtype == dtype
+    # float32: sums of ~24 terms in float32; bfloat16: one rounding of the float32 sum (half an ulp, 2^-9)
+    rtol = 1e-5 if dtype == jnp.float32 else 2.0**-8
+    np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=rtol, atol=1e-5)
+    if dtype == jnp.bfloat16:  # plain indexing's bfloat16 scatter-add rounds at every addition: worse
+        (plain,) = jax.vjp(lambda v: v[index], x)[1](jnp.asarray(cot, dtype))
+        err = lambda a: np.abs(np.asarray(a, np.float64) - want).max()
+        assert err(got) < err(plain)
+    batched = jax.vmap(lambda v: jax.vjp(lambda w: gns.gather_rows(w, index), v)[1](jnp.asarray(cot, dtype))[0])
+    np.testing.assert_array_equal(np.asarray(batched(jnp.stack([x, x]))[1]), np.asarray(got))

@@ -25,7 +25,9 @@ counts are those of the concatenated layer (1,588,609 at the defaults).
 Precision: ``GNSConfig.dtype="bfloat16"`` runs the encoder and processor (matmuls, latents,
 residual stream) in bfloat16 with float32 parameters, float32 LayerNorm statistics, float32
 message sums and a float32 decoder: half the bytes of every edge-sized tensor, which dominate a
-frame's memory traffic (E x 128 per tensor, E about 13.5 N). Off by default.
+frame's memory traffic (E x 128 per tensor, E about 13.5 N). Off by default. The processor's
+per-edge gathers of node rows (:func:`gather_rows`) sum their cotangents in float32 too: a
+bfloat16 scatter-add took 40 % of a bfloat16 training step on an H100.
 
 Batches: ``jax.vmap(model.apply)`` works; ``model.apply_batch`` gives the same values from one
 flat graph of all frames (:func:`vhr_jax.models.graph.concatenate_frames`), whose plain
@@ -37,11 +39,13 @@ Static (recompiles): everything in :class:`GNSConfig`. Dynamic: parameters and o
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import jraph
+import numpy as np
 
 from vhr_jax.models import common, edge_kernel
 from vhr_jax.models import graph as graph_lib
@@ -203,6 +207,33 @@ class _LayerNormParams(nn.Module):
         return scale, self.param("bias", nn.initializers.zeros_init(), (self.width,), jnp.float32)
 
 
+def gather_rows(x: jax.Array, index: jax.Array) -> jax.Array:
+    """``x[index]`` (rows of a node array per edge) whose cotangent, a sum over the edges of each row,
+    is accumulated in float32 whatever `x`'s dtype, then cast back. Plain indexing transposes to a
+    scatter-add in `x`'s dtype: in bfloat16 slower on a GPU (0.7-1.0 ms per processor step at dressing
+    size, batch 8, on an H100) and rounded at every one of the ~20 additions per row. Indices must lie
+    in [0, len(x)) (the graphs' padding edges point at a padding node)."""
+    return _gather_rows(x.shape[0], x, index)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _gather_rows(n: int, x: jax.Array, index: jax.Array) -> jax.Array:
+    return x[index]
+
+
+def _gather_rows_fwd(n, x, index):
+    return x[index], (index, jnp.zeros((0,), x.dtype))
+
+
+def _gather_rows_bwd(n, res, g):
+    index, like = res
+    d_x = jax.ops.segment_sum(g.astype(jnp.float32), index, n).astype(like.dtype)
+    return d_x, np.zeros(index.shape, dtype=jax.dtypes.float0)
+
+
+_gather_rows.defvjp(_gather_rows_fwd, _gather_rows_bwd)
+
+
 class InteractionStep(nn.Module):
     """One processor step: an interaction network with residual node and edge updates."""
 
@@ -242,19 +273,24 @@ class InteractionStep(nn.Module):
             name="node_mlp",
         )
 
+        # The projected rows are gathered here rather than by jraph: gather_rows sums their cotangents in
+        # float32 (a bfloat16 scatter-add was 40 % of a bfloat16 training step on an H100).
+        gathered = gather_rows(from_sender, graph.senders) + gather_rows(from_receiver, graph.receivers)
+
         def update_edge_fn(edges, sent, received):
-            return edge_rest(nn.relu(edge_in(edges) + sent["sender"] + received["receiver"]))
+            del sent, received  # the node latents' rows are unused; the projections are in edges["gathered"]
+            return edge_rest(nn.relu(edge_in(edges["latent"]) + edges["gathered"]))
 
         def update_node_fn(nodes, received_edges):
             received_edges = received_edges.astype(dtype)
-            return node_mlp(jnp.concatenate([nodes["latent"], received_edges], axis=-1))
+            return node_mlp(jnp.concatenate([nodes, received_edges], axis=-1))
 
         def aggregate(messages, segment_ids, num_segments):
             # Sums of up to ~50 messages per node in float32, whatever the latents' dtype.
             return jax.ops.segment_sum(messages.astype(jnp.float32), segment_ids, num_segments)
 
         network = jraph.InteractionNetwork(update_edge_fn, update_node_fn, aggregate_edges_for_nodes_fn=aggregate)
-        split = graph._replace(nodes={"latent": graph.nodes, "sender": from_sender, "receiver": from_receiver})
+        split = graph._replace(edges={"latent": graph.edges, "gathered": gathered})
         update = network(split)
         nodes = graph.nodes + update.nodes.astype(graph.nodes.dtype)
         edges = graph.edges + update.edges.astype(graph.edges.dtype)
