@@ -283,7 +283,7 @@ def gns_variants(args) -> list[dict]:
                          edge_block_programs=pr)
                     for r in args.gns_edge_rows for w in args.gns_edge_warps for bw in args.gns_edge_backward
                     for pr in args.gns_edge_programs]
-    return out
+    return [dict(fields, batch_edges_per_frame=b or None) for fields in out for b in args.gns_batch_edges]
 
 
 def train_step_fn(model, tx):
@@ -310,7 +310,7 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
     rec = dict(base, model=name, size=size, batch=batch, n_points=n, params=count_params(params), inputs=data["source"])
     if name == "gns":
         rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
-                   dtype=config.dtype, edge_block=config.edge_block)
+                   dtype=config.dtype, edge_block=config.edge_block, batch_edges_per_frame=config.batch_edges_per_frame)
         if config.edge_block == "kernel":
             rec.update(edge_block_rows=config.edge_block_rows, edge_block_warps=config.edge_block_warps,
                        edge_block_backward=config.edge_block_backward, edge_block_programs=config.edge_block_programs)
@@ -437,7 +437,8 @@ def table_line(r):
         r.get("dtype", "") + (f" kernel{r.get('edge_block_rows')}w{r.get('edge_block_warps')}"
                               + (f"p{r['edge_block_programs']}" if r.get("edge_block_programs") else "")
                               + ("+bwd" if r.get("edge_block_backward") == "kernel" else "")
-                              if r.get("edge_block") == "kernel" else ""))
+                              if r.get("edge_block") == "kernel" else "")
+        + (f" budget{r['batch_edges_per_frame']}" if r.get("batch_edges_per_frame") else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -479,6 +480,9 @@ def main():
     p.add_argument("--gns-edges-per-point", type=int, default=0,
                    help="GNS edge slots per point of the capacity N (0: fitted to the inputs; the paper preset "
                         "has 24, about twice what dressing frames fill)")
+    p.add_argument("--gns-batch-edges", default="0",
+                   help="comma list of GNSConfig.batch_edges_per_frame values timed for each GNS variant (0: none, each "
+                        "frame its own capacity; N: a batch shares B x N edge slots, in the infer and train rows)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -506,6 +510,7 @@ def main():
     args.gns_edge_rows = [int(r) for r in args.gns_edge_rows.split(",")]
     args.gns_edge_warps = [int(w) for w in args.gns_edge_warps.split(",")]
     args.gns_edge_programs = [int(x) for x in args.gns_edge_programs.split(",")]
+    args.gns_batch_edges = [int(x) for x in args.gns_batch_edges.split(",")]
     args.gns_edge_backward = args.gns_edge_backward.split(",")
     for backward in args.gns_edge_backward:
         if backward not in gns.edge_kernel.EDGE_BACKWARDS:

@@ -95,6 +95,16 @@ if has train_edge_gemm; then
   [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" kernel_gemm "* ]] && VHR_JAX_GPU_AUTOTUNE=gemm step train_edge_kernel_gemm ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}" "${KERNEL_OVR[@]}"
   [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" xla_gemm "* ]] && VHR_JAX_GPU_AUTOTUNE=gemm step train_edge_xla_gemm ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}"
 fi
+# The paper preset's batch edge budget (GNSConfig.batch_edges_per_frame = 65,536: a batch shares 16 edge slots per
+# point instead of each frame keeping 24) against none, in the training stream (GNS dtype TRAIN_EDGE_DTYPE, autotune
+# TRAIN_BUDGET_AUTOTUNE, default gemm), then the GNS alone at the stream's padding (24 slots per point) with and
+# without a budget that fits the benchmark's frames (36,352).
+if has train_budget; then
+  BUDGET_OVR=(--override data.color_update=kernel --override model.gns.dtype=${TRAIN_EDGE_DTYPE:-bfloat16})
+  VHR_JAX_GPU_AUTOTUNE=${TRAIN_BUDGET_AUTOTUNE:-gemm} step train_budget_none ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${BUDGET_OVR[@]}" --override model.gns.batch_edges_per_frame=none
+  VHR_JAX_GPU_AUTOTUNE=${TRAIN_BUDGET_AUTOTUNE:-gemm} step train_budget_paper ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${BUDGET_OVR[@]}"
+fi
+has gns_budget && VHR_JAX_GPU_AUTOTUNE=1 step gns_budget ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes dressing --batches 8 --modes infer,train --gns-dtype ${GNS_EDGE_DTYPES:-bfloat16,float32} --gns-edges-per-point 24 --gns-batch-edges 0,36352
 # The same rows with each program's top ops (command buffers off), to see where the kernel's time goes.
 has gns_edge_profile && XLA_FLAGS=$NOCB VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE:-1} step gns_edge_profile ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_EDGE_SIZES:-dressing} --batches ${GNS_EDGE_BATCHES:-8} --modes ${GNS_EDGE_MODES:-infer_model} --gns-dtype ${GNS_EDGE_DTYPES:-float32} --gns-edge-block xla,kernel --gns-edge-rows ${GNS_EDGE_ROWS:-64} --gns-edge-warps ${GNS_EDGE_WARPS:-4} --gns-edge-backward ${GNS_EDGE_BACKWARD:-xla} --gns-edges-per-point ${GNS_EDGE_EPP:-0} --gns-edge-programs ${GNS_EDGE_PROGRAMS:-0} --profile
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16

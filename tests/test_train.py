@@ -17,6 +17,7 @@ from vhr_jax import cli
 from vhr_jax import config as config_lib
 from vhr_jax import train as train_lib
 from vhr_jax.checkpoint import Checkpoints
+from vhr_jax.models import gns
 from vhr_jax.models.common import Target
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,6 +73,7 @@ def test_whole_loop_trains_checkpoints_and_evaluates(uninterrupted):
     assert [r["step"] for r in val_lines] == [5, 10]
     assert all(np.isfinite(r["loss"]) and r["finite_steps"] == 5 for r in train_lines)
     assert all(r["valid_frames"] > 0 and r["buffer_frames"] >= config.data.min_buffer_frames for r in train_lines)
+    assert all(r["overflow_frames"] == 0 for r in train_lines)  # the smoke capacities hold every frame
     # Best by validation loss, and the evaluation scored the model and its baseline on the test split.
     best = min(val_lines, key=lambda r: r["val_loss"])
     assert result["best_step"] == best["step"] and result["val_loss"] == pytest.approx(best["val_loss"])
@@ -337,3 +339,27 @@ def test_evaluate_command_tables_beside_the_paper(uninterrupted, tmp_path):
     assert (run_dir / "eval.json").read_text() == before  # the run's own record is left alone
     with pytest.raises(cli.ConfigError, match="not a run directory"):
         evaluate.main(evaluate.build_parser().parse_args([str(tmp_path)]))
+
+
+def test_batch_edge_budget_trains_on_a_shared_budget_and_evaluates_without_it(uninterrupted, eval_dir):
+    """model.gns.batch_edges_per_frame: the training loss's batches share an edge budget (frames that
+    lost edges are flagged), the fixed sets are predicted as without it (no frame dropped)."""
+    config, run_dir, _ = uninterrupted
+    trainer = train_lib.trainer_for(config)
+    frames = trainer.eval_frames(eval_dir, train_lib.Split.VALIDATION, log=lambda *_: None)
+    frames = jax.tree.map(lambda leaf: leaf[:4], frames)
+    params = final_params(run_dir, config)
+    edges = np.asarray(jax.vmap(lambda o: gns.count_edges(trainer.model.config, o).count)(frames.obs))
+    assert edges.min() > 0
+    budget = int(edges.sum()) // (2 * len(edges))  # half the batch's edges fit
+    tight = train_lib.trainer_for(cli.apply_overrides(config, [f"model.gns.batch_edges_per_frame={budget}"]))
+    flagged = np.asarray(jax.jit(tight.model.apply_batch)(params, frames.obs).overflow)
+    assert flagged.any() and not flagged.all()
+    (want, want_usable), (got, got_usable) = (t.predictions(params, frames) for t in (trainer, tight))
+    np.testing.assert_array_equal(got_usable, want_usable)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # The training loss leaves the flagged frames out and counts them (the chunk's overflow_frames).
+    key = jax.random.PRNGKey(0)
+    (loss_all, none_out), (loss_tight, left_out) = (jax.jit(t.loss)(params, frames, key) for t in (trainer, tight))
+    assert int(none_out) == 0 and int(left_out) == int(np.sum(flagged & np.asarray(frames.valid))) > 0
+    assert np.isfinite(float(loss_tight)) and float(loss_tight) != float(loss_all)

@@ -292,6 +292,14 @@ def smoke_model() -> ModelConfig:
     )
 
 
+#: The paper preset's GNS training batches share this many edge slots per frame
+#: (``GNSConfig.batch_edges_per_frame``): 16 per point of the 4,096-point capacity, against the 24 per
+#: point each frame keeps for the densest frames (full-size dressing frames hold up to ~55,000 edges, a
+#: batch's average is lower). A third fewer edge slots for every training step's message passing; a frame
+#: that does not fit is left out of the loss and counted (``overflow_frames`` in ``metrics.jsonl``).
+PAPER_BATCH_EDGES_PER_FRAME = gns.EDGES_PER_POINT * observe_lib.SenseConfig().capacity
+
+
 def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> Config:
     """The ``smoke`` (CPU, minutes) or ``paper`` (GPU, full size) config for a task."""
     name, task = Preset(name), TaskChoice(task)
@@ -307,7 +315,8 @@ def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> C
         data=DataConfig(task=task, preset=name, envs=64, frame_stride=1, resets_per_step=4,
                         buffer_frames=65536, min_buffer_frames=8192, generation_steps_per_chunk=8,
                         eval_frame_stride=1),
-        model=ModelConfig(gns=gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT)),
+        model=ModelConfig(gns=gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT,
+                                            batch_edges_per_frame=PAPER_BATCH_EDGES_PER_FRAME)),
         train=TrainConfig(steps=200_000, train_steps_per_chunk=50, checkpoint_every=5000),
     )
 

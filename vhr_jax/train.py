@@ -35,6 +35,7 @@ from ``train.seed`` (batch of step s from ``fold_in(key, s)``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -114,6 +115,9 @@ class ChunkMetrics:
     blown_up: jax.Array
     force_stops: jax.Array
     buffer_size: jax.Array
+    #: Sampled frames the loss left out because a model capacity overflowed (the GNS's per-frame edge
+    #: capacity or its batch edge budget): dense frames a run should not lose unnoticed.
+    overflow_frames: jax.Array
 
 
 def trainer_for(config: config_lib.Config, devices: int | None = None) -> "Trainer":
@@ -176,8 +180,14 @@ class Trainer:
             for task in data.task.tasks)
         self.stream = stream_lib.Stream(self.sources, stream_lib.StreamConfig(
             envs=data.envs, frame_stride=data.frame_stride, resets_per_step=data.resets_per_step, seed=data.seed))
-        self.model = scale_output(models.make_model(config.model.family.family, config.model.family_config),
-                                  config.model.output_scale)
+        family, family_config = config.model.family.family, config.model.family_config
+        self.model = scale_output(models.make_model(family, family_config), config.model.output_scale)
+        #: The model the fixed sets are predicted with: the same, less a training-only batch edge budget
+        #: (``GNSConfig.batch_edges_per_frame``), so that evaluation never drops a frame's edges.
+        self.eval_model = self.model
+        if getattr(family_config, "batch_edges_per_frame", None) is not None:
+            whole = dataclasses.replace(family_config, batch_edges_per_frame=None)
+            self.eval_model = scale_output(models.make_model(family, whole), config.model.output_scale)
         self.target = config.model.target
         self.optimizer = optax.apply_if_finite(optax.adam(config.train.learning_rate), _NEVER)
         self.example = example_observation(self.stream.capacity)
@@ -230,8 +240,9 @@ class Trainer:
             return obs
         return jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
 
-    def loss(self, params, frames: Frames, key) -> jax.Array:
-        """The masked training loss of a batch of frames (invalid frames and overflows excluded).
+    def loss(self, params, frames: Frames, key) -> tuple[jax.Array, jax.Array]:
+        """The masked training loss of a batch of frames (invalid frames and overflows excluded), and
+        the number of valid frames excluded for an overflow.
 
         The frames are scored where they lie, each device its share (``jax.shard_map``: the
         models' graphs never cross devices), as per-frame (sum, count) that combine to exactly
@@ -245,14 +256,15 @@ class Trainer:
         # vary. Without it the gradient of the replicated parameters is still summed over devices.
         terms = jax.shard_map(self._frame_terms, mesh=self.mesh, in_specs=(jax.sharding.PartitionSpec(), split, split),
                               out_specs=split, check_vma=False)(params, frames, keys)
-        total, count = terms
-        return total.sum() / jnp.maximum(count.sum(), 1.0)
+        total, count, overflowed = terms
+        return total.sum() / jnp.maximum(count.sum(), 1.0), overflowed.sum()
 
     def _frame_terms(self, params, frames: Frames, keys):
-        """Per-frame (sum, count) of the loss of frames (B_local) with noise keys (B_local, 2)."""
+        """Per-frame (sum, count, overflowed) of the loss of frames (B_local) with noise keys (B_local, 2)."""
         prediction = self.model.apply_batch(params, self._noise(frames.obs, keys))
         mask = prediction.valid & frames.valid[:, None] & ~prediction.overflow[:, None]
-        return losses.loss_terms(prediction.value, frames.force, mask, self.target, self.config.train.force_huber_n)
+        total, count = losses.loss_terms(prediction.value, frames.force, mask, self.target, self.config.train.force_huber_n)
+        return total, count, (frames.valid & prediction.overflow).astype(jnp.int32)
 
     def _generate_steps(self, envs, buffer, steps: int):
         def body(carry, _):
@@ -269,7 +281,7 @@ class Trainer:
 
     def _chunk(self, carry: Carry):
         envs, buffer, info = self._generate_steps(carry.envs, carry.buffer, self.config.data.generation_steps_per_chunk)
-        train, loss, finite = self._train_steps(carry.train, buffer, self.config.train.train_steps_per_chunk)
+        train, loss, finite, overflowed = self._train_steps(carry.train, buffer, self.config.train.train_steps_per_chunk)
         metrics = ChunkMetrics(
             loss=jnp.sum(jnp.where(finite, loss, 0.0)) / jnp.maximum(jnp.sum(finite), 1),
             finite_steps=jnp.sum(finite).astype(jnp.int32),
@@ -278,12 +290,13 @@ class Trainer:
             frames=info.frames, valid_frames=info.valid_frames, resets=info.resets, blown_up=info.blown_up,
             force_stops=info.force_stops,
             buffer_size=buffer.size,
+            overflow_frames=jnp.sum(overflowed),
         )
         return Carry(train=train, envs=envs, buffer=buffer), metrics
 
     def _train_only(self, carry: Carry):
         """``train.train_steps_per_chunk`` optimiser steps on the buffer as it is (benchmarks)."""
-        train, loss, _ = self._train_steps(carry.train, carry.buffer, self.config.train.train_steps_per_chunk)
+        train, loss, _, _ = self._train_steps(carry.train, carry.buffer, self.config.train.train_steps_per_chunk)
         return carry.replace(train=train), loss
 
     def _train_steps(self, state: TrainState, buffer, steps: int):
@@ -294,17 +307,17 @@ class Trainer:
             sample_key, noise_key = jax.random.split(key)
             batch, _ = stream_lib.sample(buffer, sample_key, batch_size)
             batch = jax.lax.with_sharding_constraint(batch, distributed.split_leading(self.mesh))
-            loss, grads = jax.value_and_grad(self.loss)(state.params, batch, noise_key)
+            (loss, overflowed), grads = jax.value_and_grad(self.loss, has_aux=True)(state.params, batch, noise_key)
             updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
             params = optax.apply_updates(state.params, updates)
             finite = jnp.isfinite(loss) & opt_state.last_finite
-            return state.replace(step=state.step + 1, params=params, opt_state=opt_state), (loss, finite)
+            return state.replace(step=state.step + 1, params=params, opt_state=opt_state), (loss, finite, overflowed)
 
-        state, (loss, finite) = jax.lax.scan(train_step, state, None, length=steps)
-        return state, loss, finite
+        state, (loss, finite, overflowed) = jax.lax.scan(train_step, state, None, length=steps)
+        return state, loss, finite, overflowed
 
     def _predict(self, params, obs, key):
-        prediction = self.model.apply_batch(params, self.noisy(obs, key))
+        prediction = self.eval_model.apply_batch(params, self.noisy(obs, key))
         return prediction.value, prediction.valid & ~prediction.overflow[:, None]
 
     # --- evaluation ---------------------------------------------------------------------------------
@@ -580,6 +593,7 @@ def train_and_evaluate(config: config_lib.Config, run_dir, *, allow_config_chang
                       "notfinite_total": int(m.notfinite_total), "frames": int(m.frames),
                       "valid_frames": int(m.valid_frames), "scenes_replaced": int(m.resets),
                       "blown_up": int(m.blown_up), "force_stops": int(m.force_stops), "buffer_frames": int(m.buffer_size),
+                      "overflow_frames": int(m.overflow_frames),
                       "steps_per_s": chunk_steps / elapsed, "frames_per_s": int(m.frames) / elapsed}
             if writer:
                 metrics_log.write(record)

@@ -220,3 +220,88 @@ def test_gather_rows_cotangent_is_a_float32_row_sum(dtype):
         assert err(got) < err(plain)
     batched = jax.vmap(lambda v: jax.vjp(lambda w: gns.gather_rows(w, index), v)[1](jnp.asarray(cot, dtype))[0])
     np.testing.assert_array_equal(np.asarray(batched(jnp.stack([x, x]))[1]), np.asarray(got))
+
+
+def _budget_batch(rng, sizes, capacity=60):
+    obs = stack([padded_observation(*random_cloud(rng, n, n // 2), capacity=capacity) for n in sizes])
+    return obs
+
+
+def test_batch_edge_budget_equals_per_frame_capacity_when_the_edges_fit(model_and_params):
+    """GNSConfig.batch_edges_per_frame: frames sharing a batch budget give the same predictions and
+    gradients as frames with their own capacity, when the batch's edges fit; nothing is flagged."""
+    _, params, _ = model_and_params
+    rng = np.random.default_rng(11)
+    obs = _budget_batch(rng, (30, 8, 38, 20))
+    base_config = small_gns(edge_capacity=1024)
+    counts = np.asarray(jax.vmap(lambda o: gns.count_edges(base_config, o).count)(obs))
+    budget = int(np.ceil(counts.sum() / 4)) + 3  # per frame on average; far below the 1,024 slots per frame
+    assert counts.max() > budget  # one frame alone holds more than the average: a per-frame capacity this small would cut it
+    base = gns.make_gns(base_config)
+    shared = gns.make_gns(dataclasses.replace(base_config, batch_edges_per_frame=budget))
+    want, got = (jax.jit(m.apply_batch)(params, obs) for m in (base, shared))
+    assert not np.any(np.asarray(got.overflow)) and not np.any(np.asarray(want.overflow))
+    np.testing.assert_allclose(np.asarray(got.value), np.asarray(want.value), rtol=1e-5, atol=1e-6)
+
+    def loss(m):
+        return lambda p: jnp.sum(m.apply_batch(p, obs).value ** 2)
+
+    g_want, g_got = (jax.jit(jax.grad(loss(m)))(params) for m in (base, shared))
+    for a, b in zip(jax.tree_util.tree_leaves(g_want), jax.tree_util.tree_leaves(g_got)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
+    # Every node's raw output (cloth points too, whose predictions are masked to zero), not only the
+    # object points': no padding edge of the compacted graph reaches a real node.
+    net = gns.EncodeProcessDecode(base_config)
+    inputs = jax.vmap(lambda o: common.point_inputs(o, Target.FORCE))(obs)
+    graphs, edges = jax.vmap(lambda i: gns.frame_graph(base_config, i))(inputs)
+    flat = graph.concatenate_frames(graphs)
+    compact, _, lost = graph.compact_batch_edges(flat, edges.mask.reshape(-1), 4, 4 * budget)
+    raw = [np.asarray(net.apply({"params": params}, g))[:, 0].reshape(4, -1)[:, :-1] for g in (flat, compact)]
+    assert not np.any(np.asarray(lost))
+    np.testing.assert_allclose(raw[1], raw[0], rtol=1e-5, atol=1e-6)
+
+
+def test_batch_edge_budget_flags_the_frames_that_lost_edges(model_and_params):
+    """Over budget: the frames whose edges all fit (in batch order) keep their predictions, the first
+    frame cut and every later frame with edges are flagged overflow; a later frame without edges is not."""
+    _, params, _ = model_and_params
+    rng = np.random.default_rng(12)
+    cloth_free = padded_observation(*random_cloud(rng, 0, 20), capacity=60)  # no cloth point: no edge
+    obs = stack([padded_observation(*random_cloud(rng, n, n // 2), capacity=60) for n in (30, 38, 35)] + [cloth_free])
+    base_config = small_gns(edge_capacity=1024)
+    counts = np.asarray(jax.vmap(lambda o: gns.count_edges(base_config, o).count)(obs))
+    assert counts[3] == 0 and np.all(counts[:3] > 0)
+    budget = int(counts[0] + counts[1] // 2) // 4 + 1  # frame 0 fits, frame 1 is cut, frame 2 gets nothing
+    assert counts[0] <= 4 * budget < counts[0] + counts[1]
+    want = jax.jit(gns.make_gns(base_config).apply_batch)(params, obs)
+    got = jax.jit(gns.make_gns(dataclasses.replace(base_config, batch_edges_per_frame=budget)).apply_batch)(params, obs)
+    np.testing.assert_array_equal(np.asarray(got.overflow), [False, True, True, False])
+    np.testing.assert_allclose(np.asarray(got.value)[[0, 3]], np.asarray(want.value)[[0, 3]], rtol=1e-5, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(got.value)))
+
+
+def test_compact_batch_edges_keeps_the_live_edges_in_order():
+    """graph.compact_batch_edges against a NumPy reference: the live edges of the flat batch, in
+    order, in the first slots; padding slots at the last node with zero features; n_edge sums to
+    the capacity."""
+    rng = np.random.default_rng(13)
+    frames, slots, nodes = 3, 10, 7
+    live = rng.uniform(size=frames * slots) < 0.45
+    senders = rng.integers(0, nodes, size=frames * slots).astype(np.int32) + np.repeat(np.arange(frames), slots) * nodes
+    receivers = rng.integers(0, nodes, size=frames * slots).astype(np.int32) + np.repeat(np.arange(frames), slots) * nodes
+    feats = rng.normal(size=(frames * slots, 4)).astype(np.float32)
+    flat = jraph.GraphsTuple(nodes=np.zeros((frames * nodes, 2), np.float32), edges=feats, senders=senders,
+                             receivers=receivers, n_node=np.full(2 * frames, 1, np.int32),
+                             n_edge=np.full(2 * frames, 5, np.int32), globals=None)
+    for capacity in (int(live.sum()) + 4, int(live.sum()) - 2):
+        out, kept, lost = jax.jit(graph.compact_batch_edges, static_argnums=(2, 3))(flat, live, frames, capacity)
+        order = np.flatnonzero(live)[:capacity]
+        k = len(order)
+        np.testing.assert_array_equal(np.asarray(kept), np.arange(capacity) < k)
+        np.testing.assert_array_equal(np.asarray(out.senders)[:k], senders[order])
+        np.testing.assert_array_equal(np.asarray(out.receivers)[:k], receivers[order])
+        np.testing.assert_array_equal(np.asarray(out.edges)[:k], feats[order])
+        assert np.all(np.asarray(out.senders)[k:] == frames * nodes - 1) and np.all(np.asarray(out.edges)[k:] == 0)
+        assert int(np.asarray(out.n_edge).sum()) == capacity
+        per_frame = live.reshape(frames, slots).sum(1)
+        np.testing.assert_array_equal(np.asarray(lost), (np.cumsum(per_frame) > capacity) & (per_frame > 0))

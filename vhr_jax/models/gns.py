@@ -93,10 +93,12 @@ class GNSConfig:
         or ``"kernel"`` (one Pallas kernel per block of edges, :mod:`vhr_jax.models.edge_kernel`;
         the same function and parameters, float32 rounding apart; needs ``layer_norm`` and
         power-of-two widths). A GPU option: elsewhere the kernel runs in Pallas' interpret mode,
-        several times slower than the XLA ops. Measured on an H200 (``experiments/RESULTS.md``,
-        dressing, batch 8): with ``dtype="bfloat16"`` it makes inference 18 % faster and, with
-        ``edge_block_backward="kernel"``, training 1.5x; in float32 it is slower than XLA. Blocks
-        holding only padding edges are skipped (``edge_kernel.edge_block(live=...)``).
+        several times slower than the XLA ops. Measured (``experiments/RESULTS.md``, dressing,
+        batch 8): with ``dtype="bfloat16"`` it makes model-only inference 18-33 % faster (H200,
+        H100); training with ``edge_block_backward="kernel"`` is 1.5x faster on an H200 against
+        the XLA path before :func:`gather_rows`, as fast as it on an H100 since; in float32 it
+        is slower than XLA. Blocks holding only padding edges are skipped
+        (``edge_kernel.edge_block(live=...)``).
       edge_block_rows: edges per kernel program (``edge_block="kernel"``; 32 was the fastest
         measured, 16-128 tried).
       edge_block_warps: GPU warps per kernel program (``edge_block="kernel"``; 2 warps spill
@@ -105,8 +107,14 @@ class GNSConfig:
         XLA ops (``"xla"``) or as one more kernel (``"kernel"``); the same gradients.
       edge_block_programs: 0 (one kernel program per block of edges), or that many persistent
         programs of the forward kernel, each reading the weights once and looping over its blocks
-        (``edge_kernel.edge_block(programs=...)``; not yet timed on a GPU).
+        (``edge_kernel.edge_block(programs=...)``; on an H100 no faster than 0).
       edge_block_stages: Triton pipeline stages of that loop.
+      batch_edges_per_frame: None (each frame of ``apply_batch`` keeps its own edge capacity),
+        or the frames of a batch share ``B * batch_edges_per_frame`` edge slots
+        (:func:`vhr_jax.models.graph.compact_batch_edges`): the per-frame capacity must hold the
+        densest frame, a batch's average is far lower, and padding edges cost as much as real ones.
+        A frame whose edges did not fit is flagged ``overflow`` (training leaves it out of the
+        loss; the trainer evaluates without the budget). ``apply`` (one frame) ignores it.
     """
 
     target: Target = Target.FORCE
@@ -128,6 +136,7 @@ class GNSConfig:
     edge_block_backward: str = "xla"
     edge_block_programs: int = 0
     edge_block_stages: int = 1
+    batch_edges_per_frame: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "target", Target(self.target))
@@ -151,6 +160,8 @@ class GNSConfig:
         common.check_positive("message_passing_steps", self.message_passing_steps, allow_zero=True)
         if self.edge_capacity is not None:
             common.check_positive("edge_capacity", self.edge_capacity)
+        if self.batch_edges_per_frame is not None:
+            common.check_positive("batch_edges_per_frame", self.batch_edges_per_frame)
 
     def edge_capacity_for(self, point_count: int) -> int:
         """E for observations of capacity N."""
@@ -398,9 +409,14 @@ def make_gns(config: GNSConfig = GNSConfig()) -> Model:
         inputs = jax.vmap(lambda o: common.point_inputs(o, config.target, config.gripper_offset))(obs)
         graphs, edges = jax.vmap(lambda i: frame_graph(config, i))(inputs)
         b, n = inputs.mask.shape
-        out = network.apply({"params": params}, graph_lib.concatenate_frames(graphs), edges.mask.reshape(-1))
+        flat, live, lost = graph_lib.concatenate_frames(graphs), edges.mask.reshape(-1), False
+        budget = None if config.batch_edges_per_frame is None else b * config.batch_edges_per_frame
+        if budget is not None and budget < live.shape[0]:
+            with jax.named_scope("compact_batch_edges"):
+                flat, live, lost = graph_lib.compact_batch_edges(flat, live, b, budget)
+        out = network.apply({"params": params}, flat, live)
         out = out[:, 0].reshape(b, n + 1)[:, :-1]  # drop each frame's padding node
-        return common.make_prediction(out, inputs, obs.overflow | edges.overflow)
+        return common.make_prediction(out, inputs, obs.overflow | edges.overflow | lost)
 
     return Model(name="gns", config=config, init=init, apply=apply, apply_batch=apply_batch)
 

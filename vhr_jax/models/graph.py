@@ -304,6 +304,48 @@ def concatenate_frames(graphs: jraph.GraphsTuple) -> jraph.GraphsTuple:
     )
 
 
+
+def compact_batch_edges(
+    flat: jraph.GraphsTuple, live: jax.Array, frames: int, capacity: int
+) -> tuple[jraph.GraphsTuple, jax.Array, jax.Array]:
+    """The live edges of a flat batch (:func:`concatenate_frames`) moved into `capacity` slots.
+
+    A batch's frames are padded to one per-frame edge capacity, sized for its densest frame, so
+    a batch of ordinary frames is mostly padding edges; every edge slot costs the GNS the same.
+    Here the batch shares one budget instead: its live edges, in their order, fill the first slots,
+    the rest are padding edges at the last node (the last frame's padding node, whose output is
+    discarded). Message passing on the result equals message passing on `flat` for every frame
+    whose edges all fit; a frame that lost edges is flagged.
+
+    Args:
+      flat: the flat graph of `frames` frames, each with the same number of edge slots.
+      live: (E_flat,) bool, the real edges of `flat` (``RadiusEdges.mask`` of each frame, flattened).
+      frames: B, the number of frames in `flat`.
+      capacity: edge slots of the result (static), e.g. B times an average budget per frame.
+
+    Returns:
+      (graph with `capacity` edges, (capacity,) bool live mask of its slots, (B,) bool: frames
+      that lost edges).
+    """
+    slots = live.shape[0]
+    if slots % frames:
+        raise ValueError(f"{slots} edge slots do not split into {frames} frames")
+    index = jnp.nonzero(live, size=capacity, fill_value=0)[0]
+    per_frame = live.reshape(frames, -1).sum(axis=1)
+    ends = jnp.cumsum(per_frame)
+    kept_live = jnp.arange(capacity) < ends[-1]
+    pad_node = flat.nodes.shape[0] - 1
+    kept = jnp.clip(capacity - (ends - per_frame), 0, per_frame)  # each frame's edges that fit
+    n_edge = jnp.stack([kept, jnp.zeros_like(kept)], axis=1).reshape(-1)
+    n_edge = n_edge.at[-1].set(capacity - kept.sum()).astype(flat.n_edge.dtype)
+    graph = flat._replace(
+        edges=jnp.where(kept_live[:, None], flat.edges[index], 0).astype(flat.edges.dtype),
+        senders=jnp.where(kept_live, flat.senders[index], pad_node).astype(flat.senders.dtype),
+        receivers=jnp.where(kept_live, flat.receivers[index], pad_node).astype(flat.receivers.dtype),
+        n_edge=n_edge,
+    )
+    return graph, kept_live, (ends > capacity) & (per_frame > 0)
+
 def check_edge_capacity(edges: RadiusEdges) -> None:
     """Host check: raise ``ValueError`` if any graph (of a batch, too) lost edges.
 
