@@ -263,3 +263,26 @@ def test_config_names_what_the_kernel_cannot_take():
     edges, projected, senders, receivers, weights = _random_block(np.random.default_rng(0), 8, 4, 16, 16, 2)
     with pytest.raises(ValueError, match="senders"):
         edge_kernel.edge_block(edges, projected, senders[:5], receivers, weights)
+
+
+def test_kernel_on_a_batch_edge_budget_equals_the_gns_without():
+    """The kernel on a compacted batch (GNSConfig.batch_edges_per_frame: live edges first, the dead
+    blocks after them skipped) gives the XLA GNS's predictions and gradients on the per-frame layout."""
+    rng = np.random.default_rng(42)
+    obs = stack([padded_observation(*random_cloud(rng, n, 20), capacity=64) for n in (40, 25)])
+    xla = gns.make_gns(small_gns())
+    params = init_params(xla)
+    counts = np.asarray(jax.vmap(lambda o: gns.count_edges(xla.config, o).count)(obs))
+    budget = int(counts.sum()) // 2 + 70  # fits, and leaves dead blocks of 64 behind the live edges
+    kern = gns.make_gns(_kernel_config(edge_block_backward="kernel", batch_edges_per_frame=budget))
+    out = jax.jit(kern.apply_batch)(params, obs)
+    assert not np.any(np.asarray(out.overflow))
+    ref = np.asarray(jax.jit(xla.apply_batch)(params, obs).value)
+    np.testing.assert_allclose(np.asarray(out.value), ref, rtol=1e-4, atol=1e-5)
+
+    def loss(model):
+        return lambda p: jnp.sum(model.apply_batch(p, obs).value ** 2)
+
+    g_k, g_ref = (jax.jit(jax.grad(loss(m)))(params) for m in (kern, xla))
+    for a, b in zip(jax.tree_util.tree_leaves(g_k), jax.tree_util.tree_leaves(g_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-4 * max(np.abs(np.asarray(b)).max(), 1e-12))
