@@ -120,12 +120,14 @@ def run_task(task, envs, args):
         training = {}
         if model != "none":
             t0 = time.perf_counter()
-            carry, _, train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
+            carry, (_, overflowed), train_compile_s, train_s = timed(trainer.train_only, carry, args.repeats)
             progress(task, model, f"training compiled in {train_compile_s:.1f} s, timed", t0)
             buffer = carry.buffer
             training = {"train_steps_per_s": args.train_steps / train_s,
                         "train_frames_per_s": args.train_steps * config.train.batch_size / train_s,
-                        "train_compile_s": train_compile_s}
+                        "train_compile_s": train_compile_s,
+                        # sampled frames the last timed call's loss left out for a model overflow (batch edge budget)
+                        "train_overflow_frames": int(np.sum(np.asarray(overflowed)))}
         source = trainer.sources[0]
         rows.append({
             "task": task, "model": model, "preset": args.preset, "envs": envs,

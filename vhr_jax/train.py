@@ -295,9 +295,10 @@ class Trainer:
         return Carry(train=train, envs=envs, buffer=buffer), metrics
 
     def _train_only(self, carry: Carry):
-        """``train.train_steps_per_chunk`` optimiser steps on the buffer as it is (benchmarks)."""
-        train, loss, _, _ = self._train_steps(carry.train, carry.buffer, self.config.train.train_steps_per_chunk)
-        return carry.replace(train=train), loss
+        """``train.train_steps_per_chunk`` optimiser steps on the buffer as it is (benchmarks): the carry,
+        and the steps' losses and counts of frames left out for an overflow."""
+        train, loss, _, overflowed = self._train_steps(carry.train, carry.buffer, self.config.train.train_steps_per_chunk)
+        return carry.replace(train=train), (loss, overflowed)
 
     def _train_steps(self, state: TrainState, buffer, steps: int):
         batch_size = self.config.train.batch_size

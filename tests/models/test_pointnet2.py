@@ -286,8 +286,9 @@ def test_fps_kernel_inside_the_training_loss_equals_the_loop(tmp_path):
                                frame=jnp.zeros(count, jnp.int32), task=jnp.zeros(count, jnp.int32))
     params = trainers["loop"].model.init(jax.random.PRNGKey(0), trainers["loop"].example)
     key = jax.random.PRNGKey(1)
-    out = {m: jax.jit(jax.value_and_grad(t.loss))(params, frames, key) for m, t in trainers.items()}
-    (loss_loop, grad_loop), (loss_kernel, grad_kernel) = out["loop"], out["kernel"]
+    out = {m: jax.jit(jax.value_and_grad(t.loss, has_aux=True))(params, frames, key) for m, t in trainers.items()}
+    ((loss_loop, left_loop), grad_loop), ((loss_kernel, left_kernel), grad_kernel) = out["loop"], out["kernel"]
+    assert int(left_loop) == int(left_kernel) == 0  # no frame left out of the loss
     assert np.isfinite(float(loss_loop)) and float(loss_loop) > 0
     np.testing.assert_allclose(float(loss_kernel), float(loss_loop), rtol=1e-6)
     for a, b in zip(jax.tree.leaves(grad_kernel), jax.tree.leaves(grad_loop)):
