@@ -304,7 +304,6 @@ def concatenate_frames(graphs: jraph.GraphsTuple) -> jraph.GraphsTuple:
     )
 
 
-
 def compact_batch_edges(
     flat: jraph.GraphsTuple, live: jax.Array, frames: int, capacity: int
 ) -> tuple[jraph.GraphsTuple, jax.Array, jax.Array]:
@@ -345,6 +344,7 @@ def compact_batch_edges(
         n_edge=n_edge,
     )
     return graph, kept_live, (ends > capacity) & (per_frame > 0)
+
 
 def check_edge_capacity(edges: RadiusEdges) -> None:
     """Host check: raise ``ValueError`` if any graph (of a batch, too) lost edges.
