@@ -189,8 +189,12 @@ def observations(data) -> Observation:
 # --------------------------------------------------------------------------------------------
 #: Set by ``--fps-method``: the FPS of the PointNet++ model rows.
 FPS_METHOD = "loop"
-#: Set by ``--profile``: every timed program also gets its top ops (``kernel_profile.py``).
+#: Set by ``--profile``: every timed program also gets its top ops (``kernel_profile.py``) and its op
+#: time summed per model scope below, per phase (forward / backward) and per op kind.
 PROFILE = False
+PROFILE_TOP = 30
+PROFILE_SCOPES = ("radius_graph", "compact_batch_edges", "encode", "process", "decode", "ball_query",
+                  "interpolate", "farthest_point_sampling")
 
 
 def compile_and_time(fn, args, warmup, iters, donate=None):
@@ -230,8 +234,11 @@ def compile_and_time(fn, args, warmup, iters, donate=None):
             call()
             return out
 
-        stats["top_ops"] = kernel_profile.top_ops(one, compiled.as_text(), repeats=2)
-        print(kernel_profile.format_rows(stats["top_ops"]), file=sys.stderr, flush=True)
+        found = kernel_profile.profile(one, compiled.as_text(), PROFILE_SCOPES, repeats=2, top=PROFILE_TOP)
+        stats.update(found)
+        print(kernel_profile.format_rows(found["top_ops"]), file=sys.stderr, flush=True)
+        for key in ("scope", "phase", "kind"):
+            print(f"  by {key}:\n" + kernel_profile.format_view(found[f"{key}s"], key), file=sys.stderr, flush=True)
     return stats, out
 
 

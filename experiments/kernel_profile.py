@@ -110,20 +110,47 @@ def scope_of(scope: str, groups) -> str:
     return "other"
 
 
+def phase_of(scope: str) -> str:
+    """``backward`` for an op of a transposed (reverse-mode) computation, else ``forward``."""
+    return "backward" if "transpose(" in scope else "forward"
+
+
+def kind_of(op: str) -> str:
+    """An op's kind from its HLO instruction name: the name without its numeric suffix, a fusion's
+    emitter kind (``loop_fusion``, ``input_reduce_fusion``, ``gemm_fusion``...) kept whole."""
+    name = re.sub(r"(\.\d+)+$", "", op)
+    if "fusion" in name:
+        head = name.split("_")[0]
+        return "gemm_fusion" if "gemm" in name or "dot" in name else f"{head}_fusion"
+    return name
+
+
 def profile(call, hlo_text: str, groups, *, repeats: int = 2, top: int = 12,
             log_dir: str | None = None) -> dict:
-    """One trace, two views: the `top` ops (as `top_ops`) and the op time summed per named scope
-    of `groups` (each op to the innermost group on its scope path, ``other`` if none), as
-    {"top_ops": rows, "scopes": [{scope, ms_per_call, share}, ...] largest first}."""
+    """One trace, four views: the `top` ops (as `top_ops`); the op time summed per named scope
+    of `groups` (each op to the innermost group on its scope path, ``other`` if none); per phase
+    (``forward`` / ``backward``, ``phase_of``); per op kind (``kind_of``), as {"top_ops": rows,
+    "scopes" | "phases" | "kinds": [{scope | phase | kind, ms_per_call, share, ops}, ...] largest
+    first} (``ops``: kernel launches per call)."""
     total, count = _trace(call, repeats, log_dir)
     scopes = op_scopes(hlo_text)
     grand = sum(total.values()) or 1
-    by = collections.Counter()
-    for name, ns in total.items():
-        by[scope_of(scopes.get(name, ""), set(groups))] += ns
-    return {"top_ops": _rows(total, count, scopes, repeats, top),
-            "scopes": [{"scope": g, "ms_per_call": round(ns / 1e6 / repeats, 4), "share": round(ns / grand, 4)}
-                       for g, ns in by.most_common()]}
+    views = {"scope": lambda name: scope_of(scopes.get(name, ""), set(groups)),
+             "phase": lambda name: phase_of(scopes.get(name, "")), "kind": kind_of}
+    out = {"top_ops": _rows(total, count, scopes, repeats, top)}
+    for key, key_of in views.items():
+        by, launches = collections.Counter(), collections.Counter()
+        for name, ns in total.items():
+            by[key_of(name)] += ns
+            launches[key_of(name)] += count[name]
+        out[f"{key}s"] = [{key: g, "ms_per_call": round(ns / 1e6 / repeats, 4), "share": round(ns / grand, 4),
+                           "ops": launches[g] / repeats} for g, ns in by.most_common()]
+    return out
+
+
+def format_view(rows: list[dict], key: str) -> str:
+    """One of `profile`'s summed views (key ``scope``, ``phase`` or ``kind``) as indented text."""
+    return "\n".join(f"    {r['share']:6.1%} {r['ms_per_call']:9.3f} ms {r['ops']:>7g} ops  {r[key]}" for r in rows)
 
 
 def format_rows(rows: list[dict]) -> str:
