@@ -69,9 +69,9 @@ has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_
 # XLA's GEMM autotuner on with its fusion autotuner off (native vs Triton emitters for reductions and
 # transposes, the suspect of the minutes-long compiles that made vhr_jax turn all autotuning off),
 # beside the default (everything off): the training stream and the GNS alone (steps autotune_train and
-# autotune_gns run the two halves).
-(has autotune_gemm_only || has autotune_train) && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
-(has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=gemm step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2
+# autotune_gns run the two halves; TRAIN_ARGS: more bench_train.py arguments, e.g. overrides, for both stream rows).
+(has autotune_gemm_only || has autotune_train) && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2 ${TRAIN_ARGS:-}
+(has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=gemm step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2 ${TRAIN_ARGS:-}
 (has autotune_gemm_only || has autotune_gns) && VHR_JAX_GPU_AUTOTUNE=gemm step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 # The GNS with its edge update fused into one kernel per block of edges beside the XLA ops (the baseline of
 # the same process), autotuner on by default; each variant compiles its programs (3-20 s each).
