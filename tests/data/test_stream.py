@@ -189,7 +189,9 @@ def source():
 
 
 def _stream_config(**changes):
-    fields = dict(envs=ENVS, frame_stride=FRAME_STRIDE, resets_per_step=RESETS_PER_STEP, seed=SEED)
+    # fresh_batch 1: the first scenes are made one per pass (lax.map), so the comparisons with the
+    # unbatched reference below also check that making scenes in passes changes no scene.
+    fields = dict(envs=ENVS, frame_stride=FRAME_STRIDE, resets_per_step=RESETS_PER_STEP, seed=SEED, fresh_batch=1)
     return stream_lib.StreamConfig(**(fields | changes))
 
 
@@ -399,7 +401,8 @@ def test_sources_must_share_a_capacity_and_are_concatenated_in_order(source):
 
 
 @pytest.mark.parametrize("field, value", [("envs", 0), ("envs", 2.5), ("envs", True), ("frame_stride", 0),
-                                          ("frame_stride", -1), ("resets_per_step", 0), ("seed", 0.5)])
+                                          ("frame_stride", -1), ("resets_per_step", 0), ("fresh_batch", 0),
+                                          ("seed", 0.5)])
 def test_stream_config_errors_name_the_field(field, value):
     with pytest.raises(ValueError, match=rf"invalid StreamConfig: {field} must be an int"):
         _stream_config(**{field: value})

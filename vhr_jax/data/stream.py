@@ -96,12 +96,17 @@ class StreamConfig:
       frame_stride: frames simulated per observed frame (1 observes every frame).
       resets_per_step: R, the most scenes of a source replaced per generation step.
       seed: the seed of the scene keys (``tasks.scene_keys``).
+      fresh_batch: fresh scenes made (sampled, their object rendered once, initialised) per vmapped
+        pass, at the first step and at resets. Memory, not content: a scene's object render holds
+        (pixel chunk x mesh triangles) temporaries, 0.7 GiB for a dish-washing scene at the paper's
+        camera, so making all 256 scenes of a stream at once asked an H100 for 188 GiB.
     """
 
     envs: int = 8
     frame_stride: int = 1
     resets_per_step: int = 1
     seed: int = 0
+    fresh_batch: int = 8
 
     def __post_init__(self):
         # Integers only: a float count would be truncated in some places and not others (a
@@ -110,7 +115,7 @@ class StreamConfig:
             return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
         errors = [f"{name} must be an int >= 1, got {getattr(self, name)!r}"
-                  for name in ("envs", "frame_stride", "resets_per_step")
+                  for name in ("envs", "frame_stride", "resets_per_step", "fresh_batch")
                   if not integer(getattr(self, name)) or getattr(self, name) < 1]
         if not integer(self.seed):
             errors.append(f"seed must be an int, got {self.seed!r}")
@@ -190,7 +195,7 @@ class Stream:
     # --- one source -------------------------------------------------------------------------------
 
     def _fresh(self, source: Source, indices):
-        """Scenes, states and views of the split's scenes `indices` (R,) (vmapped)."""
+        """Scenes, states and views of the split's scenes `indices` (R,) (vmapped, ``fresh_batch`` at a time)."""
         make = tasks.scene_maker(source.task, source.split, source.task_config)
         cloth = self._cloths[self.sources.index(source)]
 
@@ -202,7 +207,7 @@ class Stream:
             state = xpbd.init_state(cloth, scene.gripper_start, x=scene.x0)
             return scene.replace(cloth=None), state, view
 
-        return jax.vmap(one)(indices)
+        return jax.lax.map(one, indices, batch_size=min(self.config.fresh_batch, indices.shape[0]))
 
     def _init_source(self, source: Source) -> Envs:
         indices = jnp.arange(self.config.envs, dtype=jnp.int32)
