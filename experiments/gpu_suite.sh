@@ -68,9 +68,9 @@ has gns_autotune && VHR_JAX_GPU_AUTOTUNE=1 step gns_autotune 180 $PY experiments
 has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false" step gns_cublas 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 # XLA's GEMM autotuner on with its fusion autotuner off (native vs Triton emitters for reductions and
 # transposes, the suspect of the minutes-long compiles that made vhr_jax turn all autotuning off),
-# beside the default (everything off): the training stream and the GNS alone (steps autotune_train and
+# beside everything off (VHR_JAX_GPU_AUTOTUNE=0; GEMM-only, gemm, is the default): the training stream and the GNS alone (steps autotune_train and
 # autotune_gns run the two halves; TRAIN_ARGS: more bench_train.py arguments, e.g. overrides, for both stream rows).
-(has autotune_gemm_only || has autotune_train) && step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2 ${TRAIN_ARGS:-}
+(has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=0 step train_autotune_off ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2 ${TRAIN_ARGS:-}
 (has autotune_gemm_only || has autotune_train) && VHR_JAX_GPU_AUTOTUNE=gemm step train_autotune_gemm ${TRAIN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-bathing} --models ${TRAIN_MODELS:-gnn} --envs ${TRAIN_ENVS:-64} --repeats 2 ${TRAIN_ARGS:-}
 (has autotune_gemm_only || has autotune_gns) && VHR_JAX_GPU_AUTOTUNE=gemm step gns_autotune_gemm 150 $PY experiments/bench_models.py --models gns --sizes dressing --batches 1,8 --modes infer_model,train --gns-dtype float32,bfloat16
 # The GNS with its edge update fused into one kernel per block of edges beside the XLA ops (the baseline of
@@ -78,20 +78,20 @@ has gns_cublas && XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_
 # GNS_EDGE_PEER=1: the PyTorch peer on the same dumped inputs in the same process (batches GNS_EDGE_BATCHES).
 EDGE_PEER=(); [ "${GNS_EDGE_PEER:-0}" = 1 ] && EDGE_PEER=(--peer .peers/torch_models --peer-python "$PY" --peer-batches "${GNS_EDGE_BATCHES:-1,8}" --peer-args "--tf32 on")
 has gns_edge && VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE:-1} step gns_edge ${GNS_EDGE_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_EDGE_SIZES:-dressing} --batches ${GNS_EDGE_BATCHES:-1,8} --modes ${GNS_EDGE_MODES:-infer_model,train} --gns-dtype ${GNS_EDGE_DTYPES:-float32} --gns-edge-block xla,kernel --gns-edge-rows ${GNS_EDGE_ROWS:-64,128} --gns-edge-warps ${GNS_EDGE_WARPS:-4} --gns-edge-backward ${GNS_EDGE_BACKWARD:-xla,kernel} --gns-edges-per-point ${GNS_EDGE_EPP:-0} --gns-edge-programs ${GNS_EDGE_PROGRAMS:-0} "${EDGE_PEER[@]}"
-# The training stream (generation + GNS training in one program, autotuner off as in training) with the fused
+# The training stream (generation + GNS training in one program, the default GEMM-only autotuning) with the fused
 # edge update beside the XLA edge update, one process each, the XLA row the baseline of the same call.
 # TRAIN_EDGE_DTYPE (float32, bfloat16) goes to both; the kernel row skips blocks of padding edges.
 if has train_edge; then
   step train_edge_xla ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override model.gns.dtype=${TRAIN_EDGE_DTYPE:-float32}
   step train_edge_kernel ${TRAIN_LIMIT:-200} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override model.gns.dtype=${TRAIN_EDGE_DTYPE:-float32} --override model.gns.edge_block=kernel --override model.gns.edge_block_rows=${TRAIN_EDGE_ROWS:-32} --override model.gns.edge_block_backward=${TRAIN_EDGE_BACKWARD:-kernel}
 fi
-# The kernel row of train_edge under the default (autotuner off) and under VHR_JAX_GPU_AUTOTUNE=gemm (GEMM
+# The kernel row of train_edge with autotuning off (VHR_JAX_GPU_AUTOTUNE=0) and under VHR_JAX_GPU_AUTOTUNE=gemm (GEMM
 # autotuning on, fusion autotuner off), then the XLA row under gemm: does the stream compile in time with GEMMs tuned?
 # TRAIN_EDGE_GEMM_ROWS picks rows (default all three: kernel_off kernel_gemm xla_gemm).
 if has train_edge_gemm; then
   EDGE_OVR=(--override data.color_update=kernel --override model.gns.dtype=${TRAIN_EDGE_DTYPE:-bfloat16})
   KERNEL_OVR=(--override model.gns.edge_block=kernel --override model.gns.edge_block_rows=${TRAIN_EDGE_ROWS:-32} --override model.gns.edge_block_backward=${TRAIN_EDGE_BACKWARD:-kernel})
-  [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" kernel_off "* ]] && step train_edge_kernel_off ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}" "${KERNEL_OVR[@]}"
+  [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" kernel_off "* ]] && VHR_JAX_GPU_AUTOTUNE=0 step train_edge_kernel_off ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}" "${KERNEL_OVR[@]}"
   [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" kernel_gemm "* ]] && VHR_JAX_GPU_AUTOTUNE=gemm step train_edge_kernel_gemm ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}" "${KERNEL_OVR[@]}"
   [[ " ${TRAIN_EDGE_GEMM_ROWS:-kernel_off kernel_gemm xla_gemm} " == *" xla_gemm "* ]] && VHR_JAX_GPU_AUTOTUNE=gemm step train_edge_xla_gemm ${TRAIN_LIMIT:-170} $PY experiments/bench_train.py --tasks ${TRAIN_TASKS:-dressing} --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 "${EDGE_OVR[@]}"
 fi

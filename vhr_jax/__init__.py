@@ -4,29 +4,31 @@ import os as _os
 
 __version__ = "0.1.0"
 
-#: XLA flag added to ``XLA_FLAGS`` on import (see ``gpu_xla_flags``).
+#: The flag added with ``VHR_JAX_GPU_AUTOTUNE=0``: XLA's GPU autotuner off.
 GPU_AUTOTUNE_FLAG = "--xla_gpu_autotune_level=0"
-#: The flag added instead with ``VHR_JAX_GPU_AUTOTUNE=gemm``: GEMMs autotuned, fusions not.
+#: The flag added by default (``VHR_JAX_GPU_AUTOTUNE`` unset or ``gemm``): GEMMs autotuned, fusions not.
 GPU_FUSION_AUTOTUNE_FLAG = "--xla_gpu_experimental_enable_fusion_autotuner=false"
-#: This environment variable set to 1 keeps XLA's GPU autotuner on; set to ``gemm``, only its GEMM part.
+#: This environment variable picks XLA's GPU autotuning: ``gemm`` (the default), ``0`` (off) or ``1`` (all on).
 GPU_AUTOTUNE_ENV = "VHR_JAX_GPU_AUTOTUNE"
 
 
 def gpu_xla_flags(environ=_os.environ) -> str | None:
-    """Turns XLA's GPU autotuner off in `environ` unless the user chose an autotune level.
+    """Turns XLA's GPU fusion autotuner off in `environ` unless the user chose an autotune level.
 
-    The autotuner compiles every candidate configuration of a fusion. On the batched
-    observation program (256 scenes of rays, triangles and voxels) it spent more than 200 s on
-    one reduction fusion without finishing (H100, jax 0.11.2), where the same program without
-    it compiled in 2.6 s and ran at 10,400 dressing frames/s. XLA reads ``XLA_FLAGS`` when JAX
-    first starts a backend, so this runs on ``import vhr_jax``; it does nothing to a backend
-    that already runs, to an ``XLA_FLAGS`` that names ``xla_gpu_autotune_level``, or with
-    ``VHR_JAX_GPU_AUTOTUNE=1``. With ``VHR_JAX_GPU_AUTOTUNE=gemm`` it turns off only the fusion
-    autotuner (which picks between XLA's and Triton's emitters for reductions and transposes,
-    the culprit of those compiles), keeping GEMM autotuning, which makes the GNS 2-3x faster
-    (``experiments/RESULTS.md``): in a dressing training stream with a bfloat16 GNS on an H100
-    the simulator compiled as fast as with autotuning off and training ran 1.78x faster. The
-    flags are ignored off the GPU.
+    XLA's autotuner has two parts. The GEMM autotuner picks a tiling per matrix product; the fusion
+    autotuner compiles reductions and transposes with both XLA's and Triton's emitters to pick one.
+    On the batched observation program (256 scenes of rays, triangles and voxels) the latter spent
+    more than 200 s on one reduction fusion without finishing (H100, jax 0.11.2), where the same
+    program without autotuning compiled in 2.6 s. So by default (``VHR_JAX_GPU_AUTOTUNE`` unset or
+    ``gemm``) only the fusion autotuner is turned off: in the paper preset's training streams on an
+    H100 (``experiments/RESULTS.md``, "XLA's GEMM autotuner on by default") generation compiled as
+    fast as with all autotuning off (19-21 s) at the same frames/s, and training ran 1.5-2x faster
+    (dressing GNS in bfloat16 1.78x, PointNet++ 1.81x, the MLP 1.62x, bathing and primitive-shapes
+    GNS in float32 1.52-1.54x), its programs compiling in 6-42 s. ``VHR_JAX_GPU_AUTOTUNE=0`` turns
+    all autotuning off, ``=1`` leaves XLA's default (everything on). XLA reads ``XLA_FLAGS`` when
+    JAX first starts a backend, so this runs on ``import vhr_jax``; it does nothing to a backend that
+    already runs or to an ``XLA_FLAGS`` that already names the flag it would set (or, for the
+    default, ``xla_gpu_autotune_level``). The flags are ignored off the GPU.
 
     Returns:
       The flag added, or None.
@@ -35,13 +37,13 @@ def gpu_xla_flags(environ=_os.environ) -> str | None:
     choice = environ.get(GPU_AUTOTUNE_ENV)
     if "xla_gpu_autotune_level" in flags or choice == "1":
         return None
-    if choice == "gemm":
+    if choice in (None, "", "gemm"):
         if "xla_gpu_experimental_enable_fusion_autotuner" in flags:
             return None
         environ["XLA_FLAGS"] = f"{flags} {GPU_FUSION_AUTOTUNE_FLAG}".strip()
         return GPU_FUSION_AUTOTUNE_FLAG
-    if choice not in (None, "", "0"):
-        raise ValueError(f"{GPU_AUTOTUNE_ENV} must be 0, 1 or gemm, got {choice!r}")
+    if choice != "0":
+        raise ValueError(f"{GPU_AUTOTUNE_ENV} must be gemm, 0 or 1, got {choice!r}")
     environ["XLA_FLAGS"] = f"{flags} {GPU_AUTOTUNE_FLAG}".strip()
     return GPU_AUTOTUNE_FLAG
 
