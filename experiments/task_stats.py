@@ -27,7 +27,8 @@ label of the observed object points in contact: the paper's "mean ground-truth f
 0.57 / 0.08 / 0.15 / 1.4 N for dressing / bathing / dish washing / primitive shapes),
 `mean_contact_points` (observed object points in contact per frame), `max/mean_raster_pairs`,
 `max/mean_cloth_pixels` and `max/mean_label_contacts` (the packed observation's and labels' counts
-against their capacities), the camera size and, per
+against their capacities), `max_points` (valid points of a frame), `max/mean/p99_gns_edges` (the paper
+GNS's radius-graph edges of a frame, against its per-frame and batch edge budgets), the camera size and, per
 trajectory, the mean object points after and before the crop (`object_points_per_trajectory`,
 `object_points_before_crop_per_trajectory`). A plot of the total contact force over time of trajectory 0 of
 every task goes to ``--out``.
@@ -51,6 +52,7 @@ import numpy as np
 
 from vhr_jax import config as config_lib
 from vhr_jax import tasks
+from vhr_jax.models import gns
 from vhr_jax.sense import observe as observe_lib
 from vhr_jax.sense import scene_view
 from vhr_jax.tasks import registry
@@ -58,6 +60,8 @@ from vhr_jax.tasks import scene as scene_lib
 
 #: A trajectory counts as in contact if the cloth touches the object in this share of its frames.
 CONTACT_FRAME_SHARE = 0.25
+#: The paper preset's GNS (its radius and graph construction), whose edges each observed frame counts.
+PAPER_GNS = config_lib.preset("paper").model.gns
 
 
 def task_config(task, args):
@@ -72,14 +76,16 @@ def task_config(task, args):
 
 def frame_counts(sense, scene, view, x, contacts, frame):
     """The Table 1 figures of one observed frame (the scalars ``table1_columns`` reads)."""
-    _, info, labels = scene_view.observe_frame(sense, scene, view, x, contacts, frame)
+    obs, info, labels = scene_view.observe_frame(sense, scene, view, x, contacts, frame)
+    edges = gns.count_edges(PAPER_GNS, obs)
     overflow = (info.object_overflow | info.cloth_overflow | info.cloth_pixel_overflow
                 | info.raster_pair_overflow | (info.dropped > 0) | (info.raster_overflow > 0))
     return {"cloth": info.cloth_count, "object": info.object_kept, "object_before_crop": info.object_count,
             "overflow": overflow, "label_force": labels.total_force - labels.unassigned_force,
             "total_force": labels.total_force, "contact_points": jnp.sum(labels.contact & labels.mask),
             "in_trajectory": scene.frame_mask[frame], "raster_pairs": info.raster_pair_count,
-            "cloth_pixels": info.cloth_pixel_count, "label_contacts": labels.contact_count}
+            "cloth_pixels": info.cloth_pixel_count, "label_contacts": labels.contact_count,
+            "points": jnp.sum(obs.mask), "gns_edges": edges.count}
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
@@ -106,6 +112,11 @@ def table1_columns(counts, used, trajectories, sense, args) -> dict:
         "mean_cloth_pixels": float(counts["cloth_pixels"][used].mean()) if used.any() else 0.0,
         "max_label_contacts": int(counts["label_contacts"][used].max(initial=0)),
         "mean_label_contacts": float(counts["label_contacts"][used].mean()) if used.any() else 0.0,
+        # The GNS's radius-graph edges of a frame (what its per-frame and batch edge budgets must hold).
+        "max_points": int(counts["points"][used].max(initial=0)),
+        "max_gns_edges": int(counts["gns_edges"][used].max(initial=0)),
+        "mean_gns_edges": float(counts["gns_edges"][used].mean()) if used.any() else 0.0,
+        "p99_gns_edges": float(np.percentile(counts["gns_edges"][used], 99)) if used.any() else 0.0,
         # Per trajectory (the mean over its observed frames), to compare runs trajectory by trajectory.
         "object_points_per_trajectory": [round(float(o[u].mean()), 1) if u.any() else None
                                          for o, u in zip(counts["object"], used)],
