@@ -1,4 +1,6 @@
-"""The run config's observation settings: what the presets and the data overrides give the camera."""
+"""The run config's presets: what they and the data overrides give the camera, the labels and the GNS's edge slots."""
+
+import dataclasses
 
 import pytest
 
@@ -49,3 +51,20 @@ def test_label_contact_capacity_of_the_presets_and_its_override():
         assert _labels(preset, "data.label_contact_capacity=77").contact_capacity == 77
     with pytest.raises(cli.ConfigError, match="data.label_contact_capacity"):
         cli.apply_overrides(config_lib.preset("paper", "dressing"), ["data.label_contact_capacity=-1"])
+
+
+def test_paper_gns_edge_slots_follow_the_task_and_the_architecture_does_not():
+    dressing = config_lib.preset("paper", "dressing").model.gns
+    n = config_lib.sense_config(config_lib.preset("paper", "dressing").data).capacity
+    assert dressing.edge_capacity_for(n) == 24 * n and dressing.batch_edges_per_frame == 16 * n
+    # The mix holds dressing frames: dressing's slots.
+    assert config_lib.preset("paper", "agnostic").model.gns == dressing
+    for task, (capacity, budget) in config_lib.PAPER_GNS_EDGES.items():
+        g = config_lib.preset("paper", task.name.lower()).model.gns
+        assert (g.edge_capacity_for(n), g.batch_edges_per_frame) == (capacity, budget)
+        assert budget <= capacity < dressing.edge_capacity_for(n)
+        # Only the edge slots differ: the same network, so a checkpoint of one task loads in another.
+        assert dataclasses.replace(g, edge_capacity=None, batch_edges_per_frame=dressing.batch_edges_per_frame) == dressing
+    restored = cli.apply_overrides(config_lib.preset("paper", "bathing"),
+                                   ["model.gns.edge_capacity=none", "model.gns.batch_edges_per_frame=none"]).model.gns
+    assert restored.edge_capacity_for(n) == 24 * n and restored.batch_edges_per_frame is None

@@ -298,6 +298,29 @@ def smoke_model() -> ModelConfig:
 #: batch's average is lower). A third fewer edge slots for every training step's message passing; a frame
 #: that does not fit is left out of the loss and counted (``overflow_frames`` in ``metrics.jsonl``).
 PAPER_BATCH_EDGES_PER_FRAME = gns.EDGES_PER_POINT * observe_lib.SenseConfig().capacity
+#: The paper preset's GNS edge slots for the tasks whose frames are small, as (per-frame capacity
+#: ``GNSConfig.edge_capacity``, ``batch_edges_per_frame``): the dressing sizes above are 10-17x what their
+#: frames hold. Full-size frames (``experiments/task_stats.py``: 4 training trajectories per task, every 8th
+#: frame, 147-191 frames each; ``experiments/logs/cpu_task_stats_gns_edges.jsonl``) hold at most 5,648 edges
+#: (mean 3,949, 292 points) in bathing, 6,546 (mean 4,395, 317 points) in dish washing and 31,930 (mean
+#: 15,973, 1,221 points) in primitive shapes. Each capacity is 2-2.9x the largest frame seen, each budget at
+#: least that frame and about twice the mean, so a batch runs out only if its frames average more than the
+#: densest seen. A frame past either is flagged and left out, never cut. A run of several tasks takes the
+#: largest sizes among them (dressing's for the task-agnostic mix).
+PAPER_GNS_EDGES = {
+    tasks.Task.BATHING: (16384, 8192),
+    tasks.Task.DISH_WASHING: (16384, 8192),
+    tasks.Task.PRIMITIVE_SHAPES: (65536, 32768),
+}
+
+
+def paper_gns(task: TaskChoice | str) -> gns.GNSConfig:
+    """The paper preset's GNS for `task`: the paper's architecture, with edge slots sized for its frames."""
+    sizes = [PAPER_GNS_EDGES.get(t) for t in TaskChoice(task).tasks]
+    if any(size is None for size in sizes):  # dressing: 24 slots a point, 16 a point shared by a batch
+        return gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT, batch_edges_per_frame=PAPER_BATCH_EDGES_PER_FRAME)
+    return gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT, edge_capacity=max(c for c, _ in sizes),
+                         batch_edges_per_frame=max(b for _, b in sizes))
 
 
 def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> Config:
@@ -315,8 +338,7 @@ def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> C
         data=DataConfig(task=task, preset=name, envs=64, frame_stride=1, resets_per_step=4,
                         buffer_frames=65536, min_buffer_frames=8192, generation_steps_per_chunk=8,
                         eval_frame_stride=1),
-        model=ModelConfig(gns=gns.GNSConfig(edges_per_point=gns.PAPER_EDGES_PER_POINT,
-                                            batch_edges_per_frame=PAPER_BATCH_EDGES_PER_FRAME)),
+        model=ModelConfig(gns=paper_gns(task)),
         train=TrainConfig(steps=200_000, train_steps_per_chunk=50, checkpoint_every=5000),
     )
 
