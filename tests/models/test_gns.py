@@ -50,8 +50,35 @@ def _mlp(x, p, layer_norm):
     return _layer_norm(x, {k: np.asarray(v, np.float64) for k, v in p["layer_norm"].items()}) if layer_norm else x
 
 
+def _step_reference(xp, p, v, ef, senders, receivers):
+    """One interaction step as written in the paper's terms: the first edge layer on the concatenation
+    [e, v_sender, v_receiver] with its bias on every edge, plain ops of `xp` (NumPy or jax.numpy)."""
+    def mlp(x, q):
+        layers = sorted(k for k in q if k.startswith("dense_"))
+        for i, name in enumerate(layers):
+            x = x @ q[name]["kernel"] + q[name]["bias"]
+            if i < len(layers) - 1:
+                x = xp.maximum(x, 0.0)
+        mu = x.mean(-1, keepdims=True)
+        var = ((x - mu) ** 2).mean(-1, keepdims=True)
+        return (x - mu) / xp.sqrt(var + 1e-6) * q["layer_norm"]["scale"] + q["layer_norm"]["bias"]
+
+    kernel = xp.concatenate([p["edge_in_edge"]["kernel"], p["edge_in_sender"]["kernel"], p["edge_in_receiver"]["kernel"]])
+    h = xp.maximum(xp.concatenate([ef, v[senders], v[receivers]], -1) @ kernel + p["edge_in_edge"]["bias"], 0.0)
+    edge_update = mlp(h, p["edge_mlp"])
+    if xp is np:
+        aggregated = np.zeros((v.shape[0], edge_update.shape[-1]))
+        np.add.at(aggregated, receivers, edge_update)
+    else:
+        aggregated = jax.ops.segment_sum(edge_update, receivers, v.shape[0])
+    return v + mlp(xp.concatenate([v, aggregated], -1), p["node_mlp"]), ef + edge_update
+
+
 def test_interaction_step_equals_concatenated_numpy_reference():
-    """The split first edge layer computes MLP([e, v_s, v_r]) of the concatenated layer."""
+    """The split first edge layer (node blocks applied per node, the bias added to the sender rows) computes
+    MLP([e, v_s, v_r]) of the concatenated layer with its bias on every edge: outputs against NumPy in
+    float64, parameter gradients against plain autodiff of the concatenated layer. Every parameter,
+    biases included, is random (initialised biases are zero and would hide where the bias is added)."""
     rng = np.random.default_rng(2)
     n, e, latent = 9, 20, 8
     senders = rng.integers(0, n, e).astype(np.int32)
@@ -62,17 +89,25 @@ def test_interaction_step_equals_concatenated_numpy_reference():
                           n_node=np.array([n]), n_edge=np.array([e]), globals=None)
     step = gns.InteractionStep(latent_size=latent, hidden_size=16, hidden_layers=2, layer_norm=True)
     params = jax.jit(step.init)(jax.random.key(1), g)["params"]
+    params = jax.tree_util.tree_map(lambda a: a + 0.3 * rng.normal(size=a.shape).astype(np.float32), params)
     out = jax.jit(step.apply)({"params": params}, g)
     p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
-    kernel = np.concatenate([p["edge_in_edge"]["kernel"], p["edge_in_sender"]["kernel"], p["edge_in_receiver"]["kernel"]])
-    vd, ed = v.astype(np.float64), ef.astype(np.float64)
-    h = np.maximum(np.concatenate([ed, vd[senders], vd[receivers]], -1) @ kernel + p["edge_in_edge"]["bias"], 0.0)
-    edge_update = _mlp(h, p["edge_mlp"], True)
-    aggregated = np.zeros((n, latent))
-    np.add.at(aggregated, receivers, edge_update)
-    node_update = _mlp(np.concatenate([vd, aggregated], -1), p["node_mlp"], True)
-    np.testing.assert_allclose(np.asarray(out.edges), ed + edge_update, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(out.nodes), vd + node_update, rtol=1e-4, atol=1e-4)
+    nodes, edges = _step_reference(np, p, v.astype(np.float64), ef.astype(np.float64), senders, receivers)
+    np.testing.assert_allclose(np.asarray(out.edges), edges, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out.nodes), nodes, rtol=1e-4, atol=1e-4)
+
+    def loss_step(q):
+        o = step.apply({"params": q}, g)
+        return jnp.sum(o.nodes ** 2) + jnp.sum(jnp.sin(o.edges))
+
+    def loss_reference(q):
+        nodes_, edges_ = _step_reference(jnp, q, v, ef, senders, receivers)
+        return jnp.sum(nodes_ ** 2) + jnp.sum(jnp.sin(edges_))
+
+    got, want = jax.jit(jax.grad(loss_step))(params), jax.jit(jax.grad(loss_reference))(params)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-4, err_msg=jax.tree_util.keystr(path))
 
 
 def test_translation_invariance_is_exact(model_and_params):
