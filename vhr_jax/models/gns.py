@@ -203,17 +203,6 @@ class _Kernel(nn.Module):
         return self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
 
 
-class _DenseParams(nn.Module):
-    """``nn.Dense``'s parameters alone (same names, shapes and initialisers), for the kernel path."""
-
-    shape: tuple[int, int]
-
-    @nn.compact
-    def __call__(self) -> tuple[jax.Array, jax.Array]:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
-        return kernel, self.param("bias", nn.initializers.zeros_init(), self.shape[1:], jnp.float32)
-
-
 class _EdgeMLPParams(nn.Module):
     """The parameters of ``MLP(widths, layer_norm=True)`` alone (same tree), for the kernel path."""
 
@@ -221,7 +210,7 @@ class _EdgeMLPParams(nn.Module):
 
     @nn.compact
     def __call__(self):
-        layers = [_DenseParams(shape, name=f"dense_{i}")() for i, shape in enumerate(self.shapes)]
+        layers = [common.DenseParams(shape, name=f"dense_{i}")() for i, shape in enumerate(self.shapes)]
         norm = _LayerNormParams(self.shapes[-1][1], name="layer_norm")()
         return layers, norm
 
@@ -317,7 +306,7 @@ class InteractionStep(nn.Module):
             return self._kernel_step(graph, edge_live)
         dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
-        w_edge, edge_bias = _DenseParams((graph.edges.shape[-1], self.hidden_size), name="edge_in_edge")()
+        w_edge, edge_bias = common.DenseParams((graph.edges.shape[-1], self.hidden_size), name="edge_in_edge")()
         # The sender and receiver blocks as one (N, 2 H) matmul (one kernel instead of two).
         width = graph.nodes.shape[-1]
         blocks = [_Kernel((width, self.hidden_size), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
@@ -372,7 +361,7 @@ class InteractionStep(nn.Module):
         dtype = self.dtype
         width = graph.nodes.shape[-1]
         h, latent = self.hidden_size, self.latent_size
-        first_kernel, first_bias = _DenseParams((graph.edges.shape[-1], h), name="edge_in_edge")()
+        first_kernel, first_bias = common.DenseParams((graph.edges.shape[-1], h), name="edge_in_edge")()
         blocks = [_Kernel((width, h), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
         shapes = ((h, h),) * (self.hidden_layers - 1) + ((h, latent),)
         layers, (scale, offset) = _EdgeMLPParams(shapes, name="edge_mlp")()
