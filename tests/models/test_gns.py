@@ -75,10 +75,10 @@ def _step_reference(xp, p, v, ef, senders, receivers):
 
 
 def test_interaction_step_equals_concatenated_numpy_reference():
-    """The split first edge layer (node blocks applied per node, the bias added to the sender rows) computes
-    MLP([e, v_s, v_r]) of the concatenated layer with its bias on every edge: outputs against NumPy in
+    """The split first edge layer (node blocks applied per node before the gather) computes
+    MLP([e, v_s, v_r]) of the concatenated layer: outputs against NumPy in
     float64, parameter gradients against plain autodiff of the concatenated layer. Every parameter,
-    biases included, is random (initialised biases are zero and would hide where the bias is added)."""
+    biases included, is random (initialised biases are zero and would hide a misplaced bias)."""
     rng = np.random.default_rng(2)
     n, e, latent = 9, 20, 8
     senders = rng.integers(0, n, e).astype(np.int32)
@@ -319,56 +319,6 @@ def test_layer_norm_equals_a_float64_reference_and_keeps_no_float32_copy(dtype):
     assert len(kept) == (0 if dtype == jnp.bfloat16 else 1), kept  # float32: x itself
     plain = float32_residuals(lambda x: jnp.sum(flax_norm.apply(flax_params, x).astype(jnp.float32) * weights), x)
     assert len(plain) >= 3, plain  # what it replaces: the square, the centred and the normalised input
-
-
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
-def test_layer_norm_pre_bias_is_the_norm_of_the_biased_input(dtype):
-    """common.layer_norm(pre_bias=b) (the Dense bias taken into the norm) is layer_norm(x + b): values
-    against NumPy float64, gradients against numerical ones in float64 and against autodiff of the
-    norm of the sum, b's gradient the row sum of x's; its backward keeps no float32 array of x's size."""
-    from jax.ad_checkpoint import print_saved_residuals
-    from jax.test_util import check_grads
-
-    rng = np.random.default_rng(5)
-    x = jnp.asarray(rng.normal(size=(4, 6, 32)) * 2.0, dtype)
-    pre = jnp.asarray(rng.normal(size=32), jnp.float32)
-    scale = jnp.asarray(1.0 + 0.3 * rng.normal(size=32), jnp.float32)
-    bias = jnp.asarray(0.2 * rng.normal(size=32), jnp.float32)
-    eps = common.LAYER_NORM_EPSILON
-    zd = np.asarray(x, np.float64) + np.asarray(pre, np.float64)
-    mean, var = zd.mean(-1, keepdims=True), zd.var(-1, keepdims=True)
-    want = (zd - mean) / np.sqrt(var + eps) * np.asarray(scale, np.float64) + np.asarray(bias, np.float64)
-    got = common.layer_norm(x, scale, bias, pre_bias=pre)
-    assert got.dtype == dtype
-    rtol = 1e-5 if dtype == jnp.float32 else 2.0**-8
-    np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=rtol, atol=rtol)
-
-    weights = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
-    ours = jax.grad(lambda x, p, s, b: jnp.sum(common.layer_norm(x, s, b, pre_bias=p).astype(jnp.float32) * weights),
-                    (0, 1, 2, 3))(x, pre, scale, bias)
-    summed = jax.grad(lambda x, p, s, b: jnp.sum(common.layer_norm((x.astype(jnp.float32) + p), s, b) * weights),
-                      (0, 1, 2, 3))(x, pre, scale, bias)
-    for a, b in zip(ours, summed):
-        tol = (1e-5 if dtype == jnp.float32 else 2.0**-7) * float(np.abs(np.asarray(b, np.float64)).max())
-        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=tol)
-    row_sum = np.asarray(ours[0], np.float64).sum((0, 1))  # of x's cotangent, rounded to x's dtype
-    np.testing.assert_allclose(np.asarray(ours[1]), row_sum,
-                               atol=(1e-5 if dtype == jnp.float32 else 2.0**-7) * np.abs(row_sum).max())
-
-    with jax.enable_x64(True):
-        check_grads(lambda x, p, s, b: common.layer_norm(x, s, b, pre_bias=p),
-                    tuple(jnp.asarray(np.asarray(a, np.float64)) for a in (x, pre, scale, bias)),
-                    order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
-
-    import contextlib
-    import io
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        print_saved_residuals(lambda x: jnp.sum(common.layer_norm(x, scale, bias, pre_bias=pre)
-                                                .astype(jnp.float32) * weights), x)
-    big = [line.split()[0] for line in out.getvalue().splitlines() if line.startswith("f32[")
-           and "constant" not in line and np.prod([int(d) for d in line.split()[0][4:-1].split(",") if d]) >= x.size]
-    assert len(big) == (0 if dtype == jnp.bfloat16 else 1), big  # float32: x itself
 
 
 def _budget_batch(rng, sizes, capacity=60):

@@ -196,8 +196,7 @@ def make_prediction(value: jax.Array, inputs: PointInputs, overflow: jax.Array) 
 LAYER_NORM_EPSILON = 1e-6
 
 
-def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float = LAYER_NORM_EPSILON,
-               pre_bias: jax.Array | None = None) -> jax.Array:
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float = LAYER_NORM_EPSILON) -> jax.Array:
     """LayerNorm over the last axis, as ``nn.LayerNorm`` computes it (statistics and normalisation in
     float32, the fast variance E[x^2] - E[x]^2, clipped at 0), returned in `x`'s dtype.
 
@@ -205,15 +204,8 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float =
     rows from them. Plain autodiff of ``nn.LayerNorm`` keeps three float32 copies of the input's size
     (its square, the centred input and the normalised one): in a bfloat16 GNS those are 6x the bytes
     of the edge latents they normalise, written in the forward pass and read again in the backward.
-
-    `pre_bias` ((F,), optional): normalises ``x + pre_bias`` (the sum in float32), the bias of the
-    Dense layer before the norm taken in here: its gradient, a sum over the rows of the input's
-    cotangent, is then formed beside the scale's and the bias's gradients, over the same rows,
-    instead of by a pass of its own over the cotangent afterwards.
     """
-    if pre_bias is None:
-        return _layer_norm(epsilon, x, scale, bias)
-    return _layer_norm_pre_bias(epsilon, x, pre_bias, scale, bias)
+    return _layer_norm(epsilon, x, scale, bias)
 
 
 def _wide(x: jax.Array) -> jax.Array:
@@ -228,22 +220,6 @@ def _layer_norm_stats(x: jax.Array, epsilon: float) -> tuple[jax.Array, jax.Arra
     return mean, jax.lax.rsqrt(var + epsilon)
 
 
-def _layer_norm_apply(z: jax.Array, mean: jax.Array, rstd: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
-    return (z - mean) * (rstd * scale) + bias  # nn.LayerNorm's order
-
-
-def _layer_norm_grads(z: jax.Array, mean: jax.Array, rstd: jax.Array, scale: jax.Array, g: jax.Array):
-    """The cotangents of a LayerNorm of the float32 rows `z`: (d_z, d_scale, d_bias)."""
-    normed = (z - mean) * rstd
-    g = g.astype(normed.dtype)
-    rows = tuple(range(g.ndim - 1))
-    d_scale, d_bias = jnp.sum(g * normed, axis=rows), jnp.sum(g, axis=rows)
-    g_normed = g * scale
-    d_z = rstd * (g_normed - jnp.mean(g_normed, axis=-1, keepdims=True)
-                  - normed * jnp.mean(g_normed * normed, axis=-1, keepdims=True))
-    return d_z, d_scale, d_bias
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _layer_norm(epsilon, x, scale, bias):
     return _layer_norm_fwd(epsilon, x, scale, bias)[0]
@@ -251,42 +227,24 @@ def _layer_norm(epsilon, x, scale, bias):
 
 def _layer_norm_fwd(epsilon, x, scale, bias):
     mean, rstd = _layer_norm_stats(x, epsilon)
-    y = _layer_norm_apply(_wide(x), mean, rstd, scale, bias).astype(x.dtype)
+    y = ((_wide(x) - mean) * (rstd * scale) + bias).astype(x.dtype)  # nn.LayerNorm's order
     return y, (x, mean, rstd, scale)
 
 
 def _layer_norm_bwd(epsilon, res, g):
     del epsilon
     x, mean, rstd, scale = res
-    d_x, d_scale, d_bias = _layer_norm_grads(_wide(x), mean, rstd, scale, g)
+    normed = (_wide(x) - mean) * rstd
+    g = g.astype(normed.dtype)
+    rows = tuple(range(g.ndim - 1))
+    d_scale, d_bias = jnp.sum(g * normed, axis=rows), jnp.sum(g, axis=rows)
+    g_normed = g * scale
+    d_x = rstd * (g_normed - jnp.mean(g_normed, axis=-1, keepdims=True)
+                  - normed * jnp.mean(g_normed * normed, axis=-1, keepdims=True))
     return d_x.astype(x.dtype), d_scale.astype(scale.dtype), d_bias.astype(scale.dtype)
 
 
 _layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _layer_norm_pre_bias(epsilon, x, pre_bias, scale, bias):
-    return _layer_norm_pre_bias_fwd(epsilon, x, pre_bias, scale, bias)[0]
-
-
-def _layer_norm_pre_bias_fwd(epsilon, x, pre_bias, scale, bias):
-    z = _wide(x) + pre_bias
-    mean, rstd = _layer_norm_stats(z, epsilon)
-    y = _layer_norm_apply(z, mean, rstd, scale, bias).astype(x.dtype)
-    return y, (x, pre_bias, mean, rstd, scale)
-
-
-def _layer_norm_pre_bias_bwd(epsilon, res, g):
-    del epsilon
-    x, pre_bias, mean, rstd, scale = res
-    d_z, d_scale, d_bias = _layer_norm_grads(_wide(x) + pre_bias, mean, rstd, scale, g)
-    d_pre_bias = jnp.sum(d_z, axis=tuple(range(d_z.ndim - 1)))
-    return (d_z.astype(x.dtype), d_pre_bias.astype(pre_bias.dtype), d_scale.astype(scale.dtype),
-            d_bias.astype(scale.dtype))
-
-
-_layer_norm_pre_bias.defvjp(_layer_norm_pre_bias_fwd, _layer_norm_pre_bias_bwd)
 
 
 class LayerNorm(nn.Module):
@@ -296,25 +254,12 @@ class LayerNorm(nn.Module):
     epsilon: float = LAYER_NORM_EPSILON
 
     @nn.compact
-    def __call__(self, x: jax.Array, pre_bias: jax.Array | None = None) -> jax.Array:
-        """`x` (..., F) -> (..., F) in `x`'s dtype; `pre_bias` as :func:`layer_norm`'s."""
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """`x` (..., F) -> (..., F) in `x`'s dtype."""
         features = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
-        return layer_norm(x, scale, bias, self.epsilon, pre_bias=pre_bias)
-
-
-class DenseParams(nn.Module):
-    """``nn.Dense``'s parameters alone (``kernel``, ``bias``: same names, shapes and initialisers), for a
-    layer whose product and bias are applied apart."""
-
-    shape: tuple[int, int]
-    kernel_init: Callable = nn.initializers.lecun_normal()
-
-    @nn.compact
-    def __call__(self) -> tuple[jax.Array, jax.Array]:
-        kernel = self.param("kernel", self.kernel_init, self.shape, jnp.float32)
-        return kernel, self.param("bias", nn.initializers.zeros_init(), self.shape[1:], jnp.float32)
+        return layer_norm(x, scale, bias, self.epsilon)
 
 
 class MLP(nn.Module):
@@ -322,9 +267,7 @@ class MLP(nn.Module):
 
     Attributes:
       widths: output width of each layer; the last layer is linear (unless ``activate_final``).
-      layer_norm: LayerNorm after the last layer (GNS, Sanchez-Gonzalez et al. 2020). The last layer's
-        bias is then added inside the norm (:func:`layer_norm`'s `pre_bias`; the same parameters and
-        function), so that its gradient costs no pass of its own over the rows.
+      layer_norm: LayerNorm after the last layer (GNS, Sanchez-Gonzalez et al. 2020).
       activate_final: ReLU after the last layer too (PointNet++'s shared MLPs).
       kernel_init: initialiser of every kernel.
       dtype: the computation's dtype (None: that of the inputs and float32 parameters). The
@@ -339,18 +282,12 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        last = len(self.widths) - 1
         for i, width in enumerate(self.widths):
-            if i == last and self.layer_norm and not self.activate_final:
-                kernel, bias = DenseParams((x.shape[-1], width), self.kernel_init, name=f"dense_{i}")()
-                # nn.Dense's dtype rule; nn.LayerNorm(dtype=None) returns float32 for float32 parameters.
-                dtype = self.dtype or jnp.promote_types(x.dtype, jnp.float32)
-                x = jnp.dot(x.astype(dtype), kernel.astype(dtype))
-                return LayerNorm(name="layer_norm")(x, pre_bias=bias)
             x = nn.Dense(width, kernel_init=self.kernel_init, dtype=self.dtype, name=f"dense_{i}")(x)
-            if i < last or self.activate_final:
+            if i < len(self.widths) - 1 or self.activate_final:
                 x = nn.relu(x)
         if self.layer_norm:
+            # nn.LayerNorm(dtype=None) returns float32 for float32 parameters.
             x = LayerNorm(name="layer_norm")(x.astype(self.dtype or jnp.promote_types(x.dtype, jnp.float32)))
         return x
 

@@ -19,10 +19,8 @@ Every MLP has ``hidden_layers`` ReLU layers of ``hidden_size`` and a linear outp
 Implementation note (same function, fewer operations): the first layer of each edge MLP acts
 on ``[e, v_sender, v_receiver]``; its kernel is split into three blocks, and the two node
 blocks are applied once per node before the gather instead of once per edge. With E about 13 N
-at dressing size this removes a third of the processor's multiply-adds. The layer's bias is
-added to the sender rows before their gather (N additions, not E), so that its gradient too is a
-sum over nodes, not one more pass over the edges' cotangent. Parameter shapes and counts are
-those of the concatenated layer (1,588,609 at the defaults).
+at dressing size this removes a third of the processor's multiply-adds. Parameter shapes and
+counts are those of the concatenated layer (1,588,609 at the defaults).
 
 Precision: ``GNSConfig.dtype="bfloat16"`` runs the encoder and processor (matmuls, latents,
 residual stream) in bfloat16 with float32 parameters, float32 LayerNorm statistics, float32
@@ -203,6 +201,17 @@ class _Kernel(nn.Module):
         return self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
 
 
+class _DenseParams(nn.Module):
+    """``nn.Dense``'s parameters alone (same names, shapes and initialisers), for the kernel path."""
+
+    shape: tuple[int, int]
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), self.shape, jnp.float32)
+        return kernel, self.param("bias", nn.initializers.zeros_init(), self.shape[1:], jnp.float32)
+
+
 class _EdgeMLPParams(nn.Module):
     """The parameters of ``MLP(widths, layer_norm=True)`` alone (same tree), for the kernel path."""
 
@@ -210,7 +219,7 @@ class _EdgeMLPParams(nn.Module):
 
     @nn.compact
     def __call__(self):
-        layers = [common.DenseParams(shape, name=f"dense_{i}")() for i, shape in enumerate(self.shapes)]
+        layers = [_DenseParams(shape, name=f"dense_{i}")() for i, shape in enumerate(self.shapes)]
         norm = _LayerNormParams(self.shapes[-1][1], name="layer_norm")()
         return layers, norm
 
@@ -306,17 +315,12 @@ class InteractionStep(nn.Module):
             return self._kernel_step(graph, edge_live)
         dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
-        w_edge, edge_bias = common.DenseParams((graph.edges.shape[-1], self.hidden_size), name="edge_in_edge")()
+        edge_in = nn.Dense(self.hidden_size, dtype=dtype, name="edge_in_edge")
         # The sender and receiver blocks as one (N, 2 H) matmul (one kernel instead of two).
         width = graph.nodes.shape[-1]
         blocks = [_Kernel((width, self.hidden_size), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
         projected = jnp.dot(graph.nodes.astype(dtype), jnp.concatenate(blocks, axis=1).astype(dtype))
         from_sender, from_receiver = jnp.split(projected, 2, axis=-1)
-        # The first layer's bias joins the sender rows (N of them) before they are gathered onto the
-        # edges: the same sum, but its gradient is a reduction over the nodes' cotangents (already summed
-        # per node by gather_rows) instead of one more pass over the (E, H) edge cotangent, 10 a step.
-        # The add is in float32 so that the gradient is summed in float32 too.
-        from_sender = (from_sender.astype(jnp.float32) + edge_bias).astype(from_sender.dtype)
         edge_rest = MLP(
             (self.hidden_size,) * (self.hidden_layers - 1) + (self.latent_size,),
             layer_norm=self.layer_norm,
@@ -337,8 +341,7 @@ class InteractionStep(nn.Module):
 
         def update_edge_fn(edges, sent, received):
             del sent, received  # the node latents' rows are unused; the projections are in edges["gathered"]
-            from_edge = jnp.dot(edges["latent"].astype(dtype), w_edge.astype(dtype))
-            return edge_rest(nn.relu(from_edge + edges["gathered"]))
+            return edge_rest(nn.relu(edge_in(edges["latent"]) + edges["gathered"]))
 
         def update_node_fn(nodes, received_edges):
             received_edges = received_edges.astype(dtype)
@@ -361,7 +364,7 @@ class InteractionStep(nn.Module):
         dtype = self.dtype
         width = graph.nodes.shape[-1]
         h, latent = self.hidden_size, self.latent_size
-        first_kernel, first_bias = common.DenseParams((graph.edges.shape[-1], h), name="edge_in_edge")()
+        first_kernel, first_bias = _DenseParams((graph.edges.shape[-1], h), name="edge_in_edge")()
         blocks = [_Kernel((width, h), name=name)() for name in ("edge_in_sender", "edge_in_receiver")]
         shapes = ((h, h),) * (self.hidden_layers - 1) + ((h, latent),)
         layers, (scale, offset) = _EdgeMLPParams(shapes, name="edge_mlp")()
