@@ -90,6 +90,10 @@ PEER_KIND = np.array([int(PointKind.CLOTH), int(PointKind.OBJECT), int(PointKind
 #: Edge capacities are rounded up to this multiple.
 EDGE_MULTIPLE = 256
 LEARNING_RATE = 1e-4
+#: ``--optimizers`` names: Adam over the parameter tree (one update per leaf, as ``vhr_jax.train``), or over
+#: the parameters raveled into one vector (``optax.flatten``: the same arithmetic in a few large kernels, as
+#: PyTorch's multi-tensor Adam does it).
+OPTIMIZERS = {"adam": lambda: optax.adam(LEARNING_RATE), "flat_adam": lambda: optax.flatten(optax.adam(LEARNING_RATE))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -404,7 +408,7 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
     if name == "gns" and "train_model" in modes:
         # The peer's training row: the graphs come prebuilt (as its data loader would supply them), one Adam step
         # of message passing, decoder, loss and backward on them; the batch budget applies as in apply_batch.
-        net, tx = gns.EncodeProcessDecode(config, **network_fields), optax.adam(LEARNING_RATE)
+        net = gns.EncodeProcessDecode(config, **network_fields)
 
         def batch_graph(o):
             inputs = jax.vmap(lambda f: point_inputs(f, config.target))(o)
@@ -427,16 +431,22 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
             return optax.apply_updates(params, updates), opt_state, loss
 
         target = jnp.asarray(data["target"])
-        own = jax.tree_util.tree_map(jnp.copy, params)  # donated to the step; the train row below needs params
-        stats, _ = compile_and_time(model_step, (own, tx.init(own), flat, live, valid, target), args.warmup,
-                                    args.train_iters, donate=(0, 1))
-        emit(dict(rec, mode="train_model", samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
+        for optimizer in args.optimizers:
+            tx = OPTIMIZERS[optimizer]()
+            own = jax.tree_util.tree_map(jnp.copy, params)  # donated to the step; the rows below need params
+            stats, _ = compile_and_time(model_step, (own, tx.init(own), flat, live, valid, target), args.warmup,
+                                        args.train_iters, donate=(0, 1))
+            emit(dict(rec, mode="train_model", optimizer=optimizer,
+                      samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
     if "train" in modes:
-        tx = optax.adam(LEARNING_RATE)
-        step = train_step_fn(model, tx)
         target = jnp.asarray(data["target"])
-        stats, _ = compile_and_time(step, (params, tx.init(params), obs, target), args.warmup, args.train_iters, donate=(0, 1))
-        emit(dict(rec, mode="train", samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
+        for optimizer in args.optimizers:
+            tx = OPTIMIZERS[optimizer]()
+            step = train_step_fn(model, tx)
+            own = jax.tree_util.tree_map(jnp.copy, params)
+            stats, _ = compile_and_time(step, (own, tx.init(own), obs, target), args.warmup, args.train_iters,
+                                        donate=(0, 1))
+            emit(dict(rec, mode="train", optimizer=optimizer, samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
 
 
 # --------------------------------------------------------------------------------------------
@@ -512,7 +522,8 @@ def table_line(r):
         + (f" budget{r['batch_edges_per_frame']}" if r.get("batch_edges_per_frame") else "")
         + (f" L{r['cell_candidates']}" if r.get("cell_candidates") else "")
         + (" unsorted" if r.get("sorted_receivers") is False else "")
-        + (" +senders" if r.get("sorted_senders") else ""))
+        + (" +senders" if r.get("sorted_senders") else "")
+        + (" flat_adam" if r.get("optimizer") == "flat_adam" else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -566,6 +577,9 @@ def main():
     p.add_argument("--gns-cell-candidates", default="0",
                    help="comma list of GNSConfig.cell_candidates values timed for each GNS variant (0: none, every "
                         "point reads all 27 C slots of its buckets; L: the occupied ones packed into L)")
+    p.add_argument("--optimizers", default="adam",
+                   help=f"comma list of {sorted(OPTIMIZERS)} timed in the train and train_model rows: Adam per "
+                        "parameter leaf, or over the raveled parameters (optax.flatten; the same updates)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")
@@ -596,6 +610,9 @@ def main():
     args.gns_batch_edges = [int(x) for x in args.gns_batch_edges.split(",")]
     args.gns_sorted_receivers = [int(x) for x in args.gns_sorted_receivers.split(",")]
     args.gns_sorted_senders = [int(x) for x in args.gns_sorted_senders.split(",")]
+    args.optimizers = args.optimizers.split(",")
+    if unknown := sorted(set(args.optimizers) - set(OPTIMIZERS)):
+        p.error(f"--optimizers: unknown {unknown}; choose from {sorted(OPTIMIZERS)}")
     args.gns_cell_candidates = [int(x) for x in args.gns_cell_candidates.split(",")]
     for flag in ("sorted_receivers", "sorted_senders"):
         if not set(getattr(args, "gns_" + flag)) <= {0, 1}:
