@@ -35,21 +35,6 @@ def test_default_parameter_count():
     assert count_params(shapes) == PAPER_GNS_PARAMS
 
 
-def _layer_norm(x, p, eps=1e-6):
-    mu = x.mean(-1, keepdims=True)
-    var = ((x - mu) ** 2).mean(-1, keepdims=True)
-    return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
-
-
-def _mlp(x, p, layer_norm):
-    layers = sorted(k for k in p if k.startswith("dense_"))
-    for i, name in enumerate(layers):
-        x = x @ np.asarray(p[name]["kernel"], np.float64) + np.asarray(p[name]["bias"], np.float64)
-        if i < len(layers) - 1:
-            x = np.maximum(x, 0.0)
-    return _layer_norm(x, {k: np.asarray(v, np.float64) for k, v in p["layer_norm"].items()}) if layer_norm else x
-
-
 def _step_reference(xp, p, v, ef, senders, receivers):
     """One interaction step as written in the paper's terms: the first edge layer on the concatenation
     [e, v_sender, v_receiver] with its bias on every edge, plain ops of `xp` (NumPy or jax.numpy)."""
