@@ -122,6 +122,18 @@ if has train_slots; then
     [[ " ${SLOTS_OLD-${TRAIN_TASKS:-bathing primitive_shapes}} " == *" $task "* ]] && step "slots_old_$task" ${TRAIN_LIMIT:-110} $PY experiments/bench_train.py --tasks $task --models gnn --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override model.gns.edge_capacity=none --override model.gns.batch_edges_per_frame=65536 ${TRAIN_ARGS:-}
   done
 fi
+# The training stream's Adam over the parameter tree (the default) against Adam over the raveled parameters
+# (train.flat_optimizer: the same updates; the CPU-compiled bathing training step holds 1,021 fusions instead of
+# 2,221), one process each per task in TRAIN_TASKS (default bathing) and model in TRAIN_MODELS (default gnn).
+if has train_optimizer; then
+  for task in ${TRAIN_TASKS:-bathing}; do
+    for model in ${TRAIN_MODELS:-gnn}; do
+      for flat in false true; do
+        step "optimizer_${flat}_${task}_$model" ${TRAIN_LIMIT:-100} $PY experiments/bench_train.py --tasks $task --models $model --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override train.flat_optimizer=$flat ${TRAIN_ARGS:-}
+      done
+    done
+  done
+fi
 # The paper preset's per-task observation capacity (config.PAPER_CAPACITY) against dressing's 4,096 points for every
 # task, one process each per task in TRAIN_TASKS and model in TRAIN_MODELS (default gnn).
 if has train_capacity; then

@@ -180,6 +180,33 @@ def test_too_many_nonfinite_steps_stop_the_run(uninterrupted, tmp_path, monkeypa
         train_lib.train_and_evaluate(config, tmp_path / "nan", evaluate=False, log=lambda *_: None)
 
 
+def test_flat_optimizer_makes_the_same_updates_and_skips_the_same_steps():
+    """train.flat_optimizer (Adam over the raveled parameters) updates every leaf as Adam over the tree does,
+    step after step, and skips a step with a non-finite gradient and counts it the same way."""
+    rng = np.random.default_rng(9)
+    params = {"dense": {"kernel": jnp.asarray(rng.normal(size=(5, 3)), jnp.float32),
+                        "bias": jnp.asarray(rng.normal(size=3), jnp.float32)},
+              "norm": {"scale": jnp.asarray(rng.normal(size=7), jnp.float32)}}
+    grads = [jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape), jnp.float32), params) for _ in range(4)]
+    grads[2] = {**grads[2], "norm": {"scale": grads[2]["norm"]["scale"].at[3].set(jnp.nan)}}
+    runs = []
+    for flat in (False, True):
+        optimizer = train_lib.make_optimizer(config_lib.TrainConfig(learning_rate=0.01, flat_optimizer=flat))
+        p, state, trace = params, optimizer.init(params), []
+        for g in grads:
+            updates, state = jax.jit(optimizer.update)(g, state, p)
+            p = jax.tree.map(lambda a, u: a + u, p, updates)
+            trace.append((p, bool(state.last_finite), int(state.notfinite_count), int(state.total_notfinite)))
+        runs.append(trace)
+    assert [t[1:] for t in runs[0]] == [(True, 0, 0), (True, 0, 0), (False, 1, 1), (True, 0, 1)]
+    for (tree_p, *tree_counts), (flat_p, *flat_counts) in zip(*runs):
+        assert tree_counts == flat_counts
+        assert jax.tree.structure(tree_p) == jax.tree.structure(flat_p)
+        for a, b in zip(jax.tree.leaves(tree_p), jax.tree.leaves(flat_p)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-7)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(runs[0][1][0]), jax.tree.leaves(runs[0][2][0])))
+
+
 def test_out_of_memory_names_the_sizes(uninterrupted):
     config, _, _ = uninterrupted
 

@@ -228,6 +228,10 @@ class TrainConfig:
         a force error counts linearly (Huber): force labels are heavy-tailed (a smoke dressing set:
         1 % of the contact points carry 60-87 % of the squared force), and under the squared error
         those few points steer the fit. The validation loss (the best checkpoint) uses the same loss.
+      flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``): the same
+        updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some four small
+        ones (moments, update, finite check); a GPU step pays for each. Its optimiser state is one vector,
+        so checkpoints of the two layouts do not load into each other.
     """
 
     steps: int = 2000
@@ -241,6 +245,7 @@ class TrainConfig:
     seed: int = 0
     progress: bool = True
     force_huber_n: float | None = None
+    flat_optimizer: bool = False
 
     def __post_init__(self):
         errors = []

@@ -71,6 +71,14 @@ from vhr_jax.tasks import Split
 _NEVER = 2**30
 
 
+def make_optimizer(train: config_lib.TrainConfig) -> optax.GradientTransformation:
+    """Adam at ``train.learning_rate`` that skips a step whose gradient is not finite (``optax.apply_if_finite``;
+    the host stops the run after ``train.max_consecutive_nonfinite`` in a row), over the parameter tree or, with
+    ``train.flat_optimizer``, over the parameters raveled into one vector (the same updates and counts)."""
+    optimizer = optax.apply_if_finite(optax.adam(train.learning_rate), _NEVER)
+    return optax.flatten(optimizer) if train.flat_optimizer else optimizer
+
+
 class TrainingError(RuntimeError):
     """The run cannot go on (non-finite losses, out of device memory); the last checkpoint is intact."""
 
@@ -189,7 +197,7 @@ class Trainer:
             whole = dataclasses.replace(family_config, batch_edges_per_frame=None)
             self.eval_model = scale_output(models.make_model(family, whole), config.model.output_scale)
         self.target = config.model.target
-        self.optimizer = optax.apply_if_finite(optax.adam(config.train.learning_rate), _NEVER)
+        self.optimizer = make_optimizer(config.train)
         self.example = example_observation(self.stream.capacity)
         replicated, split = distributed.replicated(self.mesh), distributed.split_leading(self.mesh)
         #: Shardings of a ``Carry``: scenes and buffer slots split, the training state replicated.
