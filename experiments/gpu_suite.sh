@@ -134,6 +134,16 @@ if has train_optimizer; then
     done
   done
 fi
+# XLA's command buffers (CUDA graphs) also around while loops and conditionals (XLA's default leaves them out: FUSION,
+# CUBLAS, CUBLASLT, CUSTOM_CALL, CUDNN, DYNAMIC_SLICE_FUSION), so a scan of substeps or of optimiser steps can run as
+# one graph: dressing generation (--models none) and the bathing GNS stream, default and +WHILE,+CONDITIONAL.
+if has cmdbuf; then
+  for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
+    tag=default; [ -n "$flags" ] && tag=while
+    XLA_FLAGS="$flags" step "cmdbuf_${tag}_gen_dressing" ${CMDBUF_LIMIT:-100} $PY experiments/bench_train.py --tasks dressing --models none --envs 256 --repeats 2 --override data.color_update=kernel
+    XLA_FLAGS="$flags" step "cmdbuf_${tag}_bathing_gnn" ${CMDBUF_LIMIT:-100} $PY experiments/bench_train.py --tasks bathing --models gnn --envs 256 --repeats 2 --override data.color_update=kernel
+  done
+fi
 # The paper preset's per-task observation capacity (config.PAPER_CAPACITY) against dressing's 4,096 points for every
 # task, one process each per task in TRAIN_TASKS and model in TRAIN_MODELS (default gnn).
 if has train_capacity; then
