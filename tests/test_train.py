@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from vhr_jax import cli
@@ -198,6 +199,12 @@ def test_flat_optimizer_makes_the_same_updates_and_skips_the_same_steps():
             p = jax.tree.map(lambda a, u: a + u, p, updates)
             trace.append((p, bool(state.last_finite), int(state.notfinite_count), int(state.total_notfinite)))
         runs.append(trace)
+        moments = optax.tree_utils.tree_get(state, "mu")
+        size = sum(leaf.size for leaf in jax.tree.leaves(params))
+        if flat:  # one vector of every parameter, not one moment per leaf
+            assert moments.shape == (size,)
+        else:
+            assert jax.tree.structure(moments) == jax.tree.structure(params)
     assert [t[1:] for t in runs[0]] == [(True, 0, 0), (True, 0, 0), (False, 1, 1), (True, 0, 1)]
     for (tree_p, *tree_counts), (flat_p, *flat_counts) in zip(*runs):
         assert tree_counts == flat_counts
