@@ -203,7 +203,7 @@ FPS_METHOD = "loop"
 PROFILE = False
 PROFILE_TOP = 30
 #: The imported package's ``EncodeProcessDecode`` fields among these (a BASE package may predate them).
-GNS_NETWORK_FIELDS = {"sorted_receivers", "sorted_senders"} & {f.name for f in dataclasses.fields(gns.EncodeProcessDecode)}
+GNS_NETWORK_FIELDS = {"sorted_receivers"} & {f.name for f in dataclasses.fields(gns.EncodeProcessDecode)}
 #: The imported package's ``GNSConfig`` fields (a row's unset newer fields are dropped for an older package).
 GNS_CONFIG_FIELDS = {f.name for f in dataclasses.fields(gns.GNSConfig)}
 PROFILE_SCOPES = ("radius_graph", "compact_batch_edges", "encode", "process", "decode", "ball_query",
@@ -303,12 +303,9 @@ def gns_variants(args) -> list[dict]:
                          edge_block_programs=pr)
                     for r in args.gns_edge_rows for w in args.gns_edge_warps for bw in args.gns_edge_backward
                     for pr in args.gns_edge_programs]
-    out = [dict(fields, batch_edges_per_frame=b or None, sorted_receivers=bool(s), cell_candidates=c or None)
-           for fields in out for b in args.gns_batch_edges for s in args.gns_sorted_receivers
-           for c in args.gns_cell_candidates]
-    # The sender sums in sender order: the XLA edge update only.
-    return [dict(fields, sorted_senders=bool(t)) for fields in out for t in args.gns_sorted_senders
-            if not t or fields["edge_block"] == "xla"]
+    return [dict(fields, batch_edges_per_frame=b or None, sorted_receivers=bool(s), cell_candidates=c or None)
+            for fields in out for b in args.gns_batch_edges for s in args.gns_sorted_receivers
+            for c in args.gns_cell_candidates]
 
 
 def train_step_fn(model, tx):
@@ -329,9 +326,9 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
     n = obs.points.shape[1]
     gns_fields = dict(gns_fields or {})
     # EncodeProcessDecode fields, not GNSConfig ones; None: a package from before them (a BASE baseline).
-    network_fields = {k: gns_fields.pop(k) for k in ("sorted_receivers", "sorted_senders") if k in gns_fields}
+    network_fields = {k: gns_fields.pop(k) for k in ("sorted_receivers",) if k in gns_fields}
     network_fields = {k: v for k, v in network_fields.items() if k in GNS_NETWORK_FIELDS}
-    sorted_receivers, sorted_senders = (network_fields.get(k) for k in ("sorted_receivers", "sorted_senders"))
+    sorted_receivers = network_fields.get("sorted_receivers")
     gns_fields = {k: v for k, v in gns_fields.items() if k in GNS_CONFIG_FIELDS or v is not None}
     config, max_edges = model_config(name, obs, graph.GraphMethod(args.graph_method), gns_fields,
                                      args.gns_edges_per_point)
@@ -342,7 +339,7 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
     if name == "gns":
         rec.update(edge_capacity=config.edge_capacity, max_edges=max_edges, graph_method=config.graph_method.value,
                    dtype=config.dtype, edge_block=config.edge_block, batch_edges_per_frame=config.batch_edges_per_frame,
-                   sorted_receivers=sorted_receivers, sorted_senders=sorted_senders,
+                   sorted_receivers=sorted_receivers,
                    cell_candidates=getattr(config, "cell_candidates", None))
         if config.edge_block == "kernel":
             rec.update(edge_block_rows=config.edge_block_rows, edge_block_warps=config.edge_block_warps,
@@ -495,7 +492,7 @@ def ratios(ours, peer):
                             peer_compiled=p.get("compiled", False),
                             peer_median_ms=p["median_ms"], jax_median_ms=mine["median_ms"], speedup=p["median_ms"] / mine["median_ms"],
                             jax_dtype=mine.get("dtype", "float32"), jax_edge_block=mine.get("edge_block"),
-                            jax_sorted_receivers=mine.get("sorted_receivers"), jax_sorted_senders=mine.get("sorted_senders"),
+                            jax_sorted_receivers=mine.get("sorted_receivers"),
                             jax_device=mine["device_name"],
                             peer_device=p.get("device_name"), peer_tf32=p.get("matmul_tf32")))
     return out
@@ -507,7 +504,7 @@ def table_line(r):
         tag = "compiled" if r["peer_compiled"] else "eager"
         return (f"ratio  {r['model']:9s} {r['size']:9s} B={r['batch']:<4d} {r['mode']:11s} peer({tag}) {r['peer_median_ms']:10.2f} ms"
                 f" / jax {r.get('jax_mode', r['mode'])} {r['jax_dtype']} {r.get('jax_edge_block') or ''}"
-                f"{' unsorted' if r.get('jax_sorted_receivers') is False else ''}{' +senders' if r.get('jax_sorted_senders') else ''}"
+                f"{' unsorted' if r.get('jax_sorted_receivers') is False else ''}"
                 f" {r['jax_median_ms']:10.2f} ms"
                 f" = {r['speedup']:7.2f}x")
     if r.get("mode") == "error":
@@ -522,7 +519,6 @@ def table_line(r):
         + (f" budget{r['batch_edges_per_frame']}" if r.get("batch_edges_per_frame") else "")
         + (f" L{r['cell_candidates']}" if r.get("cell_candidates") else "")
         + (" unsorted" if r.get("sorted_receivers") is False else "")
-        + (" +senders" if r.get("sorted_senders") else "")
         + (" flat_adam" if r.get("optimizer") == "flat_adam" else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
@@ -571,9 +567,6 @@ def main():
     p.add_argument("--gns-sorted-receivers", default="1",
                    help="comma list of 1 / 0: the GNS's sums over receivers assume them sorted, as the radius graph "
                         "lays them out (EncodeProcessDecode.sorted_receivers), or not (the same function; a baseline)")
-    p.add_argument("--gns-sorted-senders", default="0",
-                   help="comma list of 0 / 1: the GNS's sums over senders through a sort of the senders "
-                        "(EncodeProcessDecode.sorted_senders, XLA edge update rows only), or plain scatters")
     p.add_argument("--gns-cell-candidates", default="0",
                    help="comma list of GNSConfig.cell_candidates values timed for each GNS variant (0: none, every "
                         "point reads all 27 C slots of its buckets; L: the occupied ones packed into L)")
@@ -609,14 +602,12 @@ def main():
     args.gns_edge_programs = [int(x) for x in args.gns_edge_programs.split(",")]
     args.gns_batch_edges = [int(x) for x in args.gns_batch_edges.split(",")]
     args.gns_sorted_receivers = [int(x) for x in args.gns_sorted_receivers.split(",")]
-    args.gns_sorted_senders = [int(x) for x in args.gns_sorted_senders.split(",")]
     args.optimizers = args.optimizers.split(",")
     if unknown := sorted(set(args.optimizers) - set(OPTIMIZERS)):
         p.error(f"--optimizers: unknown {unknown}; choose from {sorted(OPTIMIZERS)}")
     args.gns_cell_candidates = [int(x) for x in args.gns_cell_candidates.split(",")]
-    for flag in ("sorted_receivers", "sorted_senders"):
-        if not set(getattr(args, "gns_" + flag)) <= {0, 1}:
-            p.error(f"--gns-{flag.replace('_', '-')}: each value must be 1 or 0, got {getattr(args, 'gns_' + flag)}")
+    if not set(args.gns_sorted_receivers) <= {0, 1}:
+        p.error(f"--gns-sorted-receivers: each value must be 1 or 0, got {args.gns_sorted_receivers}")
     args.gns_edge_backward = args.gns_edge_backward.split(",")
     for backward in args.gns_edge_backward:
         if backward not in gns.edge_kernel.EDGE_BACKWARDS:

@@ -229,7 +229,7 @@ class TrainConfig:
         1 % of the contact points carry 60-87 % of the squared force), and under the squared error
         those few points steer the fit. The validation loss (the best checkpoint) uses the same loss.
       flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``): the same
-        updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some four small
+        updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some six small
         ones (moments, update, finite check); a GPU step pays for each. Its optimiser state is one vector,
         so checkpoints of the two layouts do not load into each other.
     """

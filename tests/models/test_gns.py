@@ -242,12 +242,6 @@ def test_gather_rows_cotangent_is_a_float32_row_sum(dtype):
         assert err(got) < err(plain)
     batched = jax.vmap(lambda v: jax.vjp(lambda w: gns.gather_rows(w, index), v)[1](jnp.asarray(cot, dtype))[0])
     np.testing.assert_array_equal(np.asarray(batched(jnp.stack([x, x]))[1]), np.asarray(got))
-    # Summed in the order of a permutation that sorts the indices (`order`): the same forward, the same sum.
-    order = jnp.argsort(index, stable=True)
-    np.testing.assert_array_equal(np.asarray(gns.gather_rows(x, index, order=order)), np.asarray(x[index]))
-    (ordered,) = jax.vjp(lambda v: gns.gather_rows(v, index, order=order), x)[1](jnp.asarray(cot, dtype))
-    assert ordered.dtype == dtype
-    np.testing.assert_allclose(np.asarray(ordered, np.float64), want, rtol=rtol, atol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
@@ -391,12 +385,12 @@ def test_compact_batch_edges_keeps_the_live_edges_in_order():
         np.testing.assert_array_equal(np.asarray(lost), (np.cumsum(per_frame) > capacity) & (per_frame > 0))
 
 
-@pytest.mark.parametrize("edge_block,sorted_senders", [("xla", False), ("xla", True), ("kernel", False)])
-def test_sorted_receivers_is_the_same_function_with_sorted_scatters(model_and_params, cloud, edge_block, sorted_senders):
+@pytest.mark.parametrize("edge_block", ["xla", "kernel"])
+def test_sorted_receivers_is_the_same_function_with_sorted_scatters(model_and_params, cloud, edge_block):
     """EncodeProcessDecode(sorted_receivers=True) on the radius graph's layout equals the network without
     the promise on the same edges in a random order (outputs and parameter gradients); its sums over
     receivers lower to scatters that may assume sorted indices (two a processor step: the aggregation
-    and the receiver rows' cotangent), and only those; with sorted_senders the senders' cotangent too."""
+    and the receiver rows' cotangent), and only those."""
     _, params, _ = model_and_params
     config = dataclasses.replace(small_gns(), edge_block=edge_block, edge_block_rows=64)
     g, edges = gns.frame_graph(config, common.point_inputs(padded_observation(*cloud), Target.FORCE))
@@ -407,7 +401,7 @@ def test_sorted_receivers_is_the_same_function_with_sorted_scatters(model_and_pa
     def loss(net, graph_, live):
         return lambda p: jnp.sum(net.apply({"params": p}, graph_, live)[:-1] ** 2)  # the padding node's output aside
 
-    nets = [gns.EncodeProcessDecode(config, sorted_receivers=True, sorted_senders=sorted_senders),
+    nets = [gns.EncodeProcessDecode(config, sorted_receivers=True),
             gns.EncodeProcessDecode(config)]
     runs = [(nets[0], g, edges.mask), (nets[1], shuffled, edges.mask[order])]
     outs = [np.asarray(jax.jit(lambda p, n=n, h=h, m=m: n.apply({"params": p}, h, m)[:-1])(params)) for n, h, m in runs]
@@ -415,7 +409,7 @@ def test_sorted_receivers_is_the_same_function_with_sorted_scatters(model_and_pa
     grads = [jax.jit(jax.grad(loss(*run)))(params) for run in runs]
     for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    for (net, graph_, live), want in zip(runs, ((2 + sorted_senders) * config.message_passing_steps, 0)):
+    for (net, graph_, live), want in zip(runs, (2 * config.message_passing_steps, 0)):
         text = jax.jit(jax.grad(loss(net, graph_, live))).lower(params).as_text()
         assert text.count("indices_are_sorted = true") == want
 

@@ -34,10 +34,10 @@ Sorted receivers: :mod:`vhr_jax.models.graph` lays a graph's edge slots out by r
 (``EncodeProcessDecode.sorted_receivers``): the sums over receivers (the aggregation, and the
 cotangent of the receiver rows' gather) are then scatters over sorted indices, which XLA's GPU
 scatter emitter accumulates run by run in registers, one atomic add per run of equal indices
-instead of one per edge (about 14 edges per node at dressing size). The sums over senders stay
-unsorted scatters unless ``EncodeProcessDecode.sorted_senders`` (an option to measure, off by
-default) sums them in sender order through one argsort of the senders a call. The same function
-either way, to float32 summation order.
+instead of one per edge (about 14 edges per node at dressing size): on an H200 the bfloat16
+dressing training step at batch 8 took 18.9 ms instead of 20.5. The sums over senders stay
+unsorted scatters (summing them in sender order through an argsort of the senders cost 0.7 ms
+more there). The same function either way, to float32 summation order.
 
 Batches: ``jax.vmap(model.apply)`` works; ``model.apply_batch`` gives the same values from one
 flat graph of all frames (:func:`vhr_jax.models.graph.concatenate_frames`), whose plain
@@ -235,18 +235,13 @@ class _LayerNormParams(nn.Module):
         return scale, self.param("bias", nn.initializers.zeros_init(), (self.width,), jnp.float32)
 
 
-def gather_rows(x: jax.Array, index: jax.Array, indices_are_sorted: bool = False,
-                order: jax.Array | None = None) -> jax.Array:
+def gather_rows(x: jax.Array, index: jax.Array, indices_are_sorted: bool = False) -> jax.Array:
     """``x[index]`` (rows of a node array per edge) whose cotangent, a sum over the edges of each row,
     is accumulated in float32 whatever `x`'s dtype, then cast back. Plain indexing transposes to a
     scatter-add in `x`'s dtype: in bfloat16 slower on a GPU (0.7-1.0 ms per processor step at dressing
     size, batch 8, on an H100) and rounded at every one of the ~20 additions per row. Indices must lie
     in [0, len(x)) (the graphs' padding edges point at a padding node). `indices_are_sorted`: `index`
-    is non-decreasing (a promise, not checked), so the cotangent's segment sum may assume it. `order`:
-    optional (E,) int permutation with ``index[order]`` non-decreasing (e.g. ``jnp.argsort(index)``):
-    the cotangent is then summed over the edges in that order, a sorted-index segment sum."""
-    if order is not None:
-        return _gather_rows_ordered(x.shape[0], x, index, order)
+    is non-decreasing (a promise, not checked), so the cotangent's segment sum may assume it."""
     return _gather_rows(x.shape[0], bool(indices_are_sorted), x, index)
 
 
@@ -268,25 +263,6 @@ def _gather_rows_bwd(n, is_sorted, res, g):
 _gather_rows.defvjp(_gather_rows_fwd, _gather_rows_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _gather_rows_ordered(n: int, x: jax.Array, index: jax.Array, order: jax.Array) -> jax.Array:
-    return x[index]
-
-
-def _gather_rows_ordered_fwd(n, x, index, order):
-    return x[index], (index, order, jnp.zeros((0,), x.dtype))
-
-
-def _gather_rows_ordered_bwd(n, res, g):
-    index, order, like = res
-    d_x = jax.ops.segment_sum(g.astype(jnp.float32)[order], index[order], n, indices_are_sorted=True)
-    zero = np.zeros(index.shape, dtype=jax.dtypes.float0)
-    return d_x.astype(like.dtype), zero, zero
-
-
-_gather_rows_ordered.defvjp(_gather_rows_ordered_fwd, _gather_rows_ordered_bwd)
-
-
 class InteractionStep(nn.Module):
     """One processor step: an interaction network with residual node and edge updates."""
 
@@ -303,15 +279,10 @@ class InteractionStep(nn.Module):
     sorted_receivers: bool = False
 
     @nn.compact
-    def __call__(self, graph: jraph.GraphsTuple, edge_live: jax.Array | None = None,
-                 sender_order: jax.Array | None = None) -> jraph.GraphsTuple:
+    def __call__(self, graph: jraph.GraphsTuple, edge_live: jax.Array | None = None) -> jraph.GraphsTuple:
         """One step; `edge_live` ((E,) bool, the kernel path only): blocks of edges without a live edge are
-        skipped (``edge_kernel.edge_block(live=...)``); the XLA path computes every edge. `sender_order`
-        (the XLA path only): a permutation sorting the senders, for the sender rows' cotangent
-        (:func:`gather_rows`'s `order`)."""
+        skipped (``edge_kernel.edge_block(live=...)``); the XLA path computes every edge."""
         if self.edge_block == "kernel":
-            if sender_order is not None:
-                raise ValueError("sender_order is for the XLA edge update (edge_block='xla')")
             return self._kernel_step(graph, edge_live)
         dtype = self.dtype
         # First edge layer split into edge / sender / receiver blocks (module docstring).
@@ -336,7 +307,7 @@ class InteractionStep(nn.Module):
 
         # The projected rows are gathered here rather than by jraph: gather_rows sums their cotangents in
         # float32 (a bfloat16 scatter-add was 40 % of a bfloat16 training step on an H100).
-        gathered = (gather_rows(from_sender, graph.senders, order=sender_order)
+        gathered = (gather_rows(from_sender, graph.senders)
                     + gather_rows(from_receiver, graph.receivers, indices_are_sorted=self.sorted_receivers))
 
         def update_edge_fn(edges, sent, received):
@@ -399,9 +370,6 @@ class EncodeProcessDecode(nn.Module):
     #: this module builds; a promise, not checked): the sums over receivers may assume sorted indices.
     #: Leave False for graphs of other origin. The same function either way.
     sorted_receivers: bool = False
-    #: The sums over senders (the sender rows' cotangent) in sender order too, through one stable argsort of
-    #: the senders a call shared by every processor step (the XLA edge update only). An option to measure.
-    sorted_senders: bool = False
 
     @nn.compact
     def __call__(self, graph: jraph.GraphsTuple, edge_live: jax.Array | None = None) -> jax.Array:
@@ -421,16 +389,13 @@ class EncodeProcessDecode(nn.Module):
             latent_graph = latent_graph._replace(
                 nodes=latent_graph.nodes.astype(dtype), edges=latent_graph.edges.astype(dtype)
             )
-        if self.sorted_senders and c.edge_block != "xla":
-            raise ValueError(f"sorted_senders needs edge_block='xla', got {c.edge_block!r}")
         with jax.named_scope("process"):
-            sender_order = jnp.argsort(graph.senders, stable=True) if self.sorted_senders else None
             for k in range(c.message_passing_steps):
                 latent_graph = InteractionStep(
                     c.latent_size, c.hidden_size, c.hidden_layers, c.layer_norm, dtype=dtype,
                     edge_block=c.edge_block, edge_block_options=c.edge_block_options(),
                     sorted_receivers=self.sorted_receivers, name=f"processor_{k}",
-                )(latent_graph, edge_live, sender_order)
+                )(latent_graph, edge_live)
         with jax.named_scope("decode"):
             return MLP(widths + (1,), dtype=jnp.float32, name="decoder")(latent_graph.nodes.astype(jnp.float32))
 
@@ -452,13 +417,13 @@ def frame_graph(config: GNSConfig, inputs: common.PointInputs) -> tuple[jraph.Gr
     return graph_lib.graph_from_edges(inputs.points, inputs.features, edges, config.radius), edges
 
 
-def make_gns(config: GNSConfig = GNSConfig(), *, sorted_receivers: bool = True, sorted_senders: bool = False) -> Model:
+def make_gns(config: GNSConfig = GNSConfig(), *, sorted_receivers: bool = True) -> Model:
     """The GNS as a :class:`~vhr_jax.models.common.Model` (``init`` / ``apply``).
 
-    `sorted_receivers` (default True: :func:`frame_graph` lays the receivers out sorted) and
-    `sorted_senders`: :class:`EncodeProcessDecode`'s fields; the same function either way.
+    `sorted_receivers` (default True: :func:`frame_graph` lays the receivers out sorted):
+    :class:`EncodeProcessDecode`'s field; the same function either way.
     """
-    network = EncodeProcessDecode(config, sorted_receivers=sorted_receivers, sorted_senders=sorted_senders)
+    network = EncodeProcessDecode(config, sorted_receivers=sorted_receivers)
 
     def init(key: jax.Array, example: Observation) -> common.Params:
         common.check_single_frame(example, "gns")
