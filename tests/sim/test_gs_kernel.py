@@ -39,7 +39,33 @@ def _grid_sheet():
     return cloth_lib.make_cloth(mesh, grasp_particles=[0, 6], grasp_point=np.asarray(mesh.vertices)[3])
 
 
-@pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet])
+def _larger_grid_sheet():
+    """16 x 12 particles: colours of 79 stretch, 46 shear and 27 bend rows, so some colours run
+    as whole chunks plus remainder pieces, or as several pieces and no whole chunk."""
+    mesh = cloth_lib.grid_mesh(0.4, 0.3, 16, 12, z=0.4)
+    return cloth_lib.make_cloth(mesh, grasp_particles=[0, 15], grasp_point=np.asarray(mesh.vertices)[7])
+
+
+def test_colours_pad_to_whole_lanes_and_split_into_power_of_two_pieces():
+    """The gown's colours (1,516 stretch, 818 shear, 704 bend rows at 1,024-row chunks and 128-row
+    lanes) pad to 1,536 / 896 / 768, not to 2,048 / 1,024 / 1,024; every padded size splits into
+    whole chunks and distinct power-of-two pieces that sum to it, none below the lane."""
+    assert [gs_kernel.padded_rows(s, 1024, 128) for s in (1516, 818, 704)] == [1536, 896, 768]
+    assert gs_kernel.color_pieces(1536, 1024) == (1, (512,))
+    assert gs_kernel.color_pieces(896, 1024) == (0, (512, 256, 128))
+    assert gs_kernel.padded_rows(5, 1024, 128) == 16 and gs_kernel.padded_rows(100, 1024, 128) == 128
+    assert gs_kernel.padded_rows(100, 32, 128) == 128  # a lane above the chunk is the chunk
+    for chunk, lane in ((16, 16), (64, 32), (1024, 128), (1024, 256)):
+        for s in range(1, 3000, 7):
+            sp = gs_kernel.padded_rows(s, chunk, lane)
+            q, pieces = gs_kernel.color_pieces(sp, chunk)
+            assert sp >= s and q * chunk + sum(pieces) == sp
+            assert len(set(pieces)) == len(pieces) and all(p < chunk for p in pieces)
+            if s > min(lane, chunk):
+                assert sp - s < lane and all(p >= min(lane, chunk) for p in pieces)
+
+
+@pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet, _larger_grid_sheet])
 def test_one_kernel_sweep_equals_the_xla_sweep(make):
     """A sweep from a random displaced state with nonzero multipliers: the kernel's dx and
     multipliers equal the XLA scatter sweep on the cloth's own (unpadded) colour blocks."""
@@ -54,21 +80,25 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
     want_dx, want_lams = xpbd._solve_gauss_seidel(model, x0, dx, xla_lams, 1.0 / H**2, blocks)
     moved = float(jnp.abs(want_dx - dx).max())
     assert moved > 1e-3  # the sweep does real work on this state
-    for chunk in (16, 1024):  # several chunks per colour; one power-of-two chunk
-        packed, colors = xpbd._kernel_blocks(blocks, chunk)
+    # Several chunks a colour; a chunk below the lane; colours of whole chunks plus remainder
+    # pieces, or of pieces alone; one power-of-two piece a colour.
+    for chunk, warps in ((16, 4), (32, 4), (64, 1), (128, 1), (1024, 4)):
+        lane = 32 * warps
+        packed, colors = xpbd._kernel_blocks(blocks, chunk, warps)
         lams = {}
         for name, _, n_lam in gs_kernel.KINDS:
             k, s = blocks[name].idx.shape[:2]
             lam = xla_lams[name].reshape(k, s, n_lam)
-            sp = gs_kernel.padded_rows(s, chunk)
+            sp = gs_kernel.padded_rows(s, chunk, lane)
             lam = jnp.pad(lam, [(0, 0), (0, sp - s), (0, 0)])
             lams[name] = lam.reshape(k * sp, n_lam).T
-        sweep = jax.jit(functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=1.0 / H**2, chunk=chunk))
+        sweep = jax.jit(functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=1.0 / H**2, chunk=chunk,
+                                           num_warps=warps))
         got_dx, got_lams = sweep(packed, x0=x0, dx=dx, lams=lams)
         np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), atol=2e-5 * moved)  # float32 rounding through ~20 colours
         for name, _, n_lam in gs_kernel.KINDS:
             k, s = blocks[name].idx.shape[:2]
-            sp = gs_kernel.padded_rows(s, chunk)
+            sp = gs_kernel.padded_rows(s, chunk, lane)
             got = np.asarray(got_lams[name]).T.reshape(k, sp, n_lam)
             np.testing.assert_allclose(got[:, :s].reshape(want_lams[name].shape),
                                        np.asarray(want_lams[name]), rtol=1e-5,

@@ -16,9 +16,13 @@ sweep. The sweep is forward only: ``xpbd`` wraps it in a ``jax.custom_vjp`` whos
 is the XLA sweep's, so rollouts through it stay differentiable.
 
 Layout (``Packed``, built once per frame by ``pack``): each kind's colour blocks (K colours of
-S rows) padded to S' rows (``padded_rows``: whole chunks, or the next power of two for a colour
-smaller than a chunk) and flattened colour-major to R = K S' rows, every
-field stored component-major as (n, R) so a chunk's loads are contiguous. Multipliers use the
+S rows) padded to S' rows and flattened colour-major to R = K S' rows, every field stored
+component-major as (n, R) so a chunk's loads are contiguous. A colour is projected as whole
+chunks and then its remainder as power-of-two pieces (Triton's blocks are powers of two), the
+remainder rounded up to whole ``lane`` rows (one row per thread of the program: 32 x warps) so
+that a piece never leaves a thread idle that a larger piece would use (``padded_rows``,
+``color_pieces``). Rounding a colour up to one power of two instead padded the gown's 35,992
+rows to 49,152 at 1,024-row chunks; to whole lanes of 128 it pads them to 38,272. Multipliers use the
 same (n, R) layout: (1, R) for stretch and shear, (3, R) for the bending hinges' vectors.
 """
 
@@ -53,23 +57,31 @@ class Packed(NamedTuple):
     mask: jax.Array
 
 
-def padded_rows(rows_per_color: int, chunk: int) -> int:
-    """Rows per colour after padding: whole chunks, or, for a colour of at most one chunk, the
-    next power of two (at least 16), which is then that kind's chunk (`kind_chunk`)."""
-    if rows_per_color > chunk:
-        return -(-rows_per_color // chunk) * chunk
-    return max(16, 1 << max(rows_per_color - 1, 0).bit_length())
+#: The smallest piece of a colour: 16 rows (a tiny colour pads to a power of two >= this).
+MIN_ROWS = 16
 
 
-def kind_chunk(padded: int, chunk: int) -> int:
-    """Rows projected at once for a kind padded to `padded` rows per colour (`padded_rows`)."""
-    return min(padded, chunk)
+def padded_rows(rows_per_color: int, chunk: int, lane: int) -> int:
+    """Rows per colour after padding (S -> S'): whole chunks of `chunk` rows, then the remainder
+    rounded up to whole `lane`s (a colour of at most one lane: to the next power of two, at
+    least `MIN_ROWS`). `chunk` and `lane` are powers of two; a lane above the chunk is the chunk."""
+    lane = min(lane, chunk)
+    if rows_per_color <= lane:
+        return max(MIN_ROWS, 1 << max(rows_per_color - 1, 0).bit_length())
+    return -(-rows_per_color // lane) * lane
 
 
-def pack(idx, w, rest, compliance, aux, mask, chunk: int) -> Packed:
+def color_pieces(padded: int, chunk: int) -> tuple[int, tuple[int, ...]]:
+    """How a colour of `padded` rows (`padded_rows`) is projected: (number of whole chunks,
+    the remainder's power-of-two pieces, largest first); the pieces sum to ``padded % chunk``."""
+    q, r = divmod(padded, chunk)
+    return q, tuple(1 << b for b in reversed(range(r.bit_length())) if r >> b & 1)
+
+
+def pack(idx, w, rest, compliance, aux, mask, chunk: int, lane: int) -> Packed:
     """Kernel layout of one kind's colour blocks: arrays of shape (K, S, ...) -> `Packed`."""
     k, s, arity = idx.shape
-    sp = padded_rows(s, chunk)
+    sp = padded_rows(s, chunk, lane)
     pad = sp - s
 
     def rows(a, fill=0):
@@ -134,13 +146,13 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
             idx_ref, w_ref, rest_ref, comp_ref, aux_ref, mask_ref = sets[name]
             lam_ref = lam_refs[name]
             padded = rest_ref.shape[0] // colors[name]
-            rows = kind_chunk(padded, chunk)
-            n_chunks = padded // rows
+            n_chunks, pieces = color_pieces(padded, chunk)
 
-            def chunk_step(j, carry, rows=rows, name=name, arity=arity, n_lam=n_lam, idx_ref=idx_ref,
-                           w_ref=w_ref, rest_ref=rest_ref, comp_ref=comp_ref, aux_ref=aux_ref,
-                           mask_ref=mask_ref, lam_ref=lam_ref):
-                sl = pl.ds(j * rows, rows)
+            def project(start, rows, name=name, arity=arity, n_lam=n_lam, idx_ref=idx_ref,
+                        w_ref=w_ref, rest_ref=rest_ref, comp_ref=comp_ref, aux_ref=aux_ref,
+                        mask_ref=mask_ref, lam_ref=lam_ref):
+                """Rows [start, start + rows) of one colour (`rows` static, a power of two)."""
+                sl = pl.ds(start, rows)
                 ids = [idx_ref[a, sl] for a in range(arity)]
                 ws = [w_ref[a, sl] for a in range(arity)]
                 m = mask_ref[sl] != 0
@@ -189,10 +201,18 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
                     add(ids[a], pts[a][1], corr[a], m)
                 for q in range(n_lam):
                     lam_ref[q, sl] = lams[q] + dlams[q]
-                return carry
 
-            def color_step(k, carry, n_chunks=n_chunks, chunk_step=chunk_step):
-                jax.lax.fori_loop(k * n_chunks, (k + 1) * n_chunks, chunk_step, 0)
+            def color_step(k, carry, padded=padded, n_chunks=n_chunks, pieces=pieces, project=project):
+                base = k * padded
+                if n_chunks:
+                    def chunk_step(j, c):
+                        project(base + j * chunk, chunk)
+                        return c
+                    jax.lax.fori_loop(0, n_chunks, chunk_step, 0)
+                offset = n_chunks * chunk
+                for rows in pieces:  # the remainder, largest piece first (static sizes)
+                    project(base + offset, rows)
+                    offset += rows
                 if barrier:
                     plt.debug_barrier()  # this colour's stores before the next colour's loads
                 return carry
@@ -211,7 +231,8 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       colors: kind -> number of colours K (static).
       x0: (P, 3) substep-start positions; dx: (P, 3) displacements so far.
       lams: kind -> (n, R) accumulated multipliers.
-      alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk).
+      alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk; each
+        colour's remainder pieces follow from its padded size, `color_pieces`).
       num_warps: warps of a scene's program on the GPU.
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 

@@ -127,6 +127,10 @@ class SolverConfig:
         over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
         arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
         instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
+      kernel_rows: rows the ``"kernel"`` sweep projects at once (a power of two); a colour runs
+        as whole chunks, then its remainder as power-of-two pieces of whole lanes.
+      kernel_warps: GPU warps of the ``"kernel"`` sweep's program per scene; a lane is one row
+        per thread (32 x warps rows), the unit a colour is padded to (``gs_kernel.padded_rows``).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -464,9 +468,10 @@ def _solve_gauss_seidel(model, x0, dx, lams, alpha_scale, blocks, color_unroll=1
     return dx, new_lams
 
 
-def _kernel_blocks(blocks: dict, chunk: int) -> tuple[dict, dict]:
-    """Colour blocks (kind -> _Rows) in the Pallas sweep's layout, and each kind's colour count."""
-    packed = {name: gs_kernel.pack(r.idx, r.w, r.rest, r.compliance, r.aux, r.mask, chunk)
+def _kernel_blocks(blocks: dict, chunk: int, warps: int) -> tuple[dict, dict]:
+    """Colour blocks (kind -> _Rows) in the Pallas sweep's layout (`chunk`-row chunks, colours
+    padded to whole lanes of 32 x `warps` rows), and each kind's colour count."""
+    packed = {name: gs_kernel.pack(r.idx, r.w, r.rest, r.compliance, r.aux, r.mask, chunk, 32 * warps)
               for name, r in blocks.items()}
     return packed, {name: r.idx.shape[0] for name, r in blocks.items()}
 
@@ -750,7 +755,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             if model.bending != "isometric":
                 raise ValueError(f"color_update='kernel' needs isometric bending, the cloth has "
                                  f"{model.bending!r}")
-            packed, colors = _kernel_blocks(blocks, config.kernel_rows)
+            packed, colors = _kernel_blocks(blocks, config.kernel_rows, config.kernel_warps)
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
                           for name, _, n_lam in gs_kernel.KINDS}
     with jax.named_scope("neighbor_list"):
