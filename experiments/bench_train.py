@@ -90,6 +90,31 @@ def profile_generation(trainer, carry, task, model):
     return state[0], out
 
 
+#: The named scopes a training step's op time is summed over (innermost wins): the buffer sample,
+#: the position noise, the models' graph / sampling stages and layers, the optimiser update.
+TRAIN_SCOPES = ("sample", "noise", "radius_graph", "compact_batch_edges", "encode", "process", "decode",
+                "farthest_point_sampling", "ball_query", "interpolate", "optimizer")
+
+
+def profile_training(trainer, carry, task, model):
+    """Trace two training calls (``train.train_steps_per_chunk`` steps each): the top ops and the
+    op time per named scope (``TRAIN_SCOPES``), per phase (forward / backward) and per op kind."""
+    import kernel_profile  # experiments/, beside this script
+    hlo = trainer.train_only.lower(carry).compile().as_text()
+    state = [carry]
+
+    def call():
+        state[0], out = trainer.train_only(state[0])
+        return out
+
+    out = kernel_profile.profile(call, hlo, TRAIN_SCOPES, repeats=2)
+    progress(task, model, "training op time (ms per call):\n  per scope:\n" + kernel_profile.format_view(out["scopes"], "scope")
+             + "\n  per phase:\n" + kernel_profile.format_view(out["phases"], "phase")
+             + "\n  per kind:\n" + kernel_profile.format_view(out["kinds"], "kind")
+             + "\n  top ops:\n" + kernel_profile.format_rows(out["top_ops"]))
+    return state[0], out
+
+
 def run_task(task, envs, args):
     """Rows of one task and batch: generation timed once (it does not depend on the model)."""
     rows, buffer, generation = [], None, None
@@ -128,6 +153,9 @@ def run_task(task, envs, args):
                         "train_compile_s": train_compile_s,
                         # sampled frames the last timed call's loss left out for a model overflow (batch edge budget)
                         "train_overflow_frames": int(np.sum(np.asarray(overflowed)))}
+            if args.profile_train:
+                carry, training["train_profile"] = profile_training(trainer, carry, task, model)
+                buffer = carry.buffer
         source = trainer.sources[0]
         rows.append({
             "task": task, "model": model, "preset": args.preset, "envs": envs,
@@ -156,6 +184,9 @@ def main(argv=None):
     parser.add_argument("--device-label", default=None)
     parser.add_argument("--profile", action="store_true",
                         help="trace two generation calls: op time per named scope and the top ops (gen_profile key)")
+    parser.add_argument("--profile-train", action="store_true",
+                        help="trace two training calls: op time per named scope, phase and op kind, and the top ops "
+                             "(train_profile key)")
     parser.add_argument("--override", action="append", default=[], help="a dotted config override (repeatable)")
     args = parser.parse_args(argv)
     rows = []

@@ -134,6 +134,16 @@ if has train_optimizer; then
     done
   done
 fi
+# The stream's training step profiled (command buffers off): op time per named scope (sample, noise, radius
+# graph, encode / process / decode, optimizer), per phase and op kind, and the top ops; TRAIN_TASKS, TRAIN_MODELS
+# and TRAIN_ARGS as train_optimizer (e.g. TRAIN_ARGS="--override train.flat_optimizer=true").
+if has train_profile; then
+  for task in ${TRAIN_TASKS:-dressing}; do
+    for model in ${TRAIN_MODELS:-gnn}; do
+      XLA_FLAGS=$NOCB step "train_profile_${task}_$model" ${TRAIN_LIMIT:-150} $PY experiments/bench_train.py --tasks $task --models $model --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel --profile-train ${TRAIN_ARGS:-}
+    done
+  done
+fi
 # XLA's command buffers (CUDA graphs) also around while loops and conditionals (XLA's default leaves them out: FUSION,
 # CUBLAS, CUBLASLT, CUSTOM_CALL, CUDNN, DYNAMIC_SLICE_FUSION), so a scan of substeps or of optimiser steps can run as
 # one graph: dressing generation (--models none) and the bathing GNS stream, default and +WHILE,+CONDITIONAL.

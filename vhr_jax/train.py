@@ -246,7 +246,8 @@ class Trainer:
         std = self.config.data.noise_m
         if std == 0:
             return obs
-        return jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
+        with jax.named_scope("noise"):
+            return jax.vmap(lambda k, o: noise_lib.add_position_noise(k, o, std))(keys, obs)
 
     def loss(self, params, frames: Frames, key) -> tuple[jax.Array, jax.Array]:
         """The masked training loss of a batch of frames (invalid frames and overflows excluded), and
@@ -314,11 +315,14 @@ class Trainer:
         def train_step(state: TrainState, _):
             key = jax.random.fold_in(state.key, state.step)
             sample_key, noise_key = jax.random.split(key)
-            batch, _ = stream_lib.sample(buffer, sample_key, batch_size)
+            # Named scopes (no effect on the program) let a profile sum op time per part.
+            with jax.named_scope("sample"):
+                batch, _ = stream_lib.sample(buffer, sample_key, batch_size)
             batch = jax.lax.with_sharding_constraint(batch, distributed.split_leading(self.mesh))
             (loss, overflowed), grads = jax.value_and_grad(self.loss, has_aux=True)(state.params, batch, noise_key)
-            updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
-            params = optax.apply_updates(state.params, updates)
+            with jax.named_scope("optimizer"):
+                updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+                params = optax.apply_updates(state.params, updates)
             finite = jnp.isfinite(loss) & opt_state.last_finite
             return state.replace(step=state.step + 1, params=params, opt_state=opt_state), (loss, finite, overflowed)
 
