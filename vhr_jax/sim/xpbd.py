@@ -63,7 +63,7 @@ from vhr_jax import safe
 from vhr_jax.packing import pack_slots
 from vhr_jax.safe import EXACT
 from vhr_jax.sim import colliders as colliders_lib
-from vhr_jax.sim import gs_kernel
+from vhr_jax.sim import gs_kernel, pair_kernel
 from vhr_jax.sim import neighbors as neighbors_lib
 from vhr_jax.sim.cloth import ClothModel, ConstraintSet, dihedral_angle
 
@@ -123,7 +123,8 @@ class SolverConfig:
         rows through a per-frame (colours, P) table of which row slot touches it (rows of one
         colour share no particle), a dense read-add-write of dx with no scatter; under ``vmap``
         on a GPU a scatter becomes atomics with per-scene index arrays. ``"kernel"``: the
-        sweep as one Pallas program per scene (``gs_kernel``). ``"coalesced"``: under ``vmap``
+        sweep as one Pallas program per scene (``gs_kernel``), and self-collision over a pair
+        list as another that reads only the frame's pairs, not every slot (``pair_kernel``). ``"coalesced"``: under ``vmap``
         over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
         arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
         instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
@@ -720,6 +721,21 @@ def _solve_self_collision_pairs(x0, dx, w, pi, pj, distance, mu_s, mu_k):
     return dx + summed[:, :3], summed[:, 3:]
 
 
+def _solve_self_collision_kernel(x0, dx, w, pi, pj, count, distance, mu_s, mu_k, config: SolverConfig):
+    """``_solve_self_collision_pairs`` as one Pallas program per scene over the list's first
+    `count` pairs only (``pair_kernel``), differentiable: its backward pass is the XLA form's."""
+
+    def reference(x0, dx, w, pi, pj, count):
+        new_dx, shift = _solve_self_collision_pairs(x0, dx, w, pi, pj, distance, mu_s, mu_k)
+        return new_dx - dx, shift
+
+    def kernel(x0, dx, w, pi, pj, count):
+        return pair_kernel.solve(x0, dx, w, pi, pj, count, distance, mu_s, mu_k, num_warps=config.kernel_warps)
+
+    vel, shift = _with_backward_of(reference, kernel)(x0, dx, w, pi, pj, count)
+    return dx + vel, shift
+
+
 def _contact_geometry(colliders, x0, dx):
     """Closest geom of each particle at x0 + dx, phi corrected for the rounding of x0 + dx."""
     p = x0 + dx
@@ -762,7 +778,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         nl = self_collision_neighbors(model, config, state.x) if config.self_collision else None
         pairs, pair_overflow = None, jnp.zeros((), bool)
         if nl is not None and config.pair_capacity is not None:
-            pi, pj, _, pair_overflow = pair_list(nl, config.pair_capacity)
+            pi, pj, pair_count, pair_overflow = pair_list(nl, config.pair_capacity)
             pairs = (pi, pj)
     overflow = jnp.zeros((), bool) if nl is None else nl.overflow | pair_overflow
     grasp = model.grasp
@@ -806,6 +822,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                           config.self_collision_friction * config.kinetic_friction_ratio)
                     if pairs is None:
                         dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance, *mu)
+                    elif config.color_update == "kernel":
+                        dx, shift = _solve_self_collision_kernel(x, dx, w, *pairs, pair_count,
+                                                                 config.self_collision_distance, *mu, config)
                     else:
                         dx, shift = _solve_self_collision_pairs(x, dx, w, *pairs, config.self_collision_distance, *mu)
                     x = x + shift
