@@ -28,7 +28,7 @@ has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --siz
 # The Pallas kernels' equality tests run on the GPU too (compiled by Triton there, against XLA on the
 # same GPU; pytest travels as a wheel in .whl). One process: `-o addopts=` drops pyproject's
 # pytest-xdist options (parallel workers would each take the GPU's memory), so xdist need not travel.
-has gpu_tests && step gpu_tests 150 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py -k "${GPU_TESTS_K:-kernel or fps}"
+has gpu_tests && step gpu_tests ${GPU_TESTS_LIMIT:-150} $PY -m pytest -q -o addopts= -p no:cacheprovider ${GPU_TESTS_FILES:-tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py} -k "${GPU_TESTS_K:-kernel or fps}"
 # The fused GNS edge update (models/edge_kernel.py) compiled by Triton against its references.
 has gpu_tests_edge && step gpu_tests_edge ${GPU_TESTS_EDGE_LIMIT:-90} $PY -m pytest -q -o addopts= -p no:cacheprovider tests/models/test_edge_kernel.py
 has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_coalesced.py
