@@ -124,8 +124,8 @@ class SolverConfig:
         colour share no particle), a dense read-add-write of dx with no scatter; under ``vmap``
         on a GPU a scatter becomes atomics with per-scene index arrays. ``"kernel"``: the
         sweep as one Pallas program per scene (``gs_kernel``), and self-collision over a pair
-        list as another that reads only the frame's pairs, not every slot (``pair_kernel``). ``"coalesced"``: under ``vmap``
-        over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
+        list as another that reads only the frame's pairs, not every slot (``pair_kernel``).
+        ``"coalesced"``: under ``vmap`` over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
         arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
         instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
       kernel_rows: rows the ``"kernel"`` sweep projects at once (a power of two); a colour runs
