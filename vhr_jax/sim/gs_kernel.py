@@ -109,7 +109,8 @@ def unpack_rows(packed: Packed, colors: int):
             blk(packed.aux.T), blk(packed.mask) != 0)
 
 
-def _norm3(x, y, z):
+def norm3(x, y, z):
+    """|(x, y, z)| of component arrays, 0 (not NaN, finite gradient) below ``safe.TINY_SQ``."""
     sq = x * x + y * y + z * z
     nz = sq > safe.TINY_SQ
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
@@ -161,7 +162,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
                 lams = [lam_ref[c, sl] for c in range(n_lam)]
                 if name == "stretch":
                     d = rel(pts[0], pts[1])
-                    length = _norm3(*d)
+                    length = norm3(*d)
                     n = [safe.safe_div(dc, length) for dc in d]
                     dlam = safe.safe_div(-(length - rest_ref[sl]) - at * lams[0], ws[0] + ws[1] + at)
                     dlam = jnp.where(m, dlam, 0.0)
@@ -173,7 +174,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
                     e1, e2 = rel(pts[0], pts[1]), rel(pts[0], pts[2])
                     f1 = [e1[c] * a00 + e2[c] * a10 for c in range(3)]
                     f2 = [e1[c] * a01 + e2[c] * a11 for c in range(3)]
-                    n1, n2 = _norm3(*f1), _norm3(*f2)
+                    n1, n2 = norm3(*f1), norm3(*f2)
                     inv12 = safe.safe_div(1.0, n1 * n2)
                     cos = (f1[0] * f2[0] + f1[1] * f2[1] + f1[2] * f2[2]) * inv12
                     s1, s2 = safe.safe_div(cos, n1 * n1), safe.safe_div(cos, n2 * n2)

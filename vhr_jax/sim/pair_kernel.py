@@ -23,15 +23,10 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 from vhr_jax import safe
+from vhr_jax.sim.gs_kernel import norm3
 
 #: Pairs a program handles at once (a power of two).
 CHUNK = 512
-
-
-def _norm3(v):
-    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    nz = sq > safe.TINY_SQ
-    return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0), nz, sq
 
 
 def _kernel(chunk: int, distance: float, mu_s: float, mu_k: float, interpret: bool):
@@ -57,11 +52,11 @@ def _kernel(chunk: int, distance: float, mu_s: float, mu_k: float, interpret: bo
             rel = [dx_ref[a, c] - dx_ref[b, c] for c in range(3)]
             d0 = [x0_ref[a, c] - x0_ref[b, c] for c in range(3)]
             d = [d0[c] + rel[c] for c in range(3)]
-            dn, d_nz, d_sq = _norm3(d)
-            c_end = dn - distance
-            c_start = _norm3(d0)[0] - distance
+            length = norm3(*d)
+            c_end = length - distance
+            c_start = norm3(*d0) - distance
             active = valid & (c_end < 0)
-            return a, b, rel, d, d_nz, d_sq, c_end, c_start, active
+            return a, b, rel, d, length, c_end, c_start, active
 
         def count_pass(t, carry):
             a, b, *_, active = geometry(t)
@@ -71,7 +66,7 @@ def _kernel(chunk: int, distance: float, mu_s: float, mu_k: float, interpret: bo
             return carry
 
         def solve_pass(t, carry):
-            a, b, rel, d, d_nz, d_sq, c_end, c_start, active = geometry(t)
+            a, b, rel, d, length, c_end, c_start, active = geometry(t)
             scale = 1.0 / jnp.maximum(jnp.maximum(n_ref[0, a], n_ref[0, b]), 1.0)
             wa, wb = w_ref[a], w_ref[b]
             share_a = jnp.where(active, safe.safe_div(wa, wa + wb) * scale, 0.0)
@@ -79,11 +74,10 @@ def _kernel(chunk: int, distance: float, mu_s: float, mu_k: float, interpret: bo
             # The pair response (xpbd._pair_response), component by component.
             push = jnp.where(active, -c_end, 0.0)
             stale = jnp.minimum(jnp.maximum(-c_start, 0.0), push)
-            inv = 1.0 / jnp.sqrt(jnp.where(d_nz, d_sq, 1.0))
-            n = [jnp.where(d_nz, d[c] * inv, 0.0) for c in range(3)]
+            n = [safe.safe_div(d[c], length) for c in range(3)]  # safe_normalize: 0 at |d| ~ 0
             along = rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2]
             slip = [rel[c] - along * n[c] for c in range(3)]
-            slip_len = _norm3(slip)[0]
+            slip_len = norm3(*slip)
             cancel = jnp.where(slip_len < mu_s * push, slip_len, jnp.minimum(mu_k * push, slip_len))
             ratio = safe.safe_div(cancel, slip_len)
             both = [(push - stale) * n[c] - ratio * slip[c] for c in range(3)] + [stale * n[c] for c in range(3)]
