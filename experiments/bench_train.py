@@ -71,48 +71,40 @@ GEN_SCOPES = ("predict", "cloth_constraints", "self_collision", "neighbor_list",
               "object_cloud", "cast_geoms")
 
 
-def profile_generation(trainer, carry, task, model):
-    """Trace two generation calls: the top ops and the op time per named scope (``GEN_SCOPES``,
-    plus ``reset_*`` / ``simulate_observe_*``); the carry goes on (the call donates it)."""
-    import kernel_profile  # experiments/, beside this script
-    hlo = trainer.generate.lower(carry).compile().as_text()
-    state = [carry]
-
-    def call():
-        state[0], info = trainer.generate(state[0])
-        return info
-
-    groups = GEN_SCOPES + tuple(f"{p}_{s.task.name.lower()}" for s in trainer.sources for p in ("reset", "simulate_observe"))
-    out = kernel_profile.profile(call, hlo, groups, repeats=2)
-    lines = "\n".join(f"    {r['share']:6.1%} {r['ms_per_call']:9.3f} ms  {r['scope']}" for r in out["scopes"])
-    progress(task, model, "generation op time per scope (ms per call):\n" + lines + "\n  top ops:\n"
-             + kernel_profile.format_rows(out["top_ops"]))
-    return state[0], out
-
-
 #: The named scopes a training step's op time is summed over (innermost wins): the buffer sample,
 #: the position noise, the models' graph / sampling stages and layers, the optimiser update.
 TRAIN_SCOPES = ("sample", "noise", "radius_graph", "compact_batch_edges", "encode", "process", "decode",
                 "farthest_point_sampling", "ball_query", "interpolate", "optimizer")
 
 
-def profile_training(trainer, carry, task, model):
-    """Trace two training calls (``train.train_steps_per_chunk`` steps each): the top ops and the
-    op time per named scope (``TRAIN_SCOPES``), per phase (forward / backward) and per op kind."""
+def profile_call(fn, carry, groups, task, model, what):
+    """Trace two calls of the jitted `fn` (carry -> (carry, out); it donates the carry, which goes on):
+    the top ops and the op time per named scope of `groups`, per phase (forward / backward) and per op kind."""
     import kernel_profile  # experiments/, beside this script
-    hlo = trainer.train_only.lower(carry).compile().as_text()
+    hlo = fn.lower(carry).compile().as_text()
     state = [carry]
 
     def call():
-        state[0], out = trainer.train_only(state[0])
+        state[0], out = fn(state[0])
         return out
 
-    out = kernel_profile.profile(call, hlo, TRAIN_SCOPES, repeats=2)
-    progress(task, model, "training op time (ms per call):\n  per scope:\n" + kernel_profile.format_view(out["scopes"], "scope")
+    out = kernel_profile.profile(call, hlo, groups, repeats=2)
+    progress(task, model, f"{what} op time (ms per call):\n  per scope:\n" + kernel_profile.format_view(out["scopes"], "scope")
              + "\n  per phase:\n" + kernel_profile.format_view(out["phases"], "phase")
              + "\n  per kind:\n" + kernel_profile.format_view(out["kinds"], "kind")
              + "\n  top ops:\n" + kernel_profile.format_rows(out["top_ops"]))
     return state[0], out
+
+
+def profile_generation(trainer, carry, task, model):
+    """Two generation calls profiled (``GEN_SCOPES``, plus ``reset_*`` / ``simulate_observe_*``)."""
+    groups = GEN_SCOPES + tuple(f"{p}_{s.task.name.lower()}" for s in trainer.sources for p in ("reset", "simulate_observe"))
+    return profile_call(trainer.generate, carry, groups, task, model, "generation")
+
+
+def profile_training(trainer, carry, task, model):
+    """Two training calls (``train.train_steps_per_chunk`` steps each) profiled (``TRAIN_SCOPES``)."""
+    return profile_call(trainer.train_only, carry, TRAIN_SCOPES, task, model, "training")
 
 
 def run_task(task, envs, args):
