@@ -132,10 +132,11 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
     return model, colliders, jnp.asarray(x0, jnp.float32)
 
 
-def throughput_row(n, batch, method, args, info, update="scatter"):
+def throughput_row(n, batch, method, args, info, update="scatter", layout="components"):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
                                color_unroll=args.color_unroll, color_update=update,
-                               kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps)
+                               kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps,
+                               kernel_layout=layout)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
     frames = args.frames
@@ -179,7 +180,7 @@ def throughput_row(n, batch, method, args, info, update="scatter"):
         "kind": "throughput", "size": n, "particles": p, "batch": batch, "method": method,
         "frames": frames, "substeps": config.substeps, "iterations": config.iterations, "color_unroll": config.color_unroll,
         "color_update": config.color_update, "kernel_rows": config.kernel_rows,
-        "kernel_warps": config.kernel_warps, "model_per_scene": bool(args.model_per_scene),
+        "kernel_warps": config.kernel_warps, "kernel_layout": config.kernel_layout, "model_per_scene": bool(args.model_per_scene),
         "compile_s": round(compile_s, 3), "first_call_s": round(first_s, 4),
         "steady_s": round(steady, 5), "steady_s_all": [round(t, 5) for t in times],
         "particle_substeps_per_s": round(batch * p * substeps_total / steady, 1),
@@ -215,18 +216,20 @@ def run_throughput(args, info):
     log(header)
     for n in args.sizes:
         for batch in args.batches:
-            for method, update in itertools.product(args.methods, args.color_update):
+            for method, update, layout in itertools.product(args.methods, args.color_update, args.kernel_layout):
                 if method == "jacobi" and update != args.color_update[0]:
                     continue  # the colour update is a Gauss-Seidel setting
+                if layout != args.kernel_layout[0] and (method == "jacobi" or update != "kernel"):
+                    continue  # the layout is a setting of the kernel sweep
                 if budget and n * n * batch > budget:
                     skipped.append({"size": n, "batch": batch, "method": method,
                                     "particles_x_batch": n * n * batch})
                     continue
-                row = throughput_row(n, batch, method, args, info, update)
+                row = throughput_row(n, batch, method, args, info, update, layout)
                 rows.append(row)
                 emit(row)
                 frac = row.get("floor_fraction")
-                label = method if method == "jacobi" else f"gs/{update}"
+                label = method if method == "jacobi" else f"gs/{update}" + (f"/{layout}" if update == "kernel" else "")
                 log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>12} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
@@ -369,6 +372,9 @@ def main(argv=None):
                     help="how a colour's corrections reach the particles (SolverConfig.color_update: scatter, "
                          "gather, kernel (the whole sweep as one Pallas kernel), coalesced (particle-major "
                          "under vmap)); a comma list times each in the same process")
+    ap.add_argument("--kernel-layout", type=_strs, default=["components"],
+                    help="'kernel' sweep particle layouts, comma-separated: components, vec4 "
+                         "(SolverConfig.kernel_layout)")
     ap.add_argument("--kernel-rows", type=int, default=1024,
                     help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
     ap.add_argument("--kernel-warps", type=int, default=4,

@@ -220,6 +220,8 @@ if has kernel_chunks; then
     XLA_FLAGS=$NOCB step "kernel_${rw%:*}_${rw#*:}" 60 $PY experiments/bench_sim.py --sizes 68 --batches 256 --methods gauss_seidel --color-update kernel --kernel-rows ${rw%:*} --kernel-warps ${rw#*:} --frames 2 --max-particles 0 --profile
   done
 fi
+# The sweep kernel's particle layouts (three 4-byte words or one 16-byte row a particle) on the same sheet, one process.
+has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-90} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout components,vec4,components,vec4 --frames 2 --max-particles 0
 # The GNS batched at 32 (and 16) in bfloat16 and float32, autotuner on: per-frame inference.
 has gns_b32 && VHR_JAX_GPU_AUTOTUNE=1 step gns_b32 ${GNS_B32_LIMIT:-150} $PY experiments/bench_models.py --models gns --gns-dtype bfloat16,float32 --sizes dressing --batches 32,16 --modes infer_model,infer
 has gen_substeps && step gen_substeps ${GEN_LIMIT:-90} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}

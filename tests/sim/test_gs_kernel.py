@@ -81,8 +81,10 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
     moved = float(jnp.abs(want_dx - dx).max())
     assert moved > 1e-3  # the sweep does real work on this state
     # Several chunks a colour; a chunk below the lane; colours of whole chunks plus remainder
-    # pieces, or of pieces alone; one power-of-two piece a colour.
-    for chunk, warps in ((16, 4), (32, 4), (64, 1), (128, 1), (1024, 4)):
+    # pieces, or of pieces alone; one power-of-two piece a colour; both particle layouts.
+    settings = [(16, 4, "components"), (32, 4, "components"), (64, 1, "components"), (128, 1, "components"),
+                (1024, 4, "components"), (16, 4, "vec4"), (64, 1, "vec4"), (1024, 4, "vec4")]
+    for chunk, warps, layout in settings:
         lane = 32 * warps
         packed, colors = xpbd._kernel_blocks(blocks, chunk, warps)
         lams = {}
@@ -93,7 +95,7 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
             lam = jnp.pad(lam, [(0, 0), (0, sp - s), (0, 0)])
             lams[name] = lam.reshape(k * sp, n_lam).T
         sweep = jax.jit(functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=1.0 / H**2, chunk=chunk,
-                                           num_warps=warps))
+                                           num_warps=warps, layout=layout))
         got_dx, got_lams = sweep(packed, x0=x0, dx=dx, lams=lams)
         np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), atol=2e-5 * moved)  # float32 rounding through ~20 colours
         for name, _, n_lam in gs_kernel.KINDS:
@@ -130,6 +132,7 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
     model, colliders, path = _grasped_drape()
     frames = 10
     configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "kernel")}
+    vec4 = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32, kernel_layout="vec4")
 
     def scatter_frames(state, targets):
         def body(s, target):
@@ -139,16 +142,16 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
 
     state = xpbd.init_state(model, path[0])
     starts, ends, contacts = jax.jit(scatter_frames)(state, path[:frames])
-    kernel_frame = jax.jit(jax.vmap(lambda s, t: xpbd.step(model, colliders, s, t, config=configs["kernel"])))
-    k_ends, k_contacts = kernel_frame(starts, path[:frames])
-    x0, x1 = np.asarray(ends.x), np.asarray(k_ends.x)
     step = np.abs(np.asarray(ends.x) - np.asarray(starts.x)).max()
     assert step > 1e-3
-    np.testing.assert_allclose(x1, x0, atol=ONE_FRAME_ATOL_M)
-    np.testing.assert_allclose(np.asarray(k_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / configs["kernel"].frame_dt)
-    f0, f1 = np.asarray(contacts.force), np.asarray(k_contacts.force)
+    f0 = np.asarray(contacts.force)
     assert f0[-1].sum() > 0.01
-    np.testing.assert_allclose(f1.sum(-1), f0.sum(-1), rtol=1e-3)
+    for config in (configs["kernel"], vec4):
+        kernel_frame = jax.jit(jax.vmap(lambda s, t, config=config: xpbd.step(model, colliders, s, t, config=config)))
+        k_ends, k_contacts = kernel_frame(starts, path[:frames])
+        np.testing.assert_allclose(np.asarray(k_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
+        np.testing.assert_allclose(np.asarray(k_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / config.frame_dt)
+        np.testing.assert_allclose(np.asarray(k_contacts.force).sum(-1), f0.sum(-1), rtol=1e-3)
     # Free rollouts, the first three frames.
     free = {u: val.run(model, colliders, path[0], 3, c, path=path[:3])[1] for u, c in configs.items()}
     np.testing.assert_allclose(np.asarray(free["kernel"].x), np.asarray(free["scatter"].x), atol=1e-7)
@@ -196,13 +199,14 @@ def test_kernel_lowers_to_one_triton_call_per_substep_with_scenes_as_grid(monkey
     and under vmap over B scenes its grid is B programs."""
     monkeypatch.setattr(gs_kernel.jax, "default_backend", lambda: "gpu")
     model, colliders, path = _grasped_drape()
-    config = xpbd.SolverConfig(substeps=4, color_update="kernel", kernel_rows=64)
     state = xpbd.init_state(model, path[0])
     states = jax.tree.map(lambda a: jnp.stack([a] * 5), state)
-    fn = jax.vmap(lambda s, p: xpbd.rollout(model, colliders, s, p, config=config))
-    text = jax.jit(fn).trace(states, jnp.zeros((5, 2, 3))).lower(lowering_platforms=("cuda",)).as_text()
-    assert text.count("xla.gpu.triton") == 1  # one call inside the substep loop
-    assert "grid_x = 5 : i32, grid_y = 1 : i32, grid_z = 1" in text
+    for layout in gs_kernel.LAYOUTS:
+        config = xpbd.SolverConfig(substeps=4, color_update="kernel", kernel_rows=64, kernel_layout=layout)
+        fn = jax.vmap(lambda s, p, config=config: xpbd.rollout(model, colliders, s, p, config=config))
+        text = jax.jit(fn).trace(states, jnp.zeros((5, 2, 3))).lower(lowering_platforms=("cuda",)).as_text()
+        assert text.count("xla.gpu.triton") == 1  # one call inside the substep loop
+        assert "grid_x = 5 : i32, grid_y = 1 : i32, grid_z = 1" in text
 
 
 def test_kernel_needs_isometric_bending_and_valid_chunks():
@@ -213,5 +217,7 @@ def test_kernel_needs_isometric_bending_and_valid_chunks():
         xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="kernel"))
     with pytest.raises(ValueError, match="kernel_rows"):
         xpbd.SolverConfig(color_update="kernel", kernel_rows=100)
+    with pytest.raises(ValueError, match="kernel_layout"):
+        xpbd.SolverConfig(color_update="kernel", kernel_layout="vec3")
     with pytest.raises(ValueError, match="kernel_warps"):
         xpbd.SolverConfig(color_update="kernel", kernel_warps=3)

@@ -24,6 +24,11 @@ that a piece never leaves a thread idle that a larger piece would use (``padded_
 ``color_pieces``). Rounding a colour up to one power of two instead padded the gown's 35,992
 rows to 49,152 at 1,024-row chunks; to whole lanes of 128 it pads them to 38,272. Multipliers use the
 same (n, R) layout: (1, R) for stretch and shear, (3, R) for the bending hinges' vectors.
+
+A particle's x0 and dx are read and written either as three scattered 4-byte words of the (P, 3)
+arrays (``layout="components"``) or as one aligned 16-byte row of (P, 4) copies with a zero fourth
+lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4); the
+projection is written once over a small vector algebra (``LAYOUTS``) and the same for both.
 """
 
 from __future__ import annotations
@@ -111,13 +116,83 @@ def unpack_rows(packed: Packed, colors: int):
 
 def norm3(x, y, z):
     """|(x, y, z)| of component arrays, 0 (not NaN, finite gradient) below ``safe.TINY_SQ``."""
-    sq = x * x + y * y + z * z
+    return _root(x * x + y * y + z * z)
+
+
+def _root(sq):
     nz = sq > safe.TINY_SQ
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
 
 
-def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
-    """The kernel body for `colors` = {kind: K}; refs are ordered as in `sweep`."""
+class _Components:
+    """Vector algebra of the ``"components"`` layout: positions (P, 3); a vector of a chunk's
+    rows is a list of three (rows,) arrays, a particle read or written as three 4-byte words."""
+
+    width = 3
+
+    @staticmethod
+    def load(ref, i):
+        return [ref[i, c] for c in range(3)]
+
+    @staticmethod
+    def store(ref, i, v, m):
+        for c in range(3):
+            plt.store(ref.at[i, c], v[c], mask=m)
+
+    add = staticmethod(lambda u, v: [a + b for a, b in zip(u, v)])
+    sub = staticmethod(lambda u, v: [a - b for a, b in zip(u, v)])
+    neg = staticmethod(lambda v: [-a for a in v])
+    scale = staticmethod(lambda v, s: [a * s for a in v])
+    div = staticmethod(lambda v, s: [safe.safe_div(a, s) for a in v])
+    dot = staticmethod(lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2])
+    norm = staticmethod(lambda v: norm3(*v))
+    component = staticmethod(lambda v, q: v[q])
+    of_components = staticmethod(list)
+
+
+class _Vec4:
+    """Vector algebra of the ``"vec4"`` layout: positions (P, 4), the fourth lane zero; a vector
+    of a chunk's rows is one (rows, 4) array, a particle read or written as one 16-byte row
+    (one aligned vector load or store a particle instead of three scattered words)."""
+
+    width = 4
+
+    @staticmethod
+    def load(ref, i):
+        return ref[i[:, None], jnp.arange(4)[None, :]]  # both indices arrays (interpret mode)
+
+    @staticmethod
+    def store(ref, i, v, m):
+        plt.store(ref.at[i[:, None], jnp.arange(4)[None, :]], v, mask=jnp.broadcast_to(m[:, None], v.shape))
+
+    add = staticmethod(lambda u, v: u + v)
+    sub = staticmethod(lambda u, v: u - v)
+    neg = staticmethod(lambda v: -v)
+    scale = staticmethod(lambda v, s: v * s[:, None])
+    div = staticmethod(lambda v, s: safe.safe_div(v, s[:, None]))
+    dot = staticmethod(lambda u, v: jnp.sum(u * v, axis=1))
+    norm = staticmethod(lambda v: _root(jnp.sum(v * v, axis=1)))
+
+    @staticmethod
+    def component(v, q):
+        return jnp.sum(jnp.where(jnp.arange(4)[None, :] == q, v, 0.0), axis=1)
+
+    @staticmethod
+    def of_components(cs):
+        lanes = jnp.arange(4)[None, :]
+        out = jnp.where(lanes == 0, cs[0][:, None], 0.0)
+        for q in range(1, len(cs)):
+            out = jnp.where(lanes == q, cs[q][:, None], out)
+        return out
+
+
+#: Particle layouts of the kernel (``sweep``'s ``gather``).
+LAYOUTS = {"components": _Components, "vec4": _Vec4}
+
+
+def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Components):
+    """The kernel body for `colors` = {kind: K} with vector algebra `V` (a ``LAYOUTS`` entry);
+    refs are ordered as in `sweep`."""
 
     def kernel(*refs):
         n_in = 6 * len(KINDS) + 2 + len(KINDS)
@@ -128,20 +203,18 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
 
         def gather(i):
             """Positions x0 + dx of particles i, relative coordinates come from differences."""
-            return ([x0_ref[i, c] for c in range(3)], [dx_ref[i, c] for c in range(3)])
+            return V.load(x0_ref, i), V.load(dx_ref, i)
 
         def rel(a, b):
-            """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a), per component."""
-            return [(b[0][c] - a[0][c]) + (b[1][c] - a[1][c]) for c in range(3)]
+            """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a)."""
+            return V.add(V.sub(b[0], a[0]), V.sub(b[1], a[1]))
 
         n_particles = x0_ref.shape[0]
 
         def add(i, d, corr, m):
             # Padding rows point at particle 0: masked, and also sent out of bounds, where the
             # interpret mode's scatter (which writes masked lanes' old values) drops them.
-            i = jnp.where(m, i, n_particles)
-            for c in range(3):
-                plt.store(dx_ref.at[i, c], d[c] + corr[c], mask=m)
+            V.store(dx_ref, jnp.where(m, i, n_particles), V.add(d, corr), m)
 
         for name, arity, n_lam in KINDS:
             idx_ref, w_ref, rest_ref, comp_ref, aux_ref, mask_ref = sets[name]
@@ -162,42 +235,43 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
                 lams = [lam_ref[c, sl] for c in range(n_lam)]
                 if name == "stretch":
                     d = rel(pts[0], pts[1])
-                    length = norm3(*d)
-                    n = [safe.safe_div(dc, length) for dc in d]
+                    length = V.norm(d)
+                    n = V.div(d, length)
                     dlam = safe.safe_div(-(length - rest_ref[sl]) - at * lams[0], ws[0] + ws[1] + at)
                     dlam = jnp.where(m, dlam, 0.0)
-                    grads = [[-nc for nc in n], n]
+                    grads = [V.neg(n), n]
                     dlams = [dlam]
-                    corr = [[ws[a] * g * dlam for g in grads[a]] for a in range(2)]
+                    corr = [V.scale(V.scale(grads[a], ws[a]), dlam) for a in range(2)]
                 elif name == "shear":
                     a00, a01, a10, a11 = (aux_ref[q, sl] for q in range(4))
                     e1, e2 = rel(pts[0], pts[1]), rel(pts[0], pts[2])
-                    f1 = [e1[c] * a00 + e2[c] * a10 for c in range(3)]
-                    f2 = [e1[c] * a01 + e2[c] * a11 for c in range(3)]
-                    n1, n2 = norm3(*f1), norm3(*f2)
+                    f1 = V.add(V.scale(e1, a00), V.scale(e2, a10))
+                    f2 = V.add(V.scale(e1, a01), V.scale(e2, a11))
+                    n1, n2 = V.norm(f1), V.norm(f2)
                     inv12 = safe.safe_div(1.0, n1 * n2)
-                    cos = (f1[0] * f2[0] + f1[1] * f2[1] + f1[2] * f2[2]) * inv12
+                    cos = V.dot(f1, f2) * inv12
                     s1, s2 = safe.safe_div(cos, n1 * n1), safe.safe_div(cos, n2 * n2)
-                    g1 = [f2[c] * inv12 - f1[c] * s1 for c in range(3)]
-                    g2 = [f1[c] * inv12 - f2[c] * s2 for c in range(3)]
-                    ge1 = [a00 * g1[c] + a01 * g2[c] for c in range(3)]
-                    ge2 = [a10 * g1[c] + a11 * g2[c] for c in range(3)]
-                    grads = [[-(ge1[c] + ge2[c]) for c in range(3)], ge1, ge2]
-                    sq = [g[0] * g[0] + g[1] * g[1] + g[2] * g[2] for g in grads]
+                    g1 = V.sub(V.scale(f2, inv12), V.scale(f1, s1))
+                    g2 = V.sub(V.scale(f1, inv12), V.scale(f2, s2))
+                    ge1 = V.add(V.scale(g1, a00), V.scale(g2, a01))
+                    ge2 = V.add(V.scale(g1, a10), V.scale(g2, a11))
+                    grads = [V.neg(V.add(ge1, ge2)), ge1, ge2]
+                    sq = [V.dot(g, g) for g in grads]
                     denom = ws[0] * sq[0] + ws[1] * sq[1] + ws[2] * sq[2] + at
                     dlam = safe.safe_div(-(cos - rest_ref[sl]) - at * lams[0], denom)
                     dlam = jnp.where(m, dlam, 0.0)
                     dlams = [dlam]
-                    corr = [[ws[a] * g * dlam for g in grads[a]] for a in range(3)]
+                    corr = [V.scale(V.scale(grads[a], ws[a]), dlam) for a in range(3)]
                 else:  # isometric bend: c = sum_a K_a x_a, a vector constraint
                     kw = [aux_ref[a, sl] for a in range(4)]
                     xs = [rel(pts[0], pts[a]) for a in range(1, 4)]
-                    c = [kw[1] * xs[0][q] + kw[2] * xs[1][q] + kw[3] * xs[2][q] for q in range(3)]
+                    c = V.add(V.add(V.scale(xs[0], kw[1]), V.scale(xs[1], kw[2])), V.scale(xs[2], kw[3]))
                     denom = (ws[0] * kw[0] * kw[0] + ws[1] * kw[1] * kw[1] + ws[2] * kw[2] * kw[2]
                              + ws[3] * kw[3] * kw[3] + at)
-                    dlams = [jnp.where(m, safe.safe_div(-c[q] - at * lams[q], denom), 0.0)
+                    dlams = [jnp.where(m, safe.safe_div(-V.component(c, q) - at * lams[q], denom), 0.0)
                              for q in range(3)]
-                    corr = [[ws[a] * kw[a] * dlams[q] for q in range(3)] for a in range(4)]
+                    dlam_v = V.of_components(dlams)
+                    corr = [V.scale(dlam_v, ws[a] * kw[a]) for a in range(4)]
                 for a in range(arity):
                     add(ids[a], pts[a][1], corr[a], m)
                 for q in range(n_lam):
@@ -224,7 +298,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool):
 
 
 def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *, chunk: int,
-          num_warps: int = 4, interpret: bool | None = None):
+          num_warps: int = 4, layout: str = "components", interpret: bool | None = None):
     """One Gauss-Seidel sweep over every colour of stretch, shear and bend (in that order).
 
     Args:
@@ -235,14 +309,23 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk; each
         colour's remainder pieces follow from its padded size, `color_pieces`).
       num_warps: warps of a scene's program on the GPU.
+      layout: how the kernel reads and writes a particle (``LAYOUTS``): ``"components"``, three
+        scattered 4-byte words of the (P, 3) arrays; ``"vec4"``, one 16-byte row of (P, 4)
+        copies padded with a zero lane (made here, two (P, 4) arrays a call).
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 
     Returns (dx, lams) after the sweep.
     """
     if chunk & (chunk - 1):
         raise ValueError(f"chunk must be a power of two, got {chunk}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {sorted(LAYOUTS)}, got {layout!r}")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    algebra = LAYOUTS[layout]
+    width = x0.shape[-1]
+    if algebra.width != width:
+        x0, dx = (jnp.pad(a, [(0, 0), (0, algebra.width - width)]) for a in (x0, dx))
     names = [name for name, _, _ in KINDS]
     args = [a for name in names for a in packed[name]] + [x0, dx] + [lams[n] for n in names]
     n_lead = len(args) - 1 - len(names)  # index of dx among the inputs
@@ -251,11 +334,11 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
     aliases = {n_lead + i: i for i in range(1 + len(names))}
     extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
     out = pl.pallas_call(
-        _kernel(dict(colors), chunk, float(alpha_scale), barrier=not interpret),
+        _kernel(dict(colors), chunk, float(alpha_scale), barrier=not interpret, V=algebra),
         out_shape=out_shape,
         input_output_aliases=aliases,
         interpret=interpret,
         name="xpbd_gauss_seidel_sweep",
         **extra,
     )(*args)
-    return out[0], dict(zip(names, out[1:]))
+    return out[0][:, :width], dict(zip(names, out[1:]))

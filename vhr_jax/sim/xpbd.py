@@ -132,6 +132,9 @@ class SolverConfig:
         as whole chunks, then its remainder as power-of-two pieces of whole lanes.
       kernel_warps: GPU warps of the ``"kernel"`` sweep's program per scene; a lane is one row
         per thread (32 x warps rows), the unit a colour is padded to (``gs_kernel.padded_rows``).
+      kernel_layout: how the ``"kernel"`` sweep reads and writes a particle (``gs_kernel.LAYOUTS``;
+        the same results up to float32 rounding): ``"components"``, three scattered 4-byte words
+        of the (P, 3) positions; ``"vec4"``, one 16-byte row of (P, 4) copies (a zero lane).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -160,6 +163,7 @@ class SolverConfig:
     color_update: Literal["scatter", "gather", "kernel", "coalesced"] = "scatter"
     kernel_rows: int = 1024
     kernel_warps: int = 4
+    kernel_layout: Literal["components", "vec4"] = "components"
 
     def __post_init__(self):
         errors = []
@@ -185,6 +189,8 @@ class SolverConfig:
             errors.append(f"kernel_rows must be a power of two >= 16, got {self.kernel_rows}")
         if self.kernel_warps not in (1, 2, 4, 8, 16, 32):
             errors.append(f"kernel_warps must be a power of two in [1, 32], got {self.kernel_warps}")
+        if self.kernel_layout not in gs_kernel.LAYOUTS:
+            errors.append(f"kernel_layout must be one of {sorted(gs_kernel.LAYOUTS)}, got {self.kernel_layout!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.grasp_force_limit is not None and not self.grasp_force_limit > 0:
@@ -503,7 +509,8 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
 
     def kernel(packed, x0, dx, lams):
         return gs_kernel.sweep(packed, colors, x0, dx, lams, alpha_scale,
-                               chunk=config.kernel_rows, num_warps=config.kernel_warps)
+                               chunk=config.kernel_rows, num_warps=config.kernel_warps,
+                               layout=config.kernel_layout)
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams)
 
