@@ -75,6 +75,8 @@ class DataConfig:
       substeps: solver substeps per frame (None: the task's).
       color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather``,
         ``kernel`` or ``coalesced`` (``xpbd.SolverConfig.color_update``; None: the task's).
+      kernel_layout: how the ``kernel`` sweep reads a particle, ``components`` or ``vec4``
+        (``xpbd.SolverConfig.kernel_layout``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -105,6 +107,7 @@ class DataConfig:
     spacing_scale: float = 1.0
     substeps: int | None = None
     color_update: str | None = None
+    kernel_layout: str | None = None
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -146,6 +149,8 @@ class DataConfig:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
         if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced"):
             errors.append(f"data.color_update must be scatter, gather, kernel, coalesced or none, got {self.color_update!r}")
+        if self.kernel_layout not in (None, "components", "vec4"):
+            errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:
@@ -396,10 +401,11 @@ def task_config(data: DataConfig, task: tasks.Task):
     else:
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
-    if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and data.color_update is None:
+    if (data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and data.color_update is None
+            and data.kernel_layout is None):
         return base
     return tasks.scaled_config(base, spacing_scale=data.spacing_scale, max_frames=max_frames, substeps=data.substeps,
-                               color_update=data.color_update)
+                               color_update=data.color_update, kernel_layout=data.kernel_layout)
 
 
 def check_task_configs(data: DataConfig) -> list[str]:

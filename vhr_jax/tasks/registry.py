@@ -87,7 +87,8 @@ def solver_config(task: Task, config: TaskConfig | None = None) -> xpbd.SolverCo
 
 
 def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames: int | None = None,
-                  substeps: int | None = None, color_update: str | None = None) -> TaskConfig:
+                  substeps: int | None = None, color_update: str | None = None,
+                  kernel_layout: str | None = None) -> TaskConfig:
     """A task config with coarser or finer cloth, shorter trajectories and/or other substeps.
 
     Args:
@@ -98,6 +99,7 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
         the same paths; see ``TrajectoryConfig.compressed``).
       substeps: solver substeps per frame (the press offsets follow, see ``press_offset_m``).
       color_update: the solver's colour update (``xpbd.SolverConfig.color_update``).
+      kernel_layout: the kernel sweep's particle layout (``xpbd.SolverConfig.kernel_layout``).
 
     Returns:
       The new config (validated).
@@ -107,6 +109,8 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
         solver = dataclasses.replace(solver, substeps=substeps)
     if color_update is not None:
         solver = dataclasses.replace(solver, color_update=color_update)
+    if kernel_layout is not None:
+        solver = dataclasses.replace(solver, kernel_layout=kernel_layout)
     trajectory = config.trajectory if max_frames is None else config.trajectory.compressed(max_frames)
     if isinstance(config, dressing.DressingConfig):
         gown = dataclasses.replace(config.gown, spacing_m=config.gown.spacing_m * spacing_scale)
