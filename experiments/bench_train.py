@@ -92,7 +92,9 @@ def profile_call(fn, carry, groups, task, model, what):
     progress(task, model, f"{what} op time (ms per call):\n  per scope:\n" + kernel_profile.format_view(out["scopes"], "scope")
              + "\n  per phase:\n" + kernel_profile.format_view(out["phases"], "phase")
              + "\n  per kind:\n" + kernel_profile.format_view(out["kinds"], "kind")
-             + "\n  top ops:\n" + kernel_profile.format_rows(out["top_ops"]))
+             + "\n  top ops:\n" + kernel_profile.format_rows(out["top_ops"])
+             + "".join(f"\n  top ops of {scope}:\n" + kernel_profile.format_rows(rows)
+                       for scope, rows in list(out["scope_ops"].items())[:6]))
     return state[0], out
 
 

@@ -125,13 +125,14 @@ def kind_of(op: str) -> str:
     return name
 
 
-def profile(call, hlo_text: str, groups, *, repeats: int = 2, top: int = 12,
+def profile(call, hlo_text: str, groups, *, repeats: int = 2, top: int = 12, per_scope: int = 4,
             log_dir: str | None = None) -> dict:
     """One trace, four views: the `top` ops (as `top_ops`); the op time summed per named scope
     of `groups` (each op to the innermost group on its scope path, ``other`` if none); per phase
     (``forward`` / ``backward``, ``phase_of``); per op kind (``kind_of``), as {"top_ops": rows,
     "scopes" | "phases" | "kinds": [{scope | phase | kind, ms_per_call, share, ops}, ...] largest
-    first} (``ops``: kernel launches per call)."""
+    first} (``ops``: kernel launches per call); and "scope_ops": each scope's `per_scope` largest ops
+    (rows as `top_ops`), the scopes largest first."""
     total, count = _trace(call, repeats, log_dir)
     scopes = op_scopes(hlo_text)
     grand = sum(total.values()) or 1
@@ -145,6 +146,15 @@ def profile(call, hlo_text: str, groups, *, repeats: int = 2, top: int = 12,
             launches[key_of(name)] += count[name]
         out[f"{key}s"] = [{key: g, "ms_per_call": round(ns / 1e6 / repeats, 4), "share": round(ns / grand, 4),
                            "ops": launches[g] / repeats} for g, ns in by.most_common()]
+    out["scope_ops"] = {}
+    for row in out["scopes"]:
+        mine = collections.Counter({name: ns for name, ns in total.items()
+                                    if views["scope"](name) == row["scope"]})
+        rows = _rows(mine, count, scopes, repeats, per_scope)
+        grand_share = sum(mine.values()) / grand
+        for r in rows:  # shares of the whole program, as in top_ops
+            r["share"] = round(r["share"] * grand_share, 4)
+        out["scope_ops"][row["scope"]] = rows
     return out
 
 
