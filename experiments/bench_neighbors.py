@@ -16,6 +16,12 @@ at the start of every ``--stride``-th frame are kept. On those states:
    how many of all states overflow at that L, and whether every state that does not gives the
    same list, bit for bit, as the all-slots read (the baseline of the same run, ``L = none``);
    each L with every ``--selections`` (how the K neighbours are picked: ``neighbors.SELECTIONS``).
+3. Pairs (one ``"kind": "pairs"`` line per ``--pairs`` entry): the frame's distinct pairs as the
+   solver gets them, from the neighbour table (``table:L``: ``neighbor_list`` over 27 cells, then
+   ``xpbd.pair_list``) or over a half shell (``half:L``: ``neighbors.neighbor_pairs``, 14 cells,
+   what a config with a ``pair_capacity`` uses); timed as above, with how many states overflow
+   and whether every other state gives the same pair set as the first entry; the half shell's
+   occupancy (most candidates and most pairs one particle found) rides along.
 
     python experiments/bench_neighbors.py                                 # GPU: dressing, paper size
     JAX_PLATFORMS=cpu python experiments/bench_neighbors.py --trajectories 1 --frames 160 --batch 4
@@ -61,6 +67,8 @@ def parse_args(argv=None):
                    help="candidate capacities L to time: none (all 27 C slots), task (the task's), integers")
     p.add_argument("--selections", default="compact,sort",
                    help="how a particle's K neighbours are picked from its candidates (neighbors.SELECTIONS)")
+    p.add_argument("--pairs", default="table:416,half:task,half:none",
+                   help="pair searches to time: table:L or half:L (L: none, task or an integer)")
     p.add_argument("--batch", type=int, default=0, help="states per timed call (0: 256 on a GPU, 4 on a CPU)")
     p.add_argument("--repeats", type=int, default=5)
     return p.parse_args(argv)
@@ -92,6 +100,65 @@ def cloth_states(task, config, args) -> tuple[xpbd.ClothModel, np.ndarray]:
 def builder(cloth, solver, candidate_capacity, selection="compact"):
     config = dataclasses.replace(solver, candidate_capacity=candidate_capacity)
     return jax.jit(jax.vmap(lambda x: xpbd.self_collision_neighbors(cloth, config, x, selection=selection)))
+
+
+def pair_builder(cloth, solver, search: str, candidate_capacity):
+    config = dataclasses.replace(solver, candidate_capacity=candidate_capacity)
+    if search == "table":
+        def pairs(x):
+            nl = xpbd.self_collision_neighbors(cloth, config, x)
+            i, j, count, over = xpbd.pair_list(nl, config.pair_capacity)
+            return dict(i=i, j=j, count=count, overflow=over | nl.overflow, max_candidates=nl.max_candidates,
+                        max_pairs=jnp.zeros((), jnp.int32))
+    elif search == "half":
+        def pairs(x):
+            found = xpbd.self_collision_pairs(cloth, config, x)
+            return dict(i=found.i, j=found.j, count=found.count, overflow=found.overflow,
+                        max_candidates=found.max_candidates, max_pairs=found.max_pairs)
+    else:
+        raise SystemExit(f"--pairs entries are table:L or half:L, got {search!r}")
+    return jax.jit(jax.vmap(pairs))
+
+
+def time_pairs(args, cloth, solver, states, batch, info):
+    """The ``--pairs`` rows: each search timed on the first batch, its pair sets compared with the
+    first entry's on every state."""
+    m, p = states.shape[0], states.shape[1]
+    reference = None
+    for entry in args.pairs.split(","):
+        search, _, name = entry.partition(":")
+        cap = None if name in ("", "none") else solver.candidate_capacity if name == "task" else int(name)
+        build = pair_builder(cloth, solver, search, cap)
+        x = jnp.asarray(states[:batch])
+        t = time.perf_counter()
+        compiled = build.lower(x).compile()
+        compile_s = time.perf_counter() - t
+        jax.block_until_ready(compiled(x))
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(compiled(x))
+            times.append(time.perf_counter() - t)
+        ms = 1e3 * float(np.median(times))
+        sets, overflow, most_candidates, most_pairs = [], np.zeros(0, bool), 0, 0
+        for i in range(0, m - batch + 1, batch):
+            got = jax.device_get(compiled(jnp.asarray(states[i:i + batch])))
+            overflow = np.concatenate([overflow, np.asarray(got["overflow"])])
+            most_candidates = max(most_candidates, int(np.max(got["max_candidates"])))
+            most_pairs = max(most_pairs, int(np.max(got["max_pairs"])))
+            for a, b in zip(np.asarray(got["i"]), np.asarray(got["j"])):
+                keep = b < p
+                sets.append(set(zip(a[keep].tolist(), b[keep].tolist())))
+        if reference is None:
+            reference = (sets, overflow)
+        unequal = sum(1 for s, r, o, ro in zip(sets, reference[0], overflow, reference[1]) if s != r and not (o or ro))
+        emit(dict(info, kind="pairs", search=search, candidate_capacity=cap if cap is not None else "none", batch=batch,
+                  ms_per_call=round(ms, 3), lists_per_s=round(batch / ms * 1e3, 1), compile_s=round(compile_s, 2),
+                  overflow_states=int(overflow.sum()), unequal_states=int(unequal), states=len(sets),
+                  max_candidates=most_candidates, max_pairs=most_pairs if search == "half" else None,
+                  max_pair_count=max(len(s) for s in sets)))
+        log(f"pairs {entry:>12}: {ms:9.2f} ms per {batch} frames  overflow {int(overflow.sum())}  unequal {unequal}  "
+            f"most candidates {most_candidates}  (compile {compile_s:.1f} s)")
 
 
 def main(argv=None) -> int:
@@ -150,6 +217,8 @@ def main(argv=None) -> int:
                   overflow_states=overflow, unequal_states=unequal, states=int(len(stats["count"]))))
         log(f"L={name:>5} {selection:>7}: {ms:9.2f} ms per {batch} lists  overflow {overflow}  unequal {unequal}  "
             f"(compile {compile_s:.1f} s)")
+    if args.pairs:
+        time_pairs(args, cloth, solver, states, batch, info)
     return 0
 
 

@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from vhr_jax.sim import xpbd
 from vhr_jax.sim.neighbors import (
     NeighborList,
     check_overflow,
     neighbor_list,
     neighbor_list_brute_force,
+    neighbor_pairs,
 )
 
 EPS = 1e-5
@@ -394,3 +396,110 @@ def test_check_overflow_batched_message():
     with pytest.raises(ValueError, match="largest neighbour count 9 > capacity 4"):
         check_overflow(nl, 4)
     check_overflow(nl.replace(overflow=jnp.array([False, False])), 4)
+
+
+# ----------------------------------------------------------------------------- pairs over a half shell
+
+
+def _pair_set(pairs, n):
+    """The pairs of a ``NeighborPairs`` as a list of (i, j) (duplicates kept), checking the layout:
+    i < j, the real ones first, the rest the sentinel n in both ends."""
+    i, j = np.asarray(pairs.i), np.asarray(pairs.j)
+    real = j < n
+    assert np.all(real[:real.sum()]) and np.all(i[~real] == n) and np.all(j[~real] == n)
+    assert np.all(i[real] < j[real])
+    return list(zip(i[real].tolist(), j[real].tolist()))
+
+
+def _pair_cases():
+    rng = np.random.default_rng(21)
+    rest, folded = _folded_sheet(rng)
+    far = (rng.uniform(-0.5, 0.5, (1500, 3)) + np.array([-30.0, 7.0, 100.0])).astype(np.float32)
+    return {
+        "clustered": (clustered_cloud(rng, 1500), None, 0.0, dict(radius=0.012, cell_capacity=96, table_size=2048)),
+        "folded": (folded, rest, 0.015, dict(radius=0.016, cell_capacity=32, table_size=2048)),
+        "far": (far, None, 0.0, dict(radius=0.06, cell_capacity=64, table_size=4096)),
+        # Three buckets for hundreds of cells: every bucket is read for several offsets.
+        "collisions": (rng.uniform(0, 1.0, (300, 3)).astype(np.float32), None, 0.0,
+                       dict(radius=0.15, cell_capacity=300, table_size=3)),
+    }
+
+
+@pytest.mark.parametrize("kind", ["clustered", "folded", "far", "collisions"])
+def test_pairs_equal_the_tables_pairs_each_once(kind):
+    """The half-shell search finds exactly the distinct pairs of the neighbour table (and of the
+    float64 k-d tree up to rounding at the radius), each once, reading fewer candidates."""
+    x, rest, excl, kw = _pair_cases()[kind]
+    n = x.shape[0]
+    mask = np.ones(n, bool)
+    rest_j = None if rest is None else jnp.asarray(rest)
+    table = neighbor_list(jnp.asarray(x), jnp.asarray(mask), capacity=64, rest_positions=rest_j,
+                          exclusion_radius=excl, **kw)
+    assert not bool(table.overflow)
+    pi, pj, count, _ = xpbd.pair_list(table, 100_000)
+    want = {(a, b) for a, b in zip(np.asarray(pi).tolist(), np.asarray(pj).tolist()) if b < n}
+    pairs = neighbor_pairs(jnp.asarray(x), jnp.asarray(mask), capacity=100_000, per_particle=64,
+                           rest_positions=rest_j, exclusion_radius=excl, **kw)
+    got = _pair_set(pairs, n)
+    assert len(got) == len(set(got)) == int(pairs.count) == int(count) > 100
+    assert set(got) == want
+    cert, poss = reference(x, mask, kw["radius"], rest, excl)
+    sure = {(a, b) for a in range(n) for b in cert[a] if a < b}
+    maybe = {(a, b) for a in range(n) for b in poss[a] if a < b}
+    assert sure <= set(got) <= maybe
+    assert not bool(pairs.overflow)
+    if kind != "collisions":  # with three buckets every particle reads them all either way
+        assert int(pairs.max_candidates) < 0.75 * int(table.max_candidates)
+
+
+def test_pairs_capacities_exact_and_one_short():
+    """Each budget at the largest value it must hold gives the full pairs and no overflow; one
+    less is an overflow whose pairs are still true pairs (fewer, where a pair budget was cut)."""
+    x, rest, excl, kw = _pair_cases()["folded"]
+    n = x.shape[0]
+    args = (jnp.asarray(x), jnp.ones(n, bool))
+    kw = dict(kw, rest_positions=jnp.asarray(rest), exclusion_radius=excl)
+    full = neighbor_pairs(*args, capacity=100_000, per_particle=64, **kw)
+    everything = set(_pair_set(full, n))
+    m, k, c, most = (int(full.count), int(full.max_pairs), int(full.max_cell_count), int(full.max_candidates))
+    exact = neighbor_pairs(*args, capacity=m, per_particle=k, candidate_capacity=most,
+                           **dict(kw, cell_capacity=c))
+    assert not bool(exact.overflow) and set(_pair_set(exact, n)) == everything
+    for field in ("count", "max_pairs", "max_cell_count", "max_candidates"):
+        assert int(getattr(exact, field)) == int(getattr(full, field)), field
+    short = {
+        "pairs": dict(capacity=m - 1, per_particle=k),
+        "per_particle": dict(capacity=m, per_particle=k - 1),
+        "candidates": dict(capacity=m, per_particle=k, candidate_capacity=most - 1),
+        "cell": dict(capacity=m, per_particle=k, cell_capacity=c - 1),
+    }
+    for name, budget in short.items():
+        cut = neighbor_pairs(*args, **{**kw, **budget})
+        kept = set(_pair_set(cut, n))
+        assert bool(cut.overflow), name
+        # A pair past a pair budget is dropped; a candidate past a read budget may be no pair.
+        assert kept < everything if name in ("pairs", "per_particle") else kept <= everything, name
+
+
+def test_pairs_under_vmap_with_masks_and_radii():
+    """Batched, with masked particles (NaN positions) and per-scene radii: each scene equals its
+    own call, and masked particles are in no pair."""
+    rng = np.random.default_rng(23)
+    b, n = 4, 400
+    xs = np.stack([clustered_cloud(rng, n, clusters=5, spread=0.04) for _ in range(b)])
+    masks = rng.uniform(size=(b, n)) < 0.85
+    xs[~masks] = np.nan
+    radii = np.linspace(0.02, 0.035, b).astype(np.float32)
+    build = lambda x, m, r: neighbor_pairs(x, m, radius=r, capacity=4096, per_particle=32,  # noqa: E731
+                                           cell_capacity=32, table_size=1024, candidate_capacity=96)
+    batched = jax.jit(jax.vmap(build))(jnp.asarray(xs), jnp.asarray(masks), jnp.asarray(radii))
+    assert not np.any(np.asarray(batched.overflow))
+    for k in range(b):
+        one = build(jnp.asarray(xs[k]), jnp.asarray(masks[k]), radii[k])
+        for a, o in zip(jax.tree.leaves(jax.tree.map(lambda v: v[k], batched)), jax.tree.leaves(one)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(o))
+        got = _pair_set(one, n)
+        assert len(got) > 100 and not np.isin(np.flatnonzero(~masks[k]), np.asarray(got)).any()
+        cert, poss = reference(np.where(masks[k][:, None], xs[k], 0.0), masks[k], float(radii[k]))
+        assert {(a, c) for a in range(n) for c in cert[a] if a < c} <= set(got)
+        assert set(got) <= {(a, c) for a in range(n) for c in poss[a] if a < c}

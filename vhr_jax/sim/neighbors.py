@@ -50,6 +50,7 @@ The outputs are integers; positions go through ``stop_gradient``.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -222,62 +223,19 @@ def neighbor_list(
         raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
     slots = 27 * cell_capacity
     packed = candidate_capacity is not None and candidate_capacity < slots
-    n = x.shape[0]
-    mask = mask.astype(bool)
-    x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0)
-    radius = jnp.asarray(radius, x.dtype)
-    r2 = radius * radius
-
-    # Integer cells relative to the cloud's smallest valid corner (keeps x / cell small).
-    corner = jnp.min(jnp.where(mask[:, None], x, jnp.inf), axis=0)
-    corner = jnp.where(jnp.isfinite(corner), corner, 0.0)
-    inv_cell = 1.0 / (radius * (1.0 + CELL_PAD))
-    cell = jnp.floor((x - corner) * inv_cell).astype(jnp.int32)  # (P, 3)
-    bucket = jnp.where(mask, _cell_hash(cell, table_size), table_size)  # masked -> bucket T
-
-    # Sort by bucket (stable, for reproducible slots; the final per-particle sort alone fixes
-    # the output order).
-    sorted_bucket, order = jax.lax.sort(
-        (bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True
-    )
-    start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
-    start = start.astype(jnp.int32)
-    occupancy = start[1:] - start[:-1]  # (T,) particles per bucket (masked bucket excluded)
-    # One gather table in bucket order, a row per particle: position, rest position (if any) and
-    # the particle's index (its int32 bits), padded to 8 floats: a candidate is one 32-byte load.
-    columns = [x, jax.lax.bitcast_convert_type(jnp.arange(n, dtype=jnp.int32), x.dtype)[:, None]]
-    if rest_positions is not None:
-        rest_positions = jax.lax.stop_gradient(rest_positions)
-        columns.insert(1, rest_positions.astype(x.dtype))
-    width = sum(c.shape[1] for c in columns)
-    columns.append(jnp.zeros((n, -width % 8), x.dtype))
-    table = jnp.concatenate(columns, axis=1)[order]  # (P, 8)
-
+    grid = _grid(x, mask, radius, table_size, rest_positions)
+    n, x, cell, mask = grid.n, grid.x, grid.cell, grid.mask
     offsets = jnp.asarray(_OFFSETS, jnp.int32)
-    slot = jnp.arange(cell_capacity, dtype=jnp.int32)
-    earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)  # earlier[o, p]: p < o
-
-    def candidates(b, repeated):
-        """Sorted slots (S,) of one particle's candidates, which of them to read, their count."""
-        held = jnp.where(repeated, 0, jnp.minimum(occupancy[b], cell_capacity))  # (27,)
-        if not packed:
-            s = (start[b][:, None] + slot).reshape(-1)  # (27 C,)
-            return s, (slot < held[:, None]).reshape(-1), jnp.sum(held)
-        ends = jnp.cumsum(held)  # candidate t lies in bucket o with ends[o-1] <= t < ends[o]
-        t = jnp.arange(candidate_capacity, dtype=jnp.int32)
-        o = jnp.minimum(jnp.searchsorted(ends, t, side="right", method="scan_unrolled"), 26)  # 5 steps, no loop
-        return start[b[o]] + t - (ends[o] - held[o]), t < ends[-1], ends[-1]
+    read_candidates = _candidate_reader(grid, 27, cell_capacity, candidate_capacity if packed else None)
 
     def kernel(i, xi, cell_i, valid_i, rest_i):
         """Neighbours of one particle: (K,) indices, the true count and its candidate count."""
         b = _cell_hash(cell_i + offsets, table_size)  # (27,)
-        repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # bucket seen before
-        s, read, read_count = candidates(b, repeated)
-        s = jnp.minimum(s, max(n - 1, 0))
-        row = table[s]  # (S, 8)
-        j = jax.lax.bitcast_convert_type(row[:, 6 if rest_positions is not None else 3], jnp.int32)
+        s, read, read_count = read_candidates(b)
+        row = grid.table[s]  # (S, 8)
+        j = jax.lax.bitcast_convert_type(row[:, grid.index_column], jnp.int32)
         d = row[:, :3] - xi
-        hit = read & (jnp.sum(d * d, axis=-1) < r2) & (j != i) & valid_i
+        hit = read & (jnp.sum(d * d, axis=-1) < grid.r2) & (j != i) & valid_i
         if rest_positions is not None:
             hit = hit & ~_excluded(rest_i, row[:, 3:6], exclusion_radius)
         count = jnp.sum(hit, dtype=jnp.int32)
@@ -287,9 +245,9 @@ def neighbor_list(
             picked = _first_k(jnp.where(hit, j, n), capacity, n)
         return picked, count, jnp.where(valid_i, read_count, 0)
 
-    rest_q = jnp.zeros_like(x) if rest_positions is None else rest_positions
+    rest_q = jnp.zeros_like(x) if rest_positions is None else grid.rest
     idx, count, read_count = jax.vmap(kernel)(jnp.arange(n, dtype=jnp.int32), x, cell, mask, rest_q)
-    max_cell_count = jnp.max(occupancy)
+    max_cell_count = jnp.max(grid.occupancy)
     max_candidates = jnp.max(read_count).astype(jnp.int32)
     cell_overflow = max_cell_count > cell_capacity
     overflow = jnp.any(count > capacity) | cell_overflow
@@ -303,6 +261,203 @@ def neighbor_list(
         max_cell_count=max_cell_count.astype(jnp.int32),
         max_candidates=max_candidates,
     )
+
+
+class _Grid(NamedTuple):
+    """A cloud hashed into cell buckets (``neighbor_list``, steps 1-3), shared by both searches."""
+
+    n: int
+    x: jax.Array  # (P, 3) positions, masked ones at 0, no gradient
+    mask: jax.Array  # (P,) bool
+    rest: jax.Array | None  # (P, 3) rest positions, no gradient
+    r2: jax.Array  # () radius^2
+    corner: jax.Array  # (3,) the cells' origin
+    inv_cell: jax.Array  # () 1 / cell edge
+    cell: jax.Array  # (P, 3) int32 cell coordinates
+    start: jax.Array  # (T + 1,) int32 first slot of each bucket in bucket order
+    occupancy: jax.Array  # (T,) int32 particles per bucket
+    table: jax.Array  # (P, 8) rows in bucket order: position, rest position (if any), index bits
+    index_column: int  # the table column holding the index
+
+
+def _cells(x, corner, inv_cell):
+    """Integer cell coordinates (..., 3) of positions x: one formula for queries and candidates."""
+    return jnp.floor((x - corner) * inv_cell).astype(jnp.int32)
+
+
+def _grid(x, mask, radius, table_size: int, rest_positions) -> _Grid:
+    n = x.shape[0]
+    mask = mask.astype(bool)
+    x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0)
+    radius = jnp.asarray(radius, x.dtype)
+
+    # Integer cells relative to the cloud's smallest valid corner (keeps x / cell small).
+    corner = jnp.min(jnp.where(mask[:, None], x, jnp.inf), axis=0)
+    corner = jnp.where(jnp.isfinite(corner), corner, 0.0)
+    inv_cell = 1.0 / (radius * (1.0 + CELL_PAD))
+    cell = _cells(x, corner, inv_cell)  # (P, 3)
+    bucket = jnp.where(mask, _cell_hash(cell, table_size), table_size)  # masked -> bucket T
+
+    # Sort by bucket (stable, for reproducible slots; the final per-particle sort alone fixes
+    # the output order).
+    sorted_bucket, order = jax.lax.sort(
+        (bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True
+    )
+    start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
+    start = start.astype(jnp.int32)
+    occupancy = start[1:] - start[:-1]  # (T,) particles per bucket (masked bucket excluded)
+    # One gather table in bucket order, a row per particle: position, rest position (if any) and
+    # the particle's index (its int32 bits), padded to 8 floats: a candidate is one 32-byte load.
+    columns = [x, jax.lax.bitcast_convert_type(jnp.arange(n, dtype=jnp.int32), x.dtype)[:, None]]
+    rest = None
+    if rest_positions is not None:
+        rest = jax.lax.stop_gradient(rest_positions).astype(x.dtype)
+        columns.insert(1, rest)
+    width = sum(c.shape[1] for c in columns)
+    columns.append(jnp.zeros((n, -width % 8), x.dtype))
+    table = jnp.concatenate(columns, axis=1)[order]  # (P, 8)
+    return _Grid(n=n, x=x, mask=mask, rest=rest, r2=radius * radius, corner=corner, inv_cell=inv_cell,
+                 cell=cell, start=start, occupancy=occupancy, table=table,
+                 index_column=6 if rest_positions is not None else 3)
+
+
+def _candidate_reader(grid: _Grid, cells: int, cell_capacity: int, candidate_capacity: int | None):
+    """``read(b)`` for a particle's `cells` buckets b (cells,): its candidates' table slots (S,),
+    which of them to read (S,) and their count; buckets repeated in b are read once. S = cells
+    x C, or L = `candidate_capacity` packed slots."""
+    slot = jnp.arange(cell_capacity, dtype=jnp.int32)
+    earlier = jnp.tril(jnp.ones((cells, cells), bool), k=-1)  # earlier[o, p]: p < o
+    last = max(grid.n - 1, 0)
+
+    def read(b):
+        repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # bucket seen before
+        held = jnp.where(repeated, 0, jnp.minimum(grid.occupancy[b], cell_capacity))  # (cells,)
+        if candidate_capacity is None:
+            s = (grid.start[b][:, None] + slot).reshape(-1)  # (cells C,)
+            return jnp.minimum(s, last), (slot < held[:, None]).reshape(-1), jnp.sum(held)
+        ends = jnp.cumsum(held)  # candidate t lies in bucket o with ends[o-1] <= t < ends[o]
+        t = jnp.arange(candidate_capacity, dtype=jnp.int32)
+        o = jnp.minimum(jnp.searchsorted(ends, t, side="right", method="scan_unrolled"), cells - 1)  # no loop
+        s = grid.start[b[o]] + t - (ends[o] - held[o])
+        return jnp.minimum(s, last), t < ends[-1], ends[-1]
+
+    return read
+
+
+#: The cell itself and the 13 offsets of a half shell (first nonzero component +1), (14, 3):
+#: for two adjacent cells exactly one holds the other at an offset in this set.
+_HALF_OFFSETS = np.concatenate([np.zeros((1, 3), np.int64), [o for o in _OFFSETS if tuple(o) > (0, 0, 0)]])
+
+
+@struct.dataclass
+class NeighborPairs:
+    """The distinct pairs (i < j) within ``radius``, packed into M slots (``neighbor_pairs``).
+
+    Under ``vmap`` over scenes every field gains a leading batch axis.
+
+    Attributes:
+      i, j: (M,) int32 pair ends, i < j, the first ``min(count, M)`` real and the rest the
+        sentinel P, grouped by the end that found the pair (in index order).
+      count: () int32 true number of pairs (may exceed M). Exact unless a capacity overflowed.
+      overflow: () bool, a capacity was too small (pairs, per-particle pairs, a bucket, the
+        candidates): some pairs are missing.
+      max_pairs: () int32 most pairs one particle found (its half-shell neighbours).
+      max_cell_count: () int32 largest bucket occupancy.
+      max_candidates: () int32 most candidates one particle read from its 14 buckets.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    count: jax.Array
+    overflow: jax.Array
+    max_pairs: jax.Array
+    max_cell_count: jax.Array
+    max_candidates: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("capacity", "per_particle", "cell_capacity", "table_size",
+                                             "candidate_capacity"))
+def neighbor_pairs(
+    x: jax.Array,
+    mask: jax.Array,
+    *,
+    radius,
+    capacity: int,
+    per_particle: int,
+    cell_capacity: int,
+    table_size: int,
+    rest_positions: jax.Array | None = None,
+    exclusion_radius=0.0,
+    candidate_capacity: int | None = None,
+) -> NeighborPairs:
+    """The pairs of ``neighbor_list`` (i < j, each once) found over a half shell of cells.
+
+    The same grid as ``neighbor_list``, but each particle reads only its own cell's bucket and
+    those of 13 of its 26 neighbour cells (a half shell: for two adjacent cells, exactly one
+    holds the other at one of these offsets), and keeps a candidate only if its own cell is
+    one of these 13 offsets away (a bucket holds every cell hashed to it) or, in the same cell,
+    if its index is larger. So every pair is found once, by one of its ends, from 14
+    of 27 buckets: about half the candidates of the table and none of its mirrored entries.
+    (Buckets hashed to by several of the 14 cells are read once; a candidate is judged by its
+    own cell, so hash collisions neither lose nor repeat a pair.)
+
+    Static: ``capacity`` (M, pairs kept), ``per_particle`` (pairs one particle may find),
+    ``cell_capacity`` (C), ``table_size`` (T), ``candidate_capacity`` (L, candidates read per
+    particle over its 14 buckets; None or >= 14 C reads every slot), the shapes, and whether
+    ``rest_positions`` is given. Dynamic: as ``neighbor_list``.
+
+    Returns:
+      the :class:`NeighborPairs`, its ``overflow`` set when any capacity was short.
+    """
+    _check_args(x, mask, per_particle, rest_positions)
+    if capacity < 1 or cell_capacity < 1 or table_size < 1:
+        raise ValueError(f"capacity, cell_capacity and table_size must be >= 1, got {capacity}, "
+                         f"{cell_capacity}, {table_size}")
+    if candidate_capacity is not None and candidate_capacity < 1:
+        raise ValueError(f"candidate_capacity must be >= 1 or None, got {candidate_capacity}")
+    cells = len(_HALF_OFFSETS)
+    packed = candidate_capacity is not None and candidate_capacity < cells * cell_capacity
+    grid = _grid(x, mask, radius, table_size, rest_positions)
+    n, x, cell, mask = grid.n, grid.x, grid.cell, grid.mask
+    offsets = jnp.asarray(_HALF_OFFSETS, jnp.int32)
+    read_candidates = _candidate_reader(grid, cells, cell_capacity, candidate_capacity if packed else None)
+
+    def kernel(i, xi, cell_i, valid_i, rest_i):
+        """Pairs one particle finds: (per_particle,) partners, their true count, its candidates."""
+        s, read, read_count = read_candidates(_cell_hash(cell_i + offsets, table_size))
+        row = grid.table[s]  # (S, 8)
+        j = jax.lax.bitcast_convert_type(row[:, grid.index_column], jnp.int32)
+        d = row[:, :3] - xi
+        # The candidate's cell relative to this one: kept if it is in the half shell (or the
+        # cell itself and j > i). Its bucket was read once whichever offset hashed to it.
+        rel = _cells(row[:, :3], grid.corner, grid.inv_cell) - cell_i
+        order = 9 * rel[:, 0] + 3 * rel[:, 1] + rel[:, 2]  # lexicographic sign for rel in {-1, 0, 1}^3
+        ahead = jnp.all(jnp.abs(rel) <= 1, axis=-1) & ((order > 0) | ((order == 0) & (j > i)))
+        hit = read & ahead & (jnp.sum(d * d, axis=-1) < grid.r2) & valid_i
+        if rest_positions is not None:
+            hit = hit & ~_excluded(rest_i, row[:, 3:6], exclusion_radius)
+        count = jnp.sum(hit, dtype=jnp.int32)
+        partner = jnp.full((per_particle,), n, jnp.int32).at[pack_slots(hit, per_particle)].set(j, mode="drop")
+        return partner, count, jnp.where(valid_i, read_count, 0)
+
+    rest_q = jnp.zeros_like(x) if rest_positions is None else grid.rest
+    ids = jnp.arange(n, dtype=jnp.int32)
+    partner, count, read_count = jax.vmap(kernel)(ids, x, cell, mask, rest_q)
+    first = jnp.broadcast_to(ids[:, None], partner.shape).reshape(-1)
+    second = partner.reshape(-1)
+    keep = second < n
+    slot = pack_slots(keep, capacity)
+    put = lambda v: jnp.full((capacity,), n, jnp.int32).at[slot].set(v, mode="drop")  # noqa: E731
+    total = jnp.sum(count, dtype=jnp.int32)
+    max_pairs = jnp.max(count).astype(jnp.int32)
+    max_cell_count = jnp.max(grid.occupancy).astype(jnp.int32)
+    max_candidates = jnp.max(read_count).astype(jnp.int32)
+    overflow = (total > capacity) | (max_pairs > per_particle) | (max_cell_count > cell_capacity)
+    if packed:
+        overflow = overflow | (max_candidates > candidate_capacity)
+    return NeighborPairs(i=put(jnp.minimum(first, second)), j=put(jnp.maximum(first, second)), count=total,
+                         overflow=overflow, max_pairs=max_pairs, max_cell_count=max_cell_count,
+                         max_candidates=max_candidates)
 
 
 @functools.partial(jax.jit, static_argnames=("capacity",))

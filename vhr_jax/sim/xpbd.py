@@ -96,12 +96,15 @@ class SolverConfig:
       self_collision_margin: the neighbour list is built once per frame with radius
         distance + margin, so a pair may close in by up to the margin within a frame [m].
       neighbor_capacity, cell_capacity, hash_table_size: neighbour list budgets.
-      candidate_capacity: candidates a particle reads when its list is built (None: all 27
-        cell_capacity slots of its neighbour cells; ``neighbors.neighbor_list``): the list's
-        time grows with it, and a particle with more is an overflow.
+      candidate_capacity: candidates a particle reads when its list is built (None: every
+        cell_capacity slot of the cells it reads): the list's time grows with it, and a particle
+        with more is an overflow. Without a ``pair_capacity`` a particle reads its 27 cells
+        (``neighbors.neighbor_list``); with one, its own and 13 of them (a half shell,
+        ``neighbors.neighbor_pairs``), about half the candidates.
       pair_capacity: None: the self-collision solve runs over the (P, neighbor_capacity)
         neighbour table, every slot, each pair twice (once from each end). An int M: the
-        frame's distinct pairs are packed once into a list of M (i < j) and the solve runs over
+        frame's distinct pairs are found once each (``neighbors.neighbor_pairs``: a half shell
+        of cells, no neighbour table), packed into a list of M (i < j), and the solve runs over
         it, scattering each pair's correction to both ends: the same result up to float
         rounding, and M / (P K / 2) of the pair work where the table is mostly empty (a gown
         that folds onto itself here and there); more than M pairs in a frame is an overflow
@@ -678,6 +681,24 @@ def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Arr
     )
 
 
+def self_collision_pairs(model: ClothModel, config: SolverConfig, x: jax.Array):
+    """The distinct self-collision pairs a frame starting at positions x (P, 3) solves when the
+    config has a ``pair_capacity`` (``neighbors.neighbor_pairs``: found once each over a half
+    shell of cells, no neighbour table)."""
+    return neighbors_lib.neighbor_pairs(
+        x,
+        model.mask,
+        radius=config.self_collision_distance + config.self_collision_margin,
+        capacity=config.pair_capacity,
+        per_particle=config.neighbor_capacity,
+        cell_capacity=config.cell_capacity,
+        table_size=config.hash_table_size,
+        candidate_capacity=config.candidate_capacity,
+        rest_positions=model.rest_positions,
+        exclusion_radius=config.self_collision_exclusion,
+    )
+
+
 def pair_list(nl, capacity: int):
     """The distinct pairs (i < j) of a symmetric neighbour table, packed into `capacity` slots.
 
@@ -782,12 +803,14 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
                           for name, _, n_lam in gs_kernel.KINDS}
     with jax.named_scope("neighbor_list"):
-        nl = self_collision_neighbors(model, config, state.x) if config.self_collision else None
-        pairs, pair_overflow = None, jnp.zeros((), bool)
-        if nl is not None and config.pair_capacity is not None:
-            pi, pj, pair_count, pair_overflow = pair_list(nl, config.pair_capacity)
-            pairs = (pi, pj)
-    overflow = jnp.zeros((), bool) if nl is None else nl.overflow | pair_overflow
+        nl = pairs = pair_count = None
+        overflow = jnp.zeros((), bool)
+        if config.self_collision and config.pair_capacity is not None:
+            found = self_collision_pairs(model, config, state.x)
+            pairs, pair_count, overflow = (found.i, found.j), found.count, found.overflow
+        elif config.self_collision:
+            nl = self_collision_neighbors(model, config, state.x)
+            overflow = nl.overflow
     grasp = model.grasp
     tethers = model.tethers
     grip0 = state.gripper
@@ -823,7 +846,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     dx, lams = _solve_jacobi(
                         model, x, dx, w, lams, alpha_scale, config.relaxation, counts
                     )
-            if nl is not None:
+            if config.self_collision:
                 with jax.named_scope("self_collision"):
                     mu = (config.self_collision_friction,
                           config.self_collision_friction * config.kinetic_friction_ratio)

@@ -469,13 +469,14 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
     the elbow stacks several layers (the full-size gown, R / s = 1.75, reached 56 neighbours
     and 23 per cell with the old fixed budgets of 16), so ``NEIGHBOR_LAYERS`` and
     ``CELL_LAYERS`` layers are budgeted, at least 16 each, in multiples of 8. A particle reads
-    the particles of its 27 neighbour cells, not all 27 ``cell_capacity`` slots: as many as
-    fill its 27 cells (a cube of edge 3 R) at the density of ``neighbor_capacity`` particles
-    in a ball of radius R (``candidate_capacity`` = 27 / (4 pi / 3) K, about 6.4 K), which a
-    sheet's layers, at most sqrt(2) 9 (R / s)^2 particles each in the cube against pi (R / s)^2
-    in the ball, reach only past the neighbour budget. The solve runs over a list of
-    ``PAIRS_PER_PARTICLE`` distinct pairs per particle (``pair_capacity``, in multiples of
-    1024), not over the neighbour table's P K slots.
+    the particles of the cells it reads, not all their ``cell_capacity`` slots: the pairs are
+    found over a half shell (``neighbors.neighbor_pairs``: its own cell and 13 of its 26
+    neighbours, each pair once), so as many as fill those 14 cells at the density of
+    ``neighbor_capacity`` particles in a ball of radius R (``candidate_capacity`` =
+    14 / (4 pi / 3) K, about 3.3 K), which a sheet's layers, at most sqrt(2) 9 (R / s)^2
+    particles each in the 27-cell cube against pi (R / s)^2 in the ball, reach only past the
+    neighbour budget. The solve runs over a list of ``PAIRS_PER_PARTICLE`` distinct pairs per
+    particle (``pair_capacity``, in multiples of 1024), not over a neighbour table's P K slots.
     """
     if not self_collision:
         return dataclasses.replace(base, self_collision=False)
@@ -485,7 +486,8 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
     budget = lambda count: int(8 * np.ceil(max(16.0, count) / 8))  # noqa: E731
     neighbor_capacity = budget(NEIGHBOR_LAYERS * np.pi * ratio**2)
     cell_capacity = budget(CELL_LAYERS * ratio**2)
-    candidates = budget(27.0 / (4.0 * np.pi / 3.0) * neighbor_capacity)
+    cells = 14  # a half shell of the 27 (neighbors.neighbor_pairs)
+    candidates = budget(cells / (4.0 * np.pi / 3.0) * neighbor_capacity)
     return dataclasses.replace(
         base,
         self_collision=True,
@@ -494,7 +496,7 @@ def solver_for_cloth(base: xpbd.SolverConfig, spacing_m: float, particle_count: 
         hash_table_size=table,
         neighbor_capacity=neighbor_capacity,
         cell_capacity=cell_capacity,
-        candidate_capacity=candidates if candidates < 27 * cell_capacity else None,
+        candidate_capacity=candidates if candidates < cells * cell_capacity else None,
         pair_capacity=int(1024 * np.ceil(PAIRS_PER_PARTICLE * particle_count / 1024)),
     )
 
