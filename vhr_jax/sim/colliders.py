@@ -567,30 +567,38 @@ def make_mesh_grids(
 # World-frame queries.
 
 
-def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Signed distance and outward unit normal of one point against every geom.
+def signed_distance(colliders: Colliders, x: jax.Array, geoms=None) -> tuple[jax.Array, jax.Array]:
+    """Signed distance and outward unit normal of one point against every geom (or `geoms`).
 
     Args:
       colliders: the rigid world.
       x: (3,) world position [m].
+      geoms: optional static sequence of geom indices (NumPy ints) to test, in that order
+        (None: all G).
 
     Returns:
-      phi: (G,) signed distance [m]; normal: (G, 3) world-frame unit normal.
+      phi: (G,) signed distance [m]; normal: (G, 3) world-frame unit normal (G: len(geoms)).
 
     Raises:
       ValueError: on an unsupported geom type, or a MESH geom without a grid.
     """
     geom_type = np.asarray(colliders.geom_type)
+    mesh_ids = np.asarray(colliders.mesh_id)
     x = jnp.asarray(x)
+    rot, pos, size = colliders.rot, colliders.pos, colliders.size
+    if geoms is not None:
+        geoms = np.asarray(geoms, np.int64).reshape(-1)
+        geom_type, mesh_ids = geom_type[geoms], mesh_ids[geoms]
+        rot, pos, size = rot[geoms], pos[geoms], size[geoms]
     if len(geom_type) == 0:
         return jnp.zeros((0,), x.dtype), jnp.zeros((0, 3), x.dtype)
     # x_local = rot^T (x - pos), per geom.
-    x_local = _rotate(colliders.rot, x - colliders.pos, transpose=True)
+    x_local = _rotate(rot, x - pos, transpose=True)
     phis, normals, order = [], [], []
     for type_value in np.unique(geom_type):
         idx = np.flatnonzero(geom_type == type_value)
         if type_value == GeomType.MESH:
-            mesh_id = np.asarray(colliders.mesh_id)[idx]
+            mesh_id = mesh_ids[idx]
             if colliders.meshes is None or np.any(mesh_id < 0):
                 raise ValueError(f"MESH geoms {idx.tolist()} need mesh_id >= 0 and meshes")
             grids = colliders.meshes
@@ -599,7 +607,7 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
             )
         elif int(type_value) in PRIMITIVE_KERNELS:
             kernel = PRIMITIVE_KERNELS[GeomType(int(type_value))]
-            phi, normal = jax.vmap(kernel)(x_local[idx], colliders.size[idx])
+            phi, normal = jax.vmap(kernel)(x_local[idx], size[idx])
         else:
             raise ValueError(f"unsupported geom type {int(type_value)} for geoms {idx.tolist()}")
         phis.append(phi)
@@ -609,7 +617,31 @@ def signed_distance(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.
     inverse = np.argsort(np.concatenate(order))
     phi = jnp.concatenate(phis)[inverse]
     normal_local = jnp.concatenate(normals)[inverse]
-    return phi, _rotate(colliders.rot, normal_local)
+    return phi, _rotate(rot, normal_local)
+
+
+def ellipsoid_distance_bound(colliders: Colliders, x: jax.Array, geoms) -> jax.Array:
+    """A cheap lower bound of the signed distance of one point to each ellipsoid of `geoms`.
+
+    With semi-axes a and s = |x_local / a|, every surface point y has |x - y| >= min(a) |x / a
+    - y / a| >= min(a) (s - 1) (scaling by a stretches no direction by less than min(a)), so
+    min(a) (s - 1) <= phi wherever it is positive: a point it puts at least d away is at least
+    d away. (Inside, s < 1, it is only negative, not a bound.) No root finding: a few flops.
+
+    Args:
+      colliders: the rigid world. x: (3,) world position [m].
+      geoms: static sequence of ELLIPSOID geom indices.
+
+    Returns:
+      (len(geoms),) bounds [m].
+    """
+    geoms = np.asarray(geoms, np.int64).reshape(-1)
+    if np.any(np.asarray(colliders.geom_type)[geoms] != GeomType.ELLIPSOID):
+        raise ValueError(f"geoms {geoms.tolist()} are not all ELLIPSOID geoms")
+    size = colliders.size[geoms]
+    x_local = _rotate(colliders.rot[geoms], x - colliders.pos[geoms], transpose=True)
+    scaled = x_local / size
+    return jnp.min(size, axis=-1) * (jnp.sqrt(_sum3(scaled * scaled)) - 1.0)
 
 
 def closest_geom(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -34,7 +34,11 @@ Contacts: each particle collides with its closest geom, c(x) = phi(x) - d >= 0 w
 d (5 mm in the paper), as an accumulated inequality multiplier lambda_n >= 0 (zero compliance).
 Friction is position based: the tangential slip of the substep is cancelled while the
 accumulated tangential multiplier stays within mu_s lambda_n (sticking), else clamped to
-mu_k lambda_n (sliding). The rigid world is static, as in the paper.
+mu_k lambda_n (sliding). The rigid world is static, as in the paper. An ellipsoid's distance
+is a root search (the costliest part of the contacts); with ``ellipsoid_capacity`` a frame
+solves it only for the particles a cheap bound puts near an ellipsoid at the frame's start and
+holds the others off by the bound, flagging a frame where that was not enough
+(``Rollout.contact_cull_miss``).
 
 Static (recompiles) vs dynamic: everything in ``SolverConfig`` is static; cloth, colliders,
 state and gripper paths are arrays (batched with vmap, differentiable with grad).
@@ -109,6 +113,17 @@ class SolverConfig:
         rounding, and M / (P K / 2) of the pair work where the table is mostly empty (a gown
         that folds onto itself here and there); more than M pairs in a frame is an overflow
         (``check_rollout`` raises), as a full neighbour table is.
+      ellipsoid_capacity: None: every substep solves every particle's distance to every
+        ellipsoid exactly (a root search, the contacts' costliest part). An int E: at a frame's
+        start the particles that ``colliders.ellipsoid_distance_bound`` puts within
+        contact_distance + ``contact_margin`` of an ellipsoid are packed into E slots, and only
+        they get the exact distance that frame; the others get the bound, which holds them
+        farther than contact_distance, where no contact acts. A frame with more than E such
+        particles, or where one of the others comes within contact_distance of an ellipsoid
+        by its bound (it moved more than the margin), is not valid (``Contacts.valid``,
+        ``Rollout.contact_cull_miss``; ``check_rollout`` raises).
+      contact_margin: how far a particle may close in on an ellipsoid within a frame (the
+        ``ellipsoid_capacity`` cull) [m].
       blowup_speed: a particle faster than this marks the scene as blown up [m/s].
       grasp_force_limit: the robot's force limit [N] (None: none). A frame whose grasp force
         (``|Contacts.anchor_force|``, what a wrist force sensor reads) passes it is the
@@ -159,6 +174,8 @@ class SolverConfig:
     cell_capacity: int = 16
     candidate_capacity: int | None = None
     hash_table_size: int = 4096
+    ellipsoid_capacity: int | None = None
+    contact_margin: float = 0.015
     blowup_speed: float = 50.0
     grasp_force_limit: float | None = None
     remat_frames: bool = False
@@ -196,6 +213,10 @@ class SolverConfig:
             errors.append(f"kernel_layout must be one of {sorted(gs_kernel.LAYOUTS)}, got {self.kernel_layout!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
+        if self.ellipsoid_capacity is not None and self.ellipsoid_capacity < 1:
+            errors.append(f"ellipsoid_capacity must be >= 1 or None, got {self.ellipsoid_capacity}")
+        if not 0 <= self.contact_margin < 1.0:
+            errors.append(f"contact_margin must be in [0, 1) m, got {self.contact_margin}")
         if self.grasp_force_limit is not None and not self.grasp_force_limit > 0:
             errors.append(f"grasp_force_limit must be > 0 N or None, got {self.grasp_force_limit}")
         if self.pair_capacity is not None and self.pair_capacity < 1:
@@ -764,13 +785,61 @@ def _solve_self_collision_kernel(x0, dx, w, pi, pj, count, distance, mu_s, mu_k,
     return dx + vel, shift
 
 
-def _contact_geometry(colliders, x0, dx):
-    """Closest geom of each particle at x0 + dx, phi corrected for the rounding of x0 + dx."""
+class _ContactCull(NamedTuple):
+    """A frame's particles near an ellipsoid (``SolverConfig.ellipsoid_capacity``)."""
+
+    idx: jax.Array  # (E,) int32 particle indices, padded with P
+    near: jax.Array  # (P,) bool
+    overflow: jax.Array  # () bool, more than E particles near
+    ellipsoids: np.ndarray  # static geom indices of the ellipsoids
+    others: np.ndarray  # static geom indices of the other geoms
+
+
+def _contact_cull(colliders, config: SolverConfig, x, can):
+    """The particles (of `can`) whose exact ellipsoid distances a frame starting at x computes,
+    or None where the config culls nothing or the world has no ellipsoid."""
+    types = np.asarray(colliders.geom_type)
+    ellipsoids = np.flatnonzero(types == colliders_lib.GeomType.ELLIPSOID)
+    if config.ellipsoid_capacity is None or ellipsoids.size == 0:
+        return None
+    bound = jax.vmap(lambda q: colliders_lib.ellipsoid_distance_bound(colliders, q, ellipsoids))(x)
+    near = can & (jnp.min(bound, axis=-1) < config.contact_distance + config.contact_margin)
+    e, p = config.ellipsoid_capacity, x.shape[0]
+    idx = jnp.full((e,), p, jnp.int32).at[pack_slots(near, e)].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
+    return _ContactCull(idx=idx, near=near, overflow=jnp.sum(near) > e, ellipsoids=ellipsoids,
+                        others=np.flatnonzero(types != colliders_lib.GeomType.ELLIPSOID))
+
+
+#: Rounding slack of the cull's check [m]: the bound is taken at x0 + dx as formed in float32.
+_CULL_SLACK_M = 1e-6
+
+
+def _contact_geometry(colliders, x0, dx, cull: _ContactCull | None = None, contact_distance: float = 0.0):
+    """Closest geom of each particle at x0 + dx, phi corrected for the rounding of x0 + dx; with
+    a `cull`, also (P,) bool: particles outside it that the ellipsoids' bound puts within
+    `contact_distance` (their distances were not solved)."""
     p = x0 + dx
-    phi, normal, geom = jax.vmap(lambda q: colliders_lib.closest_geom(colliders, q))(p)
+    if cull is None:
+        phi, normal, geom = jax.vmap(lambda q: colliders_lib.closest_geom(colliders, q))(p)
+        miss = None
+    else:
+        n = p.shape[0]
+        dist = lambda geoms: lambda q: colliders_lib.signed_distance(colliders, q, geoms)  # noqa: E731
+        phi_o, normal_o = jax.vmap(dist(cull.others))(p)  # (P, G_o)
+        bound = jax.vmap(lambda q: colliders_lib.ellipsoid_distance_bound(colliders, q, cull.ellipsoids))(p)
+        phi_n, normal_n = jax.vmap(dist(cull.ellipsoids))(p[jnp.minimum(cull.idx, n - 1)])  # (E, G_e)
+        phi_e = bound.at[cull.idx].set(phi_n, mode="drop")
+        normal_e = jnp.zeros(bound.shape + (3,), p.dtype).at[cull.idx].set(normal_n, mode="drop")
+        inverse = np.argsort(np.concatenate([cull.others, cull.ellipsoids]))
+        phis = jnp.concatenate([phi_o, phi_e], axis=1)[:, inverse]
+        normals = jnp.concatenate([normal_o, normal_e], axis=1)[:, inverse]
+        geom = jnp.argmin(phis, axis=1)
+        phi = jnp.take_along_axis(phis, geom[:, None], axis=1)[:, 0]
+        normal = jnp.take_along_axis(normals, geom[:, None, None], axis=1)[:, 0]
+        miss = ~cull.near & (jnp.min(bound, axis=-1) < contact_distance + _CULL_SLACK_M)
     # (x0 - p) + dx is what float32 lost in forming p; exact for nearby values.
     phi = phi + jnp.sum(normal * ((x0 - p) + dx), axis=-1)
-    return phi, normal, geom.astype(jnp.int32)
+    return phi, normal, geom.astype(jnp.int32), miss
 
 
 def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState, gripper_target):
@@ -811,6 +880,10 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         elif config.self_collision:
             nl = self_collision_neighbors(model, config, state.x)
             overflow = nl.overflow
+    cull = None
+    if has_geoms:
+        with jax.named_scope("contact_cull"):
+            cull = _contact_cull(colliders, config, state.x, mask & (w > 0))
     grasp = model.grasp
     tethers = model.tethers
     grip0 = state.gripper
@@ -880,7 +953,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     dx = dx + w[:, None] * step_l
             if has_geoms:
                 with jax.named_scope("contacts"):
-                    phi, normal, geom = _contact_geometry(colliders, x, dx)
+                    phi, normal, geom, miss = _contact_geometry(colliders, x, dx, cull, config.contact_distance)
                     surface = (x + dx) - phi[:, None] * normal
                     c = phi - config.contact_distance
                     can = mask & (w > 0)
@@ -902,7 +975,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     lam_t = lam_t_new
         v = dx / h * damp
         x = x + dx
-        force, friction, anchor, touching, point, nrm, gidx = acc
+        force, friction, anchor, touching, point, nrm, gidx, missed = acc
+        if cull is not None:
+            missed = missed | jnp.any(miss & mask & (w > 0))
         if has_geoms:
             in_contact = lam_n > 0
             touching = touching | in_contact
@@ -918,6 +993,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             point,
             nrm,
             gidx,
+            missed,
         )
         return (x, v, acc), None
 
@@ -929,10 +1005,13 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         jnp.zeros_like(state.x),
         jnp.zeros_like(state.x),
         jnp.full(p, -1, jnp.int32),
+        jnp.zeros((), bool),
     )
     steps = jnp.arange(config.substeps, dtype=dtype)
     (x, v, acc), _ = jax.lax.scan(substep, (state.x, state.v, acc0), steps)
-    force, friction, anchor, touching, point, nrm, gidx = acc
+    force, friction, anchor, touching, point, nrm, gidx, missed = acc
+    # A frame whose ellipsoid cull was too small, or missed a particle, has suspect contacts.
+    cull_miss = missed if cull is None else missed | cull.overflow
     inv_s = 1.0 / config.substeps
 
     # Health check: freeze a scene whose particles went non-finite or faster than blowup_speed.
@@ -965,9 +1044,10 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         anchor_force=jnp.where(ok, anchor * inv_s, 0.0),
         # A frame whose self-collision pairs were truncated missed some: its labels are suspect
         # wherever they are used (``check_rollout`` raises on it; a stream drops the frame).
-        valid=ok & ~overflow,
+        # So is one whose ellipsoid cull was short (SolverConfig.ellipsoid_capacity).
+        valid=ok & ~overflow & ~cull_miss,
     )
-    return new_state, contacts, overflow
+    return new_state, contacts, overflow, cull_miss
 
 
 def step(model: ClothModel, colliders, state: ClothState, gripper_target: jax.Array, *, config: SolverConfig):
@@ -983,7 +1063,7 @@ def step(model: ClothModel, colliders, state: ClothState, gripper_target: jax.Ar
     Returns:
       (new state, Contacts of the frame).
     """
-    new_state, contacts, _ = _frame(model, colliders, config, state, gripper_target)
+    new_state, contacts, _, _ = _frame(model, colliders, config, state, gripper_target)
     return new_state, contacts
 
 
@@ -1001,12 +1081,17 @@ class Rollout:
         ``pair_capacity`` distinct pairs):
         pairs were missed; raise the capacities. Always False
         without self-collision. ``check_rollout`` turns it into an error on the host.
+      contact_cull_miss: (T,) bool, the frame's ellipsoid cull (``ellipsoid_capacity``) had more
+        near particles than slots, or a particle outside it came within contact_distance of an
+        ellipsoid: a contact may have been missed; raise ``ellipsoid_capacity`` or
+        ``contact_margin``. Always False without the cull; None where not recorded.
     """
 
     x: jax.Array
     max_speed: jax.Array
     contacts: Contacts
     neighbor_overflow: jax.Array
+    contact_cull_miss: jax.Array | None = None
 
 
 def rollout(model: ClothModel, colliders, state: ClothState, gripper_path: jax.Array, *, config: SolverConfig):
@@ -1023,9 +1108,10 @@ def rollout(model: ClothModel, colliders, state: ClothState, gripper_path: jax.A
         frame = jax.checkpoint(frame)
 
     def body(st, target):
-        st, contacts, overflow = frame(st, target)
+        st, contacts, overflow, cull_miss = frame(st, target)
         speed = jnp.max(jnp.where(model.mask, safe.safe_norm(st.v), 0.0))
-        return st, Rollout(x=st.x, max_speed=speed, contacts=contacts, neighbor_overflow=overflow)
+        return st, Rollout(x=st.x, max_speed=speed, contacts=contacts, neighbor_overflow=overflow,
+                           contact_cull_miss=cull_miss)
 
     return jax.lax.scan(body, state, gripper_path)
 
@@ -1069,6 +1155,17 @@ def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seed
                f", or more than pair_capacity={config.pair_capacity} pairs in the cloth")
             + "; raise neighbor_capacity / cell_capacity / candidate_capacity / pair_capacity"
             " (or lower self_collision_margin)"
+        )
+    if out.contact_cull_miss is not None and np.asarray(out.contact_cull_miss).any():
+        miss = np.asarray(out.contact_cull_miss)
+        scene_axes = tuple(range(miss.ndim - 1))
+        frames_hit = int(miss.any(axis=scene_axes).sum()) if scene_axes else int(miss.sum())
+        raise SimulationError(
+            f"the ellipsoid contact cull missed in {frames_hit} frame(s): more than "
+            f"ellipsoid_capacity={config.ellipsoid_capacity} particles within "
+            f"{config.contact_distance + config.contact_margin:.4g} m of an ellipsoid at a frame's start, or a "
+            f"particle closing in by more than contact_margin={config.contact_margin} m within a frame; "
+            "raise ellipsoid_capacity / contact_margin (or set ellipsoid_capacity=None)"
         )
     bad = [(names[i].item(), int(frames[i])) for i in np.flatnonzero(blown)]
     return {"scenes": int(blown.size), "blown_up": len(bad), "blown_up_scenes": bad}

@@ -28,6 +28,12 @@ from vhr_jax.tasks import trajectories as traj
 from vhr_jax.tasks.scene import Scene, assemble, camera_looking_at, solver_for_cloth
 from vhr_jax.tasks.splits import Split, held_out
 
+#: Gown particles whose exact distance to the torso ellipsoid a frame solves (the others are
+#: held off it by a bound, ``SolverConfig.ellipsoid_capacity``): a full-size training
+#: trajectory (scene 1, 300 frames, CPU) had at most 412 of its 4,638 within the 2 cm watched,
+#: 54 on average; the torso's root search was the largest part of a CPU generation step.
+ELLIPSOID_CAPACITY = 1024
+
 #: The dressing pose: arm reaching forward and out, elbow slightly bent, hand at chest height.
 DRESSING_POSE = body_lib.ArmPose(upper_arm_yaw_deg=25.0, upper_arm_pitch_deg=-10.0,
                                  forearm_yaw_deg=10.0, forearm_pitch_deg=0.0)
@@ -111,7 +117,8 @@ class DressingConfig:
         solver = self.solver
         if solver is None:
             cloth = gown_cloth(self.gown, self.material, self.pose, self.tether_slack)[0]  # the scenes' (cached)
-            solver = solver_for_cloth(xpbd.SolverConfig(), self.gown.spacing_m, cloth.particle_count, True)
+            solver = solver_for_cloth(xpbd.SolverConfig(ellipsoid_capacity=ELLIPSOID_CAPACITY), self.gown.spacing_m,
+                                      cloth.particle_count, True)
         return dataclasses.replace(solver, grasp_force_limit=self.grasp_force_limit_n)
 
 
