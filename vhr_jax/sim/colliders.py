@@ -641,7 +641,7 @@ def ellipsoid_distance_bound(colliders: Colliders, x: jax.Array, geoms) -> jax.A
     size = colliders.size[geoms]
     x_local = _rotate(colliders.rot[geoms], x - colliders.pos[geoms], transpose=True)
     scaled = x_local / size
-    return jnp.min(size, axis=-1) * (jnp.sqrt(_sum3(scaled * scaled)) - 1.0)
+    return jnp.min(size, axis=-1) * (safe_norm(scaled) - 1.0)  # safe: finite gradient at the centre
 
 
 def closest_geom(colliders: Colliders, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
