@@ -111,3 +111,26 @@ def test_a_short_cull_and_an_outrun_cull_are_flagged():
     exact = dataclasses.replace(roomy, ellipsoid_capacity=None)
     _, out = xpbd.rollout(model, col, fast, jnp.zeros((1, 3)), config=exact)
     assert not np.asarray(out.contact_cull_miss).any() and np.asarray(out.contacts.touching).any()
+
+
+def test_gradients_through_the_cull_are_finite_and_equal_the_exact_ones():
+    """A cloth pressed onto an ellipsoid by its grasp: the gradient of the summed contact force
+    with respect to the gripper path is finite and, with every near particle in the cull, the
+    exact path's."""
+    col = val.colliders_of([(GeomType.ELLIPSOID, (0.0, 0.0, 0.0), (0.12, 0.1, 0.08))])
+    mesh = cloth_lib.grid_mesh(0.1, 0.1, 5, 5, z=0.09)
+    model = cloth_lib.make_cloth(mesh, grasp_particles=[12], grasp_point=np.asarray(mesh.vertices)[12])
+    state = xpbd.init_state(model, jnp.asarray(mesh.vertices[12], jnp.float32))
+    path = jnp.asarray(mesh.vertices[12], jnp.float32) + jnp.linspace(0.0, -0.012, 4)[:, None] * jnp.array([0, 0, 1.0])
+
+    def loss(path, config):
+        _, out = xpbd.rollout(model, col, state, path, config=config)
+        return jnp.sum(out.contacts.force)
+
+    exact = xpbd.SolverConfig(substeps=8)
+    culled = dataclasses.replace(exact, ellipsoid_capacity=32)
+    g_exact = jax.grad(loss)(path, exact)
+    g_cull = jax.grad(loss)(path, culled)
+    assert float(loss(path, exact)) > 0.01
+    assert np.all(np.isfinite(np.asarray(g_cull))) and np.abs(np.asarray(g_exact)).max() > 0
+    np.testing.assert_allclose(np.asarray(g_cull), np.asarray(g_exact), rtol=1e-4, atol=1e-6)
