@@ -102,6 +102,20 @@ def builder(cloth, solver, candidate_capacity, selection="compact"):
     return jax.jit(jax.vmap(lambda x: xpbd.self_collision_neighbors(cloth, config, x, selection=selection)))
 
 
+def compile_and_time(build, x, repeats: int):
+    """(compiled `build` for x, its compile seconds, median ms of `repeats` calls after a warm one)."""
+    t = time.perf_counter()
+    compiled = build.lower(x).compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(compiled(x))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(x))
+        times.append(time.perf_counter() - t)
+    return compiled, compile_s, 1e3 * float(np.median(times))
+
+
 def pair_builder(cloth, solver, search: str, candidate_capacity):
     config = dataclasses.replace(solver, candidate_capacity=candidate_capacity)
     if search == "table":
@@ -130,16 +144,7 @@ def time_pairs(args, cloth, solver, states, batch, info):
         cap = None if name in ("", "none") else solver.candidate_capacity if name == "task" else int(name)
         build = pair_builder(cloth, solver, search, cap)
         x = jnp.asarray(states[:batch])
-        t = time.perf_counter()
-        compiled = build.lower(x).compile()
-        compile_s = time.perf_counter() - t
-        jax.block_until_ready(compiled(x))
-        times = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(compiled(x))
-            times.append(time.perf_counter() - t)
-        ms = 1e3 * float(np.median(times))
+        compiled, compile_s, ms = compile_and_time(build, x, args.repeats)
         sets, overflow, most_candidates, most_pairs = [], np.zeros(0, bool), 0, 0
         for i in range(0, m - batch + 1, batch):
             got = jax.device_get(compiled(jnp.asarray(states[i:i + batch])))
@@ -194,16 +199,7 @@ def main(argv=None) -> int:
     for name, selection in runs:
         cap = None if name == "none" else solver.candidate_capacity if name == "task" else int(name)
         build = builder(cloth, solver, cap, selection)
-        t = time.perf_counter()
-        compiled = build.lower(x).compile()
-        compile_s = time.perf_counter() - t
-        jax.block_until_ready(compiled(x))
-        times = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(compiled(x))
-            times.append(time.perf_counter() - t)
-        ms = 1e3 * float(np.median(times))
+        compiled, compile_s, ms = compile_and_time(build, x, args.repeats)
         overflow, unequal = 0, 0
         for i, ref in zip(range(0, m - batch + 1, batch), lists):
             got = jax.device_get(compiled(jnp.asarray(states[i:i + batch])))

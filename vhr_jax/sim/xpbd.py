@@ -685,39 +685,31 @@ def _solve_self_collision(x0, dx, w, nl, distance, mu_s, mu_k):
     return dx + vel, shift
 
 
-def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Array, *, selection: str = "compact"):
-    """The neighbour list a frame starting at positions x (P, 3) builds for self-collision
-    (``selection``: ``neighbors.SELECTIONS``, for benchmarks; the same list without overflow)."""
-    return neighbors_lib.neighbor_list(
-        x,
-        model.mask,
+def _search_settings(model: ClothModel, config: SolverConfig) -> dict:
+    """The grid, budget and exclusion settings both self-collision searches share."""
+    return dict(
         radius=config.self_collision_distance + config.self_collision_margin,
-        capacity=config.neighbor_capacity,
         cell_capacity=config.cell_capacity,
         table_size=config.hash_table_size,
         candidate_capacity=config.candidate_capacity,
         rest_positions=model.rest_positions,
         exclusion_radius=config.self_collision_exclusion,
-        selection=selection,
     )
+
+
+def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Array, *, selection: str = "compact"):
+    """The neighbour list a frame starting at positions x (P, 3) builds for self-collision
+    (``selection``: ``neighbors.SELECTIONS``, for benchmarks; the same list without overflow)."""
+    return neighbors_lib.neighbor_list(x, model.mask, capacity=config.neighbor_capacity, selection=selection,
+                                       **_search_settings(model, config))
 
 
 def self_collision_pairs(model: ClothModel, config: SolverConfig, x: jax.Array):
     """The distinct self-collision pairs a frame starting at positions x (P, 3) solves when the
     config has a ``pair_capacity`` (``neighbors.neighbor_pairs``: found once each over a half
     shell of cells, no neighbour table)."""
-    return neighbors_lib.neighbor_pairs(
-        x,
-        model.mask,
-        radius=config.self_collision_distance + config.self_collision_margin,
-        capacity=config.pair_capacity,
-        per_particle=config.neighbor_capacity,
-        cell_capacity=config.cell_capacity,
-        table_size=config.hash_table_size,
-        candidate_capacity=config.candidate_capacity,
-        rest_positions=model.rest_positions,
-        exclusion_radius=config.self_collision_exclusion,
-    )
+    return neighbors_lib.neighbor_pairs(x, model.mask, capacity=config.pair_capacity,
+                                        per_particle=config.neighbor_capacity, **_search_settings(model, config))
 
 
 def pair_list(nl, capacity: int):
