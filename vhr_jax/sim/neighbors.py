@@ -298,8 +298,8 @@ def _grid(x, mask, radius, table_size: int, rest_positions) -> _Grid:
     cell = _cells(x, corner, inv_cell)  # (P, 3)
     bucket = jnp.where(mask, _cell_hash(cell, table_size), table_size)  # masked -> bucket T
 
-    # Sort by bucket (stable, for reproducible slots; the final per-particle sort alone fixes
-    # the output order).
+    # Sort by bucket (stable, for reproducible slots: the table's final per-particle sort fixes
+    # its order alone, the pairs keep the order found).
     sorted_bucket, order = jax.lax.sort(
         (bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True
     )

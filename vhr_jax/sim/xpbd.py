@@ -1132,12 +1132,14 @@ def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seed
     blown = np.asarray(state.blown_up).reshape(-1)
     frames = np.asarray(state.blowup_frame).reshape(-1)
     names = np.arange(blown.size) if seeds is None else np.asarray(seeds).reshape(-1)
-    overflow = np.asarray(out.neighbor_overflow)
-    if overflow.any():
-        scene_axes = tuple(range(overflow.ndim - 1))
-        frames_hit = int(overflow.any(axis=scene_axes).sum()) if scene_axes else int(overflow.sum())
+    def frames_flagged(flags):
+        """Frames (the last axis) flagged in any scene."""
+        flags = np.asarray(flags)
+        return int(flags.reshape(-1, flags.shape[-1]).any(axis=0).sum()) if flags.ndim else int(flags)
+
+    if np.asarray(out.neighbor_overflow).any():
         raise SimulationError(
-            f"self-collision neighbour list overflowed in {frames_hit} frame(s): more than "
+            f"self-collision neighbour list overflowed in {frames_flagged(out.neighbor_overflow)} frame(s): more than "
             f"neighbor_capacity={config.neighbor_capacity} candidates within "
             f"{config.self_collision_distance + config.self_collision_margin:.4g} m of a particle "
             f"or more than cell_capacity={config.cell_capacity} particles in a hash bucket"
@@ -1149,11 +1151,8 @@ def check_rollout(state: ClothState, out: Rollout, config: SolverConfig, *, seed
             " (or lower self_collision_margin)"
         )
     if out.contact_cull_miss is not None and np.asarray(out.contact_cull_miss).any():
-        miss = np.asarray(out.contact_cull_miss)
-        scene_axes = tuple(range(miss.ndim - 1))
-        frames_hit = int(miss.any(axis=scene_axes).sum()) if scene_axes else int(miss.sum())
         raise SimulationError(
-            f"the ellipsoid contact cull missed in {frames_hit} frame(s): more than "
+            f"the ellipsoid contact cull missed in {frames_flagged(out.contact_cull_miss)} frame(s): more than "
             f"ellipsoid_capacity={config.ellipsoid_capacity} particles within "
             f"{config.contact_distance + config.contact_margin:.4g} m of an ellipsoid at a frame's start, or a "
             f"particle closing in by more than contact_margin={config.contact_margin} m within a frame; "
