@@ -90,9 +90,9 @@ PEER_KIND = np.array([int(PointKind.CLOTH), int(PointKind.OBJECT), int(PointKind
 #: Edge capacities are rounded up to this multiple.
 EDGE_MULTIPLE = 256
 LEARNING_RATE = 1e-4
-#: ``--optimizers`` names: Adam over the parameter tree (one update per leaf, as ``vhr_jax.train``), or over
-#: the parameters raveled into one vector (``optax.flatten``: the same arithmetic in a few large kernels, as
-#: PyTorch's multi-tensor Adam does it).
+#: ``--optimizers`` names: Adam over the parameter tree (one update per leaf), or over the parameters raveled
+#: into one vector (``optax.flatten``: the same arithmetic in a few large kernels, as PyTorch's multi-tensor Adam
+#: does it; ``vhr_jax.train``'s default, ``train.flat_optimizer``).
 OPTIMIZERS = {"adam": lambda: optax.adam(LEARNING_RATE), "flat_adam": lambda: optax.flatten(optax.adam(LEARNING_RATE))}
 
 
@@ -570,7 +570,7 @@ def main():
     p.add_argument("--gns-cell-candidates", default="0",
                    help="comma list of GNSConfig.cell_candidates values timed for each GNS variant (0: none, every "
                         "point reads all 27 C slots of its buckets; L: the occupied ones packed into L)")
-    p.add_argument("--optimizers", default="adam",
+    p.add_argument("--optimizers", default="flat_adam",
                    help=f"comma list of {sorted(OPTIMIZERS)} timed in the train and train_model rows: Adam per "
                         "parameter leaf, or over the raveled parameters (optax.flatten; the same updates)")
     p.add_argument("--seed", type=int, default=0)

@@ -198,8 +198,9 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
-# The kernel row with the sweep's vec4 particle layout (SolverConfig.kernel_layout).
-has gen_vec4 && step gen_vec4 ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=vec4
+# The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
+# default, vec4, made the sweep 1.48x faster on an H100).
+has gen_components && step gen_components ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components
 # The kernel row with an older package (BASE: a folder holding an exported vhr_jax/, e.g.
 # `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
 if has gen_base; then

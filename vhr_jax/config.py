@@ -233,10 +233,13 @@ class TrainConfig:
         a force error counts linearly (Huber): force labels are heavy-tailed (a smoke dressing set:
         1 % of the contact points carry 60-87 % of the squared force), and under the squared error
         those few points steer the fit. The validation loss (the best checkpoint) uses the same loss.
-      flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``): the same
-        updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some six small
-        ones (moments, update, finite check); a GPU step pays for each. Its optimiser state is one vector,
-        so checkpoints of the two layouts do not load into each other.
+      flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``, the default):
+        the same updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some six
+        small ones (moments, update, finite check); a GPU step pays for each. On an H100 (2026-12-24) it took
+        the GNS training step at batch 8 in bfloat16 from 25.7 to 21.0 ms (dressing), 13.1 to 6.0 ms
+        (bathing) and 13.8 to 12.5 ms (primitive shapes); on a CPU the two are alike. False: one Adam per
+        leaf. Its optimiser state is one vector, so checkpoints of the two layouts do not load into each
+        other.
     """
 
     steps: int = 2000
@@ -250,7 +253,7 @@ class TrainConfig:
     seed: int = 0
     progress: bool = True
     force_huber_n: float | None = None
-    flat_optimizer: bool = False
+    flat_optimizer: bool = True
 
     def __post_init__(self):
         errors = []

@@ -132,7 +132,7 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
     model, colliders, path = _grasped_drape()
     frames = 10
     configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "kernel")}
-    vec4 = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32, kernel_layout="vec4")
+    components = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32, kernel_layout="components")
 
     def scatter_frames(state, targets):
         def body(s, target):
@@ -146,7 +146,7 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
     assert step > 1e-3
     f0 = np.asarray(contacts.force)
     assert f0[-1].sum() > 0.01
-    for config in (configs["kernel"], vec4):
+    for config in (configs["kernel"], components):
         kernel_frame = jax.jit(jax.vmap(lambda s, t, config=config: xpbd.step(model, colliders, s, t, config=config)))
         k_ends, k_contacts = kernel_frame(starts, path[:frames])
         np.testing.assert_allclose(np.asarray(k_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)

@@ -47,13 +47,19 @@ def test_the_kernel_pass_equals_the_xla_pair_solve(seed, chunk):
     np.testing.assert_allclose(np.asarray(dx + vel), np.asarray(want_dx), rtol=0, atol=2e-7)
     np.testing.assert_allclose(np.asarray(shift), np.asarray(want_shift), rtol=0, atol=2e-7)
     assert float(jnp.abs(vel[3]).max()) == 0.0 and float(jnp.abs(shift[3]).max()) == 0.0  # pinned
-    # Pairs past the count are not read: garbage there changes nothing.
+    # Pairs past the count are not read: garbage there changes nothing. On a GPU the atomic adds land in
+    # any order, so two runs of the same list part by float32 rounding (up to 2.9e-11 m on an H100); a read
+    # garbage pair would move particles by a correction's size (~1e-4 m), which the 1e-9 m bound catches.
+    exact = jax.default_backend() != "gpu"
     junk = jnp.arange(pi.shape[0], dtype=jnp.int32) % model.particle_count
     tail = jnp.arange(pi.shape[0]) >= count
     vel2, shift2 = pair_kernel.solve(x, dx, w, jnp.where(tail, junk, pi), jnp.where(tail, junk[::-1], pj),
                                      count, *ARGS, chunk=chunk)
-    np.testing.assert_array_equal(np.asarray(vel2), np.asarray(vel))
-    np.testing.assert_array_equal(np.asarray(shift2), np.asarray(shift))
+    for got, want in ((vel2, vel), (shift2, shift)):
+        if exact:
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        else:
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-9)
 
 
 def test_a_kernel_rollout_equals_the_scatter_rollout_and_vmaps():

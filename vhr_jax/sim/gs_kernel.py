@@ -29,6 +29,8 @@ A particle's x0 and dx are read and written either as three scattered 4-byte wor
 arrays (``layout="components"``) or as one aligned 16-byte row of (P, 4) copies with a zero fourth
 lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4); the
 projection is written once over a small vector algebra (``LAYOUTS``) and the same for both.
+vec4 is the default: on an H100 it ran the sweep of 256 gown-sized sheets 1.48x faster (132 -> 89 ms
+per two frames, 2026-12-24), the padding copies included.
 """
 
 from __future__ import annotations
@@ -298,7 +300,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
 
 
 def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *, chunk: int,
-          num_warps: int = 4, layout: str = "components", interpret: bool | None = None):
+          num_warps: int = 4, layout: str = "vec4", interpret: bool | None = None):
     """One Gauss-Seidel sweep over every colour of stretch, shear and bend (in that order).
 
     Args:
@@ -309,9 +311,9 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk; each
         colour's remainder pieces follow from its padded size, `color_pieces`).
       num_warps: warps of a scene's program on the GPU.
-      layout: how the kernel reads and writes a particle (``LAYOUTS``): ``"components"``, three
-        scattered 4-byte words of the (P, 3) arrays; ``"vec4"``, one 16-byte row of (P, 4)
-        copies padded with a zero lane (made here, two (P, 4) arrays a call).
+      layout: how the kernel reads and writes a particle (``LAYOUTS``): ``"vec4"`` (default), one
+        16-byte row of (P, 4) copies padded with a zero lane (made here, two (P, 4) arrays a call);
+        ``"components"``, three scattered 4-byte words of the (P, 3) arrays.
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 
     Returns (dx, lams) after the sweep.

@@ -151,8 +151,10 @@ class SolverConfig:
       kernel_warps: GPU warps of the ``"kernel"`` sweep's program per scene; a lane is one row
         per thread (32 x warps rows), the unit a colour is padded to (``gs_kernel.padded_rows``).
       kernel_layout: how the ``"kernel"`` sweep reads and writes a particle (``gs_kernel.LAYOUTS``;
-        the same results up to float32 rounding): ``"components"``, three scattered 4-byte words
-        of the (P, 3) positions; ``"vec4"``, one 16-byte row of (P, 4) copies (a zero lane).
+        the same results up to float32 rounding): ``"vec4"`` (the default), one 16-byte row of
+        (P, 4) copies (a zero lane); ``"components"``, three scattered 4-byte words of the (P, 3)
+        positions. On an H100 (2026-12-24) vec4 took the sweep of 256 gown-sized sheets from 132 to
+        89 ms per two frames and dressing generation from 2,344 to 3,355 frames/s (RESULTS.md).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -183,7 +185,7 @@ class SolverConfig:
     color_update: Literal["scatter", "gather", "kernel", "coalesced"] = "scatter"
     kernel_rows: int = 1024
     kernel_warps: int = 4
-    kernel_layout: Literal["components", "vec4"] = "components"
+    kernel_layout: Literal["components", "vec4"] = "vec4"
 
     def __post_init__(self):
         errors = []
