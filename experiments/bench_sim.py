@@ -372,9 +372,9 @@ def main(argv=None):
                     help="how a colour's corrections reach the particles (SolverConfig.color_update: scatter, "
                          "gather, kernel (the whole sweep as one Pallas kernel), coalesced (particle-major "
                          "under vmap)); a comma list times each in the same process")
-    ap.add_argument("--kernel-layout", type=_strs, default=["components"],
-                    help="'kernel' sweep particle layouts, comma-separated: components, vec4 "
-                         "(SolverConfig.kernel_layout)")
+    ap.add_argument("--kernel-layout", type=_strs, default=["vec4"],
+                    help="'kernel' sweep particle layouts, comma-separated: vec4 (the default), components, "
+                         "interleaved (SolverConfig.kernel_layout)")
     ap.add_argument("--kernel-rows", type=int, default=1024,
                     help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
     ap.add_argument("--kernel-warps", type=int, default=4,

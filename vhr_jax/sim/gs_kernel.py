@@ -27,8 +27,10 @@ same (n, R) layout: (1, R) for stretch and shear, (3, R) for the bending hinges'
 
 A particle's x0 and dx are read and written either as three scattered 4-byte words of the (P, 3)
 arrays (``layout="components"``) or as one aligned 16-byte row of (P, 4) copies with a zero fourth
-lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4); the
-projection is written once over a small vector algebra (``LAYOUTS``) and the same for both.
+lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4), or as
+one 32-byte row holding both (``"interleaved"``: one load and one store a particle, one L2 sector
+where vec4 reads two); the projection is written once over a small vector algebra (``LAYOUTS``) and
+the same for all three.
 vec4 is the default: on an H100 it ran the sweep of 256 gown-sized sheets 1.48x faster (132 -> 89 ms
 per two frames, 2026-12-24), the padding copies included.
 """
@@ -126,7 +128,36 @@ def _root(sq):
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
 
 
-class _Components:
+class _Separate:
+    """A particle of the separate x0 and dx arrays: one read of each, relative coordinates from
+    differences of both, the correction written into dx (the ``components`` and ``vec4`` layouts)."""
+
+    @classmethod
+    def arrays(cls, x0, dx):
+        """The kernel's x0 input and its in-out state made from the (P, 3) arrays."""
+        if cls.width == x0.shape[-1]:
+            return x0, dx
+        return tuple(jnp.pad(a, [(0, 0), (0, cls.width - a.shape[-1])]) for a in (x0, dx))
+
+    @staticmethod
+    def dx_of(state, width):
+        return state[:, :width]
+
+    @classmethod
+    def particles(cls, x0_ref, dx_ref, i):
+        return cls.load(x0_ref, i), cls.load(dx_ref, i)
+
+    @classmethod
+    def rel(cls, a, b):
+        """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a)."""
+        return cls.add(cls.sub(b[0], a[0]), cls.sub(b[1], a[1]))
+
+    @classmethod
+    def add_to_dx(cls, dx_ref, i, p, corr, m):
+        cls.store(dx_ref, i, cls.add(p[1], corr), m)
+
+
+class _Components(_Separate):
     """Vector algebra of the ``"components"`` layout: positions (P, 3); a vector of a chunk's
     rows is a list of three (rows,) arrays, a particle read or written as three 4-byte words."""
 
@@ -152,7 +183,7 @@ class _Components:
     of_components = staticmethod(list)
 
 
-class _Vec4:
+class _Vec4(_Separate):
     """Vector algebra of the ``"vec4"`` layout: positions (P, 4), the fourth lane zero; a vector
     of a chunk's rows is one (rows, 4) array, a particle read or written as one 16-byte row
     (one aligned vector load or store a particle instead of three scattered words)."""
@@ -188,8 +219,42 @@ class _Vec4:
         return out
 
 
+class _Interleaved(_Vec4):
+    """The ``"interleaved"`` layout: a particle's x0 and dx side by side in one 32-byte row of a
+    (P, 2, 4) in-out state (lanes [x0, 0, dx, 0]), read with one load, one L2 sector, where the
+    separate layouts touch two; vectors are the vec4 layout's (rows, 4) arrays. The kernel writes
+    the whole row back, x0 unchanged (x0 + 0), so the store is one aligned 32-byte row too."""
+
+    @staticmethod
+    def arrays(x0, dx):
+        pad = lambda a: jnp.pad(a, [(0, 0), (0, 4 - a.shape[-1])])
+        return jnp.zeros((1, 4), x0.dtype), jnp.stack([pad(x0), pad(dx)], axis=1)  # x0 lives in the state
+
+    @staticmethod
+    def dx_of(state, width):
+        return state[:, 1, :width]
+
+    @staticmethod
+    def _index(i):
+        return i[:, None, None], jnp.arange(2)[None, :, None], jnp.arange(4)[None, None, :]
+
+    @classmethod
+    def particles(cls, x0_ref, state_ref, i):
+        return state_ref[cls._index(i)]  # (rows, 2, 4): x0 and dx
+
+    @staticmethod
+    def rel(a, b):
+        """(x0_b - x0_a) + (dx_b - dx_a): the row difference summed over its two halves."""
+        return jnp.sum(b - a, axis=1)
+
+    @classmethod
+    def add_to_dx(cls, state_ref, i, p, corr, m):
+        new = p + jnp.where(jnp.arange(2)[None, :, None] == 1, corr[:, None, :], 0.0)
+        plt.store(state_ref.at[cls._index(i)], new, mask=jnp.broadcast_to(m[:, None, None], new.shape))
+
+
 #: Particle layouts of the kernel (``sweep``'s ``gather``).
-LAYOUTS = {"components": _Components, "vec4": _Vec4}
+LAYOUTS = {"components": _Components, "vec4": _Vec4, "interleaved": _Interleaved}
 
 
 def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Components):
@@ -204,19 +269,16 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
         dx_ref, lam_refs = outs[0], dict(zip([k for k, _, _ in KINDS], outs[1:]))
 
         def gather(i):
-            """Positions x0 + dx of particles i, relative coordinates come from differences."""
-            return V.load(x0_ref, i), V.load(dx_ref, i)
+            """Particles i as x0 and dx, relative coordinates come from differences (``V.rel``)."""
+            return V.particles(x0_ref, dx_ref, i)
 
-        def rel(a, b):
-            """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a)."""
-            return V.add(V.sub(b[0], a[0]), V.sub(b[1], a[1]))
+        rel = V.rel
+        n_particles = dx_ref.shape[0]
 
-        n_particles = x0_ref.shape[0]
-
-        def add(i, d, corr, m):
+        def add(i, p, corr, m):
             # Padding rows point at particle 0: masked, and also sent out of bounds, where the
             # interpret mode's scatter (which writes masked lanes' old values) drops them.
-            V.store(dx_ref, jnp.where(m, i, n_particles), V.add(d, corr), m)
+            V.add_to_dx(dx_ref, jnp.where(m, i, n_particles), p, corr, m)
 
         for name, arity, n_lam in KINDS:
             idx_ref, w_ref, rest_ref, comp_ref, aux_ref, mask_ref = sets[name]
@@ -275,7 +337,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
                     dlam_v = V.of_components(dlams)
                     corr = [V.scale(dlam_v, ws[a] * kw[a]) for a in range(4)]
                 for a in range(arity):
-                    add(ids[a], pts[a][1], corr[a], m)
+                    add(ids[a], pts[a], corr[a], m)
                 for q in range(n_lam):
                     lam_ref[q, sl] = lams[q] + dlams[q]
 
@@ -313,7 +375,8 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       num_warps: warps of a scene's program on the GPU.
       layout: how the kernel reads and writes a particle (``LAYOUTS``): ``"vec4"`` (default), one
         16-byte row of (P, 4) copies padded with a zero lane (made here, two (P, 4) arrays a call);
-        ``"components"``, three scattered 4-byte words of the (P, 3) arrays.
+        ``"components"``, three scattered 4-byte words of the (P, 3) arrays; ``"interleaved"``, one
+        32-byte row of a (P, 2, 4) copy holding both (x0 and dx side by side).
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 
     Returns (dx, lams) after the sweep.
@@ -326,8 +389,7 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
         interpret = jax.default_backend() != "gpu"
     algebra = LAYOUTS[layout]
     width = x0.shape[-1]
-    if algebra.width != width:
-        x0, dx = (jnp.pad(a, [(0, 0), (0, algebra.width - width)]) for a in (x0, dx))
+    x0, dx = algebra.arrays(x0, dx)
     names = [name for name, _, _ in KINDS]
     args = [a for name in names for a in packed[name]] + [x0, dx] + [lams[n] for n in names]
     n_lead = len(args) - 1 - len(names)  # index of dx among the inputs
@@ -343,4 +405,4 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
         name="xpbd_gauss_seidel_sweep",
         **extra,
     )(*args)
-    return out[0][:, :width], dict(zip(names, out[1:]))
+    return algebra.dx_of(out[0], width), dict(zip(names, out[1:]))
