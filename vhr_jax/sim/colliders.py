@@ -141,6 +141,14 @@ _X, _Z = 0, 2
 #: evaluations of the secular function.
 ELLIPSOID_NEWTON_STEPS = 16
 
+
+def _newton_unroll() -> int | bool:
+    """How far the ellipsoid's Newton loop unrolls: fully on a GPU, where the unrolled steps fuse
+    into the surrounding kernel (a loop would launch kernels every step); not at all on a CPU,
+    where XLA, fusing the sixteen unrolled steps into one loop, evaluated earlier steps again for
+    each use: 648 points took 1.95 ms unrolled and 0.086 ms as a loop (2-core CPU, bathing body)."""
+    return 1 if jax.default_backend() == "cpu" else True
+
 #: Default mesh grid nodes per axis.
 DEFAULT_GRID_RESOLUTION = 32
 #: Smallest usable grid: trilinear interpolation needs two nodes per axis.
@@ -374,7 +382,7 @@ def _ellipsoid_root(n, rm1):
         g = _sum3(w * w)
         return jnp.clip(sigma + safe_div(2.0 * g * (1.0 - jnp.sqrt(g)), fprime), lo, hi)
 
-    sigma = jax.lax.fori_loop(0, ELLIPSOID_NEWTON_STEPS, newton, lo, unroll=True)
+    sigma = jax.lax.fori_loop(0, ELLIPSOID_NEWTON_STEPS, newton, lo, unroll=_newton_unroll())
     return jnp.where(_ellipsoid_degenerate(n, rm1), 0.0, sigma)
 
 
