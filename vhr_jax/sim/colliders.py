@@ -149,6 +149,7 @@ def _newton_unroll() -> int | bool:
     each use: 648 points took 1.95 ms unrolled and 0.086 ms as a loop (2-core CPU, bathing body)."""
     return 1 if jax.default_backend() == "cpu" else True
 
+
 #: Default mesh grid nodes per axis.
 DEFAULT_GRID_RESOLUTION = 32
 #: Smallest usable grid: trilinear interpolation needs two nodes per axis.
