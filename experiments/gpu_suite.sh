@@ -191,8 +191,6 @@ fi
 # phase and kind (command buffers off), GNS_TRAIN_DTYPES as gns_train.
 has gns_train_profile && XLA_FLAGS=$NOCB step gns_train_profile ${GNS_PROFILE_LIMIT:-120} $PY experiments/bench_models.py --models gns --sizes ${GNS_TRAIN_SIZES:-dressing} --batches 8 --modes train_model --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --profile
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
-# The running count of a mask by cumsum and by a GEMM (vhr_jax.packing.running_count) at the generation step's shapes.
-has packing && step packing ${PACKING_LIMIT:-90} $PY experiments/bench_packing.py --batch ${PACKING_BATCH:-256}
 # Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
 # A row on a fresh H100 took 53-55 s to initialise its carry (2026-12-24): 85 s cut every row before timing.
 if has gen_updates; then

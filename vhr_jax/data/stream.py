@@ -43,7 +43,6 @@ from vhr_jax import labels as labels_lib
 from vhr_jax import tasks
 from vhr_jax.data import frames as frames_lib
 from vhr_jax.data.frames import Frames
-from vhr_jax.packing import running_count
 from vhr_jax.sense import observe as observe_lib
 from vhr_jax.sense import scene_view
 from vhr_jax.sim import xpbd
@@ -345,7 +344,7 @@ def add(buffer: Buffer, frames: Frames) -> Buffer:
         raise ValueError(f"frames of {frames.capacity} points cannot go into a buffer of {buffer.frames.capacity}")
     if count > slots:
         raise ValueError(f"{count} frames per write exceed the buffer's {slots} slots: grow the buffer")
-    rank = running_count(frames.valid) - 1
+    rank = jnp.cumsum(frames.valid.astype(jnp.int32)) - 1
     position = jnp.where(frames.valid, (buffer.written + rank) % slots, slots)  # slot C = dropped
     stored = jax.tree.map(lambda old, new: old.at[position].set(new, mode="drop"), buffer.frames, frames)
     return Buffer(frames=stored, written=buffer.written + jnp.sum(frames.valid).astype(jnp.int32))

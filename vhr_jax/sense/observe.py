@@ -34,7 +34,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vhr_jax.packing import running_count
 from vhr_jax.sense import camera as camera_lib
 from vhr_jax.sense import raycast
 from vhr_jax.sense import voxel as voxel_lib
@@ -221,7 +220,7 @@ def assemble(object_points, object_keep, cloth_points, cloth_mask, gripper, grip
     # Ranks over [object, cloth]; over capacity every (count / room)-th point is kept (the first
     # of each slot), so both groups are thinned evenly instead of the cloth tail being cut.
     real = jnp.concatenate([object_keep, cloth_mask])
-    rank = running_count(real) - 1
+    rank = jnp.cumsum(real.astype(jnp.int32)) - 1
     # Dropped points get slot first + room = capacity: out of range for the scatters below.
     slot = first + voxel_lib.even_slots(rank, real, kept + cloth_count, capacity - first)
     object_slot, cloth_slot = slot[: object_keep.shape[0]], slot[object_keep.shape[0]:]

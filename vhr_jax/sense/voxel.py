@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vhr_jax.packing import running_count
 from vhr_jax.safe import safe_div
 
 #: Voxel size of the VHR paper [m].
@@ -105,7 +104,7 @@ def voxel_filter(points: jax.Array, mask: jax.Array, *, voxel_size: float, capac
     valid = jnp.take(mask, order)
     key = jnp.stack(sorted_keys, axis=-1)
     new_run = jnp.concatenate([jnp.ones((min(n, 1),), bool), jnp.any(key[1:] != key[:-1], axis=-1)])
-    run = running_count(new_run) - 1
+    run = jnp.cumsum(new_run.astype(jnp.int32)) - 1
     count = jnp.sum(new_run & valid).astype(jnp.int32)
     # Over capacity: keep every (count / C)-th voxel, evenly spread; C is dropped by segment_sum.
     segment = even_slots(run, valid, count, capacity)
@@ -151,7 +150,7 @@ def compact_points(points: jax.Array, mask: jax.Array, capacity: int):
       points (may exceed C); overflow: () bool, count > C.
     """
     mask = jnp.asarray(mask, bool)
-    rank = running_count(mask) - 1
+    rank = jnp.cumsum(mask.astype(jnp.int32)) - 1
     count = jnp.sum(mask).astype(jnp.int32)
     slot = even_slots(rank, mask, count, capacity)
     packed = jnp.zeros((capacity, 3), points.dtype).at[slot].set(points, mode="drop")

@@ -810,17 +810,6 @@ def _contact_cull(colliders, config: SolverConfig, x, can):
 _CULL_SLACK_M = 1e-6
 
 
-def _closest_of(colliders, geoms):
-    """(3,) point -> the smallest signed distance to the static `geoms`, its normal and its place in `geoms`."""
-
-    def closest(q):
-        phi, normal = colliders_lib.signed_distance(colliders, q, geoms)
-        k = jnp.argmin(phi)
-        return phi[k], normal[k], k
-
-    return closest
-
-
 def _contact_geometry(colliders, x0, dx, cull: _ContactCull | None = None, contact_distance: float = 0.0):
     """Closest geom of each particle at x0 + dx, phi corrected for the rounding of x0 + dx; with
     a `cull`, also (P,) bool: particles outside it that the ellipsoids' bound puts within
@@ -831,24 +820,18 @@ def _contact_geometry(colliders, x0, dx, cull: _ContactCull | None = None, conta
         miss = None
     else:
         n = p.shape[0]
-        others, ellipsoids = np.asarray(cull.others), np.asarray(cull.ellipsoids)
-        # Each group's closest geom first, then the nearer of the two: no (P, G, 3) normals built,
-        # permuted and gathered. Ties go to the lower geom index, as one argmin over all G would.
-        bound = jax.vmap(lambda q: colliders_lib.ellipsoid_distance_bound(colliders, q, ellipsoids))(p)
-        phi_n, normal_n, arg_n = jax.vmap(_closest_of(colliders, ellipsoids))(p[jnp.minimum(cull.idx, n - 1)])
-        phi_e = jnp.min(bound, axis=-1).at[cull.idx].set(phi_n, mode="drop")  # bounds off the cull
-        geom_e = jnp.asarray(ellipsoids, jnp.int32)[jnp.argmin(bound, axis=-1)].at[cull.idx].set(
-            jnp.asarray(ellipsoids, jnp.int32)[arg_n], mode="drop")
-        normal_e = jnp.zeros_like(p).at[cull.idx].set(normal_n, mode="drop")
-        if others.size:
-            phi_o, normal_o, arg_o = jax.vmap(_closest_of(colliders, others))(p)
-            geom_o = jnp.asarray(others, jnp.int32)[arg_o]
-            take_e = (phi_e < phi_o) | ((phi_e == phi_o) & (geom_e < geom_o))
-            phi = jnp.where(take_e, phi_e, phi_o)
-            normal = jnp.where(take_e[:, None], normal_e, normal_o)
-            geom = jnp.where(take_e, geom_e, geom_o)
-        else:
-            phi, normal, geom = phi_e, normal_e, geom_e
+        dist = lambda geoms: lambda q: colliders_lib.signed_distance(colliders, q, geoms)  # noqa: E731
+        phi_o, normal_o = jax.vmap(dist(cull.others))(p)  # (P, G_o)
+        bound = jax.vmap(lambda q: colliders_lib.ellipsoid_distance_bound(colliders, q, cull.ellipsoids))(p)
+        phi_n, normal_n = jax.vmap(dist(cull.ellipsoids))(p[jnp.minimum(cull.idx, n - 1)])  # (E, G_e)
+        phi_e = bound.at[cull.idx].set(phi_n, mode="drop")
+        normal_e = jnp.zeros(bound.shape + (3,), p.dtype).at[cull.idx].set(normal_n, mode="drop")
+        inverse = np.argsort(np.concatenate([cull.others, cull.ellipsoids]))
+        phis = jnp.concatenate([phi_o, phi_e], axis=1)[:, inverse]
+        normals = jnp.concatenate([normal_o, normal_e], axis=1)[:, inverse]
+        geom = jnp.argmin(phis, axis=1)
+        phi = jnp.take_along_axis(phis, geom[:, None], axis=1)[:, 0]
+        normal = jnp.take_along_axis(normals, geom[:, None, None], axis=1)[:, 0]
         miss = ~cull.near & (jnp.min(bound, axis=-1) < contact_distance + _CULL_SLACK_M)
     # (x0 - p) + dx is what float32 lost in forming p; exact for nearby values.
     phi = phi + jnp.sum(normal * ((x0 - p) + dx), axis=-1)
