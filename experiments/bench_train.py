@@ -23,7 +23,9 @@ Keys: `task`, `model`, `preset`, `envs`, `particles` (per scene), `substeps`, `f
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
+import os
 import sys
 import time
 
@@ -182,12 +184,33 @@ def main(argv=None):
                         help="trace two training calls: op time per named scope, phase and op kind, and the top ops "
                              "(train_profile key)")
     parser.add_argument("--override", action="append", default=[], help="a dotted config override (repeatable)")
+    parser.add_argument("--dump-hlo", default=None, metavar="DIR",
+                        help="write each task's compiled generation program (XLA's optimised HLO text, gzipped) "
+                             "into DIR and time nothing")
     args = parser.parse_args(argv)
+    if args.dump_hlo:
+        return dump_hlo(args)
     rows = []
     for task in args.tasks.split(","):
         for envs in (int(e) for e in args.envs.split(",")):
             rows += run_task(task, envs, args)
     print_table(rows)
+
+
+def dump_hlo(args):
+    """The optimised HLO of each task's generation program, compiled for the abstract carry (no scene is
+    simulated), as DIR/<task>_<envs>_generate.hlo.txt.gz; one JSON line per program."""
+    os.makedirs(args.dump_hlo, exist_ok=True)
+    for task in args.tasks.split(","):
+        for envs in (int(e) for e in args.envs.split(",")):
+            trainer = make_trainer(task, "gnn", envs, args)
+            t0 = time.perf_counter()
+            text = trainer.generate.lower(trainer.abstract_carry()).compile().as_text()
+            path = os.path.join(args.dump_hlo, f"{task}_{envs}_generate.hlo.txt.gz")
+            with gzip.open(path, "wt") as f:
+                f.write(text)
+            print(json.dumps({"task": task, "envs": envs, "hlo": path, "chars": len(text),
+                              "compile_s": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}), flush=True)
 
 
 def print_table(rows, out=sys.stderr):

@@ -149,7 +149,10 @@ def distribute_forces(points, point_mask, contact_points, contact_forces, contac
     weight = jnp.where(any_exact, exact.astype(d2.dtype), inverse)
     total = jnp.sum(weight, axis=1, keepdims=True)
     share = safe.safe_div(weight, total)
-    force = jnp.sum(share * contact_forces[:, None], axis=0)
+    # The barrier keeps this sum a reduction of its own: on a GPU, XLA fused it into the replay
+    # buffer's scatter of the labels (``data.stream.add``), where each thread summed its point's
+    # 1,536 contacts alone, a row apart from its neighbours' (3.9 ms of a dressing step's 73).
+    force = jax.lax.optimization_barrier(jnp.sum(share * contact_forces[:, None], axis=0))
     reached = jnp.any(within, axis=1)
     unassigned = jnp.sum(jnp.where(reached, 0.0, contact_forces))
     return force, unassigned
