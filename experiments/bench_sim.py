@@ -373,8 +373,8 @@ def main(argv=None):
                          "gather, kernel (the whole sweep as one Pallas kernel), coalesced (particle-major "
                          "under vmap)); a comma list times each in the same process")
     ap.add_argument("--kernel-layout", type=_strs, default=["vec4"],
-                    help="'kernel' sweep particle layouts, comma-separated: vec4 (the default), components, "
-                         "interleaved (SolverConfig.kernel_layout)")
+                    help="'kernel' sweep particle layouts, comma-separated: vec4 (the default), components "
+                         "(SolverConfig.kernel_layout)")
     ap.add_argument("--kernel-rows", type=int, default=1024,
                     help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
     ap.add_argument("--kernel-warps", type=int, default=4,

@@ -201,8 +201,6 @@ fi
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).
 has gen_components && step gen_components ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components
-# ... and with x0 and dx side by side in one 32-byte row a particle (kernel_layout=interleaved).
-has gen_interleaved && step gen_interleaved ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=interleaved
 # The kernel row with an older package (BASE: a folder holding an exported vhr_jax/, e.g.
 # `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
 if has gen_base; then
@@ -211,6 +209,11 @@ if has gen_base; then
   else
     echo "== gen_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
   fi
+fi
+# The compiled generation program's HLO (no scene simulated), and what each of its kernels writes (hlo_fusions.py).
+if has hlo; then
+  step hlo ${HLO_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --override data.color_update=kernel --dump-hlo "$OUT/hlo"
+  for f in "$OUT"/hlo/*.hlo.txt.gz; do [ -f "$f" ] && $PY experiments/hlo_fusions.py "$f" --top 40 > "${f%.hlo.txt.gz}.kernels.jsonl" 2> "${f%.hlo.txt.gz}.kernels.txt"; done
 fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
@@ -226,9 +229,9 @@ if has kernel_chunks; then
     XLA_FLAGS=$NOCB step "kernel_${rw%:*}_${rw#*:}" 60 $PY experiments/bench_sim.py --sizes 68 --batches 256 --methods gauss_seidel --color-update kernel --kernel-rows ${rw%:*} --kernel-warps ${rw#*:} --frames 2 --max-particles 0 --profile
   done
 fi
-# The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, x0 and dx in one 32-byte row, three 4-byte
+# The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, or three 4-byte
 # words of each) on the same sheet, alternated, one process.
-has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-100} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout ${KERNEL_LAYOUTS:-vec4,interleaved,vec4,interleaved,components} --frames 2 --max-particles 0
+has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-100} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout ${KERNEL_LAYOUTS:-vec4,components,vec4,components} --frames 2 --max-particles 0
 # The GNS batched at 32 (and 16) in bfloat16 and float32, autotuner on: per-frame inference.
 has gns_b32 && VHR_JAX_GPU_AUTOTUNE=1 step gns_b32 ${GNS_B32_LIMIT:-150} $PY experiments/bench_models.py --models gns --gns-dtype bfloat16,float32 --sizes dressing --batches 32,16 --modes infer_model,infer
 has gen_substeps && step gen_substeps ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}

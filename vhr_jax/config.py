@@ -75,7 +75,7 @@ class DataConfig:
       substeps: solver substeps per frame (None: the task's).
       color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather``,
         ``kernel`` or ``coalesced`` (``xpbd.SolverConfig.color_update``; None: the task's).
-      kernel_layout: how the ``kernel`` sweep reads a particle, ``components``, ``vec4`` or ``interleaved``
+      kernel_layout: how the ``kernel`` sweep reads a particle, ``components`` or ``vec4``
         (``xpbd.SolverConfig.kernel_layout``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
@@ -149,9 +149,8 @@ class DataConfig:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
         if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced"):
             errors.append(f"data.color_update must be scatter, gather, kernel, coalesced or none, got {self.color_update!r}")
-        if self.kernel_layout not in (None, "components", "vec4", "interleaved"):
-            errors.append(f"data.kernel_layout must be components, vec4, interleaved or none, "
-                          f"got {self.kernel_layout!r}")
+        if self.kernel_layout not in (None, "components", "vec4"):
+            errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:

@@ -81,10 +81,9 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
     moved = float(jnp.abs(want_dx - dx).max())
     assert moved > 1e-3  # the sweep does real work on this state
     # Several chunks a colour; a chunk below the lane; colours of whole chunks plus remainder
-    # pieces, or of pieces alone; one power-of-two piece a colour; every particle layout.
+    # pieces, or of pieces alone; one power-of-two piece a colour; both particle layouts.
     settings = [(16, 4, "components"), (32, 4, "components"), (64, 1, "components"), (128, 1, "components"),
-                (1024, 4, "components"), (16, 4, "vec4"), (1024, 4, "vec4"), (64, 1, "interleaved"),
-                (1024, 4, "interleaved")]
+                (1024, 4, "components"), (16, 4, "vec4"), (64, 1, "vec4"), (1024, 4, "vec4")]
     for chunk, warps, layout in settings:
         lane = 32 * warps
         packed, colors = xpbd._kernel_blocks(blocks, chunk, warps)
@@ -133,8 +132,7 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
     model, colliders, path = _grasped_drape()
     frames = 10
     configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "kernel")}
-    others = [xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32, kernel_layout=layout)
-              for layout in ("components", "interleaved")]
+    components = xpbd.SolverConfig(substeps=8, color_update="kernel", kernel_rows=32, kernel_layout="components")
 
     def scatter_frames(state, targets):
         def body(s, target):
@@ -148,7 +146,7 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
     assert step > 1e-3
     f0 = np.asarray(contacts.force)
     assert f0[-1].sum() > 0.01
-    for config in (configs["kernel"], *others):
+    for config in (configs["kernel"], components):
         kernel_frame = jax.jit(jax.vmap(lambda s, t, config=config: xpbd.step(model, colliders, s, t, config=config)))
         k_ends, k_contacts = kernel_frame(starts, path[:frames])
         np.testing.assert_allclose(np.asarray(k_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
@@ -219,7 +217,8 @@ def test_kernel_needs_isometric_bending_and_valid_chunks():
         xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="kernel"))
     with pytest.raises(ValueError, match="kernel_rows"):
         xpbd.SolverConfig(color_update="kernel", kernel_rows=100)
-    with pytest.raises(ValueError, match="kernel_layout"):
-        xpbd.SolverConfig(color_update="kernel", kernel_layout="vec3")
+    for layout in ("vec3", "interleaved"):  # interleaved: removed, 1.58x slower than vec4 on an H200
+        with pytest.raises(ValueError, match=r"kernel_layout must be one of \['components', 'vec4'\]"):
+            xpbd.SolverConfig(color_update="kernel", kernel_layout=layout)
     with pytest.raises(ValueError, match="kernel_warps"):
         xpbd.SolverConfig(color_update="kernel", kernel_warps=3)

@@ -27,12 +27,13 @@ same (n, R) layout: (1, R) for stretch and shear, (3, R) for the bending hinges'
 
 A particle's x0 and dx are read and written either as three scattered 4-byte words of the (P, 3)
 arrays (``layout="components"``) or as one aligned 16-byte row of (P, 4) copies with a zero fourth
-lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4), or as
-one 32-byte row holding both (``"interleaved"``: one load and one store a particle, one L2 sector
-where vec4 reads two); the projection is written once over a small vector algebra (``LAYOUTS``) and
-the same for all three.
+lane (``"vec4"``: a bending row's 24 scattered loads and 12 scattered stores become 8 and 4); the
+projection is written once over a small vector algebra (``LAYOUTS``) and the same for both.
 vec4 is the default: on an H100 it ran the sweep of 256 gown-sized sheets 1.48x faster (132 -> 89 ms
-per two frames, 2026-12-24), the padding copies included.
+per two frames, 2026-12-24), the padding copies included. A third layout, x0 and dx side by side in
+one 32-byte row of a (P, 2, 4) copy (one L2 sector read a particle where vec4 reads two), was
+removed: on an H200 it ran the sweep of a 68 x 68 sheet in 256 scenes 1.58x slower than vec4
+(114.3 against 72.3 ms per two frames, 2026-12-24).
 """
 
 from __future__ import annotations
@@ -219,42 +220,8 @@ class _Vec4(_Separate):
         return out
 
 
-class _Interleaved(_Vec4):
-    """The ``"interleaved"`` layout: a particle's x0 and dx side by side in one 32-byte row of a
-    (P, 2, 4) in-out state (lanes [x0, 0, dx, 0]), read with one load, one L2 sector, where the
-    separate layouts touch two; vectors are the vec4 layout's (rows, 4) arrays. The kernel writes
-    the whole row back, x0 unchanged (x0 + 0), so the store is one aligned 32-byte row too."""
-
-    @staticmethod
-    def arrays(x0, dx):
-        pad = lambda a: jnp.pad(a, [(0, 0), (0, 4 - a.shape[-1])])
-        return jnp.zeros((1, 4), x0.dtype), jnp.stack([pad(x0), pad(dx)], axis=1)  # x0 lives in the state
-
-    @staticmethod
-    def dx_of(state, width):
-        return state[:, 1, :width]
-
-    @staticmethod
-    def _index(i):
-        return i[:, None, None], jnp.arange(2)[None, :, None], jnp.arange(4)[None, None, :]
-
-    @classmethod
-    def particles(cls, x0_ref, state_ref, i):
-        return state_ref[cls._index(i)]  # (rows, 2, 4): x0 and dx
-
-    @staticmethod
-    def rel(a, b):
-        """(x0_b - x0_a) + (dx_b - dx_a): the row difference summed over its two halves."""
-        return jnp.sum(b - a, axis=1)
-
-    @classmethod
-    def add_to_dx(cls, state_ref, i, p, corr, m):
-        new = p + jnp.where(jnp.arange(2)[None, :, None] == 1, corr[:, None, :], 0.0)
-        plt.store(state_ref.at[cls._index(i)], new, mask=jnp.broadcast_to(m[:, None, None], new.shape))
-
-
 #: Particle layouts of the kernel (``sweep``'s ``gather``).
-LAYOUTS = {"components": _Components, "vec4": _Vec4, "interleaved": _Interleaved}
+LAYOUTS = {"components": _Components, "vec4": _Vec4}
 
 
 def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Components):
@@ -375,8 +342,7 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       num_warps: warps of a scene's program on the GPU.
       layout: how the kernel reads and writes a particle (``LAYOUTS``): ``"vec4"`` (default), one
         16-byte row of (P, 4) copies padded with a zero lane (made here, two (P, 4) arrays a call);
-        ``"components"``, three scattered 4-byte words of the (P, 3) arrays; ``"interleaved"``, one
-        32-byte row of a (P, 2, 4) copy holding both (x0 and dx side by side).
+        ``"components"``, three scattered 4-byte words of the (P, 3) arrays.
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 
     Returns (dx, lams) after the sweep.

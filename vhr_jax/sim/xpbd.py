@@ -155,8 +155,8 @@ class SolverConfig:
         (P, 4) copies (a zero lane); ``"components"``, three scattered 4-byte words of the (P, 3)
         positions. On an H100 (2026-12-24) vec4 took the sweep of 256 gown-sized sheets from 132 to
         89 ms per two frames and dressing generation from 2,344 to 3,355 frames/s (RESULTS.md).
-        ``"interleaved"``: a particle's x0 and dx side by side in one 32-byte row (one L2 sector
-        read a particle instead of vec4's two; not yet measured on a GPU).
+        A third layout, x0 and dx side by side in one 32-byte row, was removed: on an H200 it ran
+        the sweep 1.58x slower than vec4 (``gs_kernel``).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -187,7 +187,7 @@ class SolverConfig:
     color_update: Literal["scatter", "gather", "kernel", "coalesced"] = "scatter"
     kernel_rows: int = 1024
     kernel_warps: int = 4
-    kernel_layout: Literal["components", "vec4", "interleaved"] = "vec4"
+    kernel_layout: Literal["components", "vec4"] = "vec4"
 
     def __post_init__(self):
         errors = []
