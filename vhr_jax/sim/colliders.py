@@ -375,12 +375,21 @@ def _ellipsoid_root(n, rm1):
     )
     hi = safe_norm(scaled)
 
+    # The step on the three components as separate scalars, the operations and their order those
+    # of ``_ellipsoid_secular`` (same bits): with 3-vectors, XLA made every unrolled step two GPU
+    # kernels, the step and the den != 0 mask of safe_div over the vector (32 kernels a substep).
+    s_c = [scaled[..., i] for i in range(3)]
+    r_c = [rm1[..., i] for i in range(3)]
+
     def newton(_, sigma):
         # Newton on h = g^-1/2 = 1 with g = |w|^2 = F + 1: sigma - (h - 1) / h' =
         # sigma + 2 g (1 - sqrt(g)) / F'. Clipped to the bracket (F' = 0 only where w = 0). g is
         # written out (fuses on a GPU; as accurate here as the reduction F keeps, measured).
-        _, fprime, w = _ellipsoid_secular(sigma, n, rm1)
-        g = _sum3(w * w)
+        den = [sigma + r for r in r_c]
+        w = [safe_div(s_i, d) for s_i, d in zip(s_c, den)]
+        w_sq = [w_i * w_i for w_i in w]
+        fprime = -2.0 * (safe_div(w_sq[0], den[0]) + safe_div(w_sq[1], den[1]) + safe_div(w_sq[2], den[2]))
+        g = w_sq[0] + w_sq[1] + w_sq[2]
         return jnp.clip(sigma + safe_div(2.0 * g * (1.0 - jnp.sqrt(g)), fprime), lo, hi)
 
     sigma = jax.lax.fori_loop(0, ELLIPSOID_NEWTON_STEPS, newton, lo, unroll=_newton_unroll())
