@@ -4,6 +4,7 @@ On the CPU the kernel runs in Pallas' interpret mode; its Triton lowering (what 
 checked by lowering for CUDA, which needs no GPU.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -108,6 +109,26 @@ def test_one_kernel_sweep_equals_the_xla_sweep(make):
             assert not got[:, s:].any()  # padding rows keep zero multipliers
 
 
+def test_a_sweep_from_zero_multipliers_needs_none():
+    """``lams=None`` (a substep's only iteration): the kernel reads and writes no multipliers and
+    gives the dx of the same sweep from all-zero multipliers, bit for bit, in both layouts."""
+    model = _grid_sheet()
+    rng = np.random.default_rng(1)
+    x0 = jnp.asarray(model.rest_positions)
+    dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
+    blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
+    for chunk, warps, layout in [(32, 4, "components"), (64, 1, "vec4")]:
+        packed, colors = xpbd._kernel_blocks(blocks, chunk, warps)
+        zeros = {name: jnp.zeros((n_lam, packed[name].rest.shape[0]), jnp.float32) for name, _, n_lam in gs_kernel.KINDS}
+        sweep = functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=1.0 / H**2, chunk=chunk,
+                                  num_warps=warps, layout=layout)
+        want_dx, want_lams = jax.jit(sweep)(packed, x0=x0, dx=dx, lams=zeros)
+        got_dx, got_lams = jax.jit(lambda p, x, d: sweep(p, x0=x, dx=d, lams=None))(packed, x0, dx)
+        assert got_lams is None and float(jnp.abs(want_lams["stretch"]).max()) > 0
+        np.testing.assert_array_equal(np.asarray(got_dx), np.asarray(want_dx))
+        assert float(jnp.abs(got_dx - dx).max()) > 1e-3
+
+
 def _grasped_drape():
     colliders = val.colliders_of([(GeomType.SPHERE, (0.0, 0.0, 0.3), (0.15, 0.0, 0.0))])
     mesh = cloth_lib.grid_mesh(0.4, 0.4, 9, 9, z=0.47)
@@ -152,6 +173,13 @@ def test_kernel_rollout_equals_the_scatter_rollout_and_vmaps():
         np.testing.assert_allclose(np.asarray(k_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
         np.testing.assert_allclose(np.asarray(k_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / config.frame_dt)
         np.testing.assert_allclose(np.asarray(k_contacts.force).sum(-1), f0.sum(-1), rtol=1e-3)
+    # Two iterations a substep carry the multipliers from the first into the second.
+    twice = {u: dataclasses.replace(c, iterations=2) for u, c in configs.items()}
+    first = jax.tree.map(lambda a: a[:3], starts)
+    two = {u: jax.jit(jax.vmap(lambda s, t, c=c: xpbd.step(model, colliders, s, t, config=c)))(first, path[:3])[0]
+           for u, c in twice.items()}
+    np.testing.assert_allclose(np.asarray(two["kernel"].x), np.asarray(two["scatter"].x), atol=ONE_FRAME_ATOL_M)
+    assert np.abs(np.asarray(two["scatter"].x) - np.asarray(ends.x[:3])).max() > 10 * ONE_FRAME_ATOL_M
     # Free rollouts, the first three frames.
     free = {u: val.run(model, colliders, path[0], 3, c, path=path[:3])[1] for u, c in configs.items()}
     np.testing.assert_allclose(np.asarray(free["kernel"].x), np.asarray(free["scatter"].x), atol=1e-7)

@@ -224,16 +224,18 @@ class _Vec4(_Separate):
 LAYOUTS = {"components": _Components, "vec4": _Vec4}
 
 
-def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Components):
+def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Components, fresh: bool = False):
     """The kernel body for `colors` = {kind: K} with vector algebra `V` (a ``LAYOUTS`` entry);
-    refs are ordered as in `sweep`."""
+    refs are ordered as in `sweep`. `fresh`: the multipliers start at zero and are neither read
+    nor written (no multiplier refs)."""
 
     def kernel(*refs):
-        n_in = 6 * len(KINDS) + 2 + len(KINDS)
+        n_in = 6 * len(KINDS) + 2 + (0 if fresh else len(KINDS))
         ins, outs = refs[:n_in], refs[n_in:]
         sets = {name: ins[6 * i:6 * i + 6] for i, (name, _, _) in enumerate(KINDS)}
         x0_ref = ins[6 * len(KINDS)]
-        dx_ref, lam_refs = outs[0], dict(zip([k for k, _, _ in KINDS], outs[1:]))
+        dx_ref = outs[0]
+        lam_refs = dict.fromkeys([k for k, _, _ in KINDS]) if fresh else dict(zip([k for k, _, _ in KINDS], outs[1:]))
 
         def gather(i):
             """Particles i as x0 and dx, relative coordinates come from differences (``V.rel``)."""
@@ -263,7 +265,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
                 m = mask_ref[sl] != 0
                 at = comp_ref[sl] * alpha_scale
                 pts = [gather(i) for i in ids]
-                lams = [lam_ref[c, sl] for c in range(n_lam)]
+                lams = [0.0] * n_lam if fresh else [lam_ref[c, sl] for c in range(n_lam)]
                 if name == "stretch":
                     d = rel(pts[0], pts[1])
                     length = V.norm(d)
@@ -305,8 +307,9 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
                     corr = [V.scale(dlam_v, ws[a] * kw[a]) for a in range(4)]
                 for a in range(arity):
                     add(ids[a], pts[a], corr[a], m)
-                for q in range(n_lam):
-                    lam_ref[q, sl] = lams[q] + dlams[q]
+                if not fresh:
+                    for q in range(n_lam):
+                        lam_ref[q, sl] = lams[q] + dlams[q]
 
             def color_step(k, carry, padded=padded, n_chunks=n_chunks, pieces=pieces, project=project):
                 base = k * padded
@@ -336,7 +339,9 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
       packed: kind -> `Packed` (shared by all scenes or batched with them).
       colors: kind -> number of colours K (static).
       x0: (P, 3) substep-start positions; dx: (P, 3) displacements so far.
-      lams: kind -> (n, R) accumulated multipliers.
+      lams: kind -> (n, R) accumulated multipliers, or None: all zero (a substep's first
+        iteration) and not returned; the kernel then reads and writes none (on a GPU the
+        multipliers were 69 MB a substep for 256 gowns, zeros broadcast, read and written back).
       alpha_scale: 1 / h^2. chunk: rows per chunk (a power of two; `pack`'s chunk; each
         colour's remainder pieces follow from its padded size, `color_pieces`).
       num_warps: warps of a scene's program on the GPU.
@@ -345,7 +350,7 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
         ``"components"``, three scattered 4-byte words of the (P, 3) arrays.
       interpret: run as XLA ops (default: unless the default backend is a GPU).
 
-    Returns (dx, lams) after the sweep.
+    Returns (dx, lams) after the sweep (lams None if given None).
     """
     if chunk & (chunk - 1):
         raise ValueError(f"chunk must be a power of two, got {chunk}")
@@ -357,18 +362,20 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
     width = x0.shape[-1]
     x0, dx = algebra.arrays(x0, dx)
     names = [name for name, _, _ in KINDS]
-    args = [a for name in names for a in packed[name]] + [x0, dx] + [lams[n] for n in names]
-    n_lead = len(args) - 1 - len(names)  # index of dx among the inputs
+    fresh = lams is None
+    carried = [] if fresh else names
+    args = [a for name in names for a in packed[name]] + [x0, dx] + [lams[n] for n in carried]
+    n_lead = len(args) - 1 - len(carried)  # index of dx among the inputs
     out_shape = [jax.ShapeDtypeStruct(dx.shape, dx.dtype)] + [
-        jax.ShapeDtypeStruct(lams[n].shape, lams[n].dtype) for n in names]
-    aliases = {n_lead + i: i for i in range(1 + len(names))}
+        jax.ShapeDtypeStruct(lams[n].shape, lams[n].dtype) for n in carried]
+    aliases = {n_lead + i: i for i in range(1 + len(carried))}
     extra = {} if interpret else {"compiler_params": plt.CompilerParams(num_warps=num_warps, num_stages=1)}
     out = pl.pallas_call(
-        _kernel(dict(colors), chunk, float(alpha_scale), barrier=not interpret, V=algebra),
+        _kernel(dict(colors), chunk, float(alpha_scale), barrier=not interpret, V=algebra, fresh=fresh),
         out_shape=out_shape,
         input_output_aliases=aliases,
         interpret=interpret,
         name="xpbd_gauss_seidel_sweep",
         **extra,
     )(*args)
-    return algebra.dx_of(out[0], width), dict(zip(names, out[1:]))
+    return algebra.dx_of(out[0], width), (None if fresh else dict(zip(names, out[1:])))

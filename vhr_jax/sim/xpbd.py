@@ -530,15 +530,28 @@ def _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams):
 
 
 def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, dx, lams):
-    """The Pallas sweep, differentiable: its backward pass is the XLA scatter sweep's."""
+    """The Pallas sweep, differentiable: its backward pass is the XLA scatter sweep's. `lams`
+    None: the multipliers start at zero and are not wanted back (a substep of one iteration):
+    the kernel neither reads nor writes them, and (dx, None) is returned."""
+    sweep = functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=alpha_scale, chunk=config.kernel_rows,
+                              num_warps=config.kernel_warps, layout=config.kernel_layout)
+    if lams is None:
+        shapes = {name: (n_lam, packed[name].rest.shape[0]) for name, _, n_lam in gs_kernel.KINDS}
+
+        def fresh_reference(packed, x0, dx):
+            zeros = {name: jnp.zeros(shape, dx.dtype) for name, shape in shapes.items()}
+            return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, zeros)[0]
+
+        def fresh_kernel(packed, x0, dx):
+            return sweep(packed, x0=x0, dx=dx, lams=None)[0]
+
+        return _with_backward_of(fresh_reference, fresh_kernel)(packed, x0, dx), None
 
     def reference(packed, x0, dx, lams):
         return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)
 
     def kernel(packed, x0, dx, lams):
-        return gs_kernel.sweep(packed, colors, x0, dx, lams, alpha_scale,
-                               chunk=config.kernel_rows, num_warps=config.kernel_warps,
-                               layout=config.kernel_layout)
+        return sweep(packed, x0=x0, dx=dx, lams=lams)
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams)
 
@@ -904,7 +917,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
                 if config.color_update == "kernel" and config.method == "gauss_seidel":
-                    dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams)
+                    # One iteration: its multipliers start at zero and nothing reads them after.
+                    carried = lams if config.iterations > 1 else None
+                    dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, carried)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
                     dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
