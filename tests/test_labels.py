@@ -1,5 +1,7 @@
 """Tests of vhr_jax.labels: force distribution vs NumPy brute force, conservation, d = 0, contacts."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,6 +57,29 @@ def test_matches_numpy_and_conserves_force():
     assert expected_unassigned > 0  # the test has unreachable contacts
     assert float(unassigned) == pytest.approx(expected_unassigned, rel=1e-5)
     assert force.sum() + float(unassigned) == pytest.approx(cf[cm].sum(), rel=1e-5)
+
+
+def test_weights_kept_or_computed_again_give_the_same_bits_and_gradients():
+    """``recompute`` (the accelerator default) computes the weights a second time for the sum
+    over contacts: the same forces bit for bit, exact contacts included, and the same gradient."""
+    rng = np.random.default_rng(3)
+    points = jnp.asarray(rng.uniform(0, 0.2, (200, 3)), jnp.float32)
+    mask = jnp.asarray(rng.random(200) < 0.9)
+    cp = jnp.concatenate([points[:5], jnp.asarray(rng.uniform(-0.05, 0.25, (60, 3)), jnp.float32)])
+    cf = jnp.asarray(rng.uniform(0, 2.0, 65), jnp.float32)
+    cm = jnp.asarray(rng.random(65) < 0.8)
+
+    def spread(p, recompute):
+        return distribute_forces(p, mask, cp, cf, cm, radius=EPS, exponent=XI, recompute=recompute)
+
+    kept, again = (jax.jit(functools.partial(spread, recompute=r))(points) for r in (False, True))
+    assert float(jnp.abs(kept[0]).max()) > 0.1
+    for a, b in zip(kept, again):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    grads = [jax.jit(jax.grad(lambda p, r=r: jnp.sum(spread(p, r)[0] ** 2)))(points) for r in (False, True)]
+    assert float(jnp.abs(grads[0]).max()) > 0
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(grads[0]), rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(grads[0]).max()))
 
 
 def test_contact_exactly_on_points():

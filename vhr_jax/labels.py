@@ -123,20 +123,9 @@ def pack_contacts(contact_points, contact_forces, contact_mask, capacity: int):
     return points, forces, taken, jnp.sum(contact_mask) > capacity
 
 
-def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
-                      *, radius: float, exponent: float):
-    """Spreads contact forces over points with inverse-distance weights inside a radius.
-
-    Args:
-      points: (N, 3) observed object points [m]; point_mask: (N,) bool.
-      contact_points: (P, 3) contact points [m]; contact_forces: (P,) magnitudes [N];
-      contact_mask: (P,) bool, real contacts.
-      radius: eps [m]; exponent: xi.
-
-    Returns:
-      force: (N,) [N]; unassigned: () force that reached no point [N].
-    """
-    contact_forces = jnp.where(contact_mask, contact_forces, 0.0)
+def _weights(points, point_mask, contact_points, radius: float, exponent: float):
+    """(P, N) inverse-distance weights of every contact at every point inside the radius (a
+    contact on a point puts all its weight on the points it lies on), and (P, N) within."""
     # Summed per component (not a length-3 ``sum``): the same value, and it vectorises.
     delta = [contact_points[:, None, i] - points[None, :, i] for i in range(3)]
     d2 = delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2]  # (P, N)
@@ -146,8 +135,39 @@ def distribute_forces(points, point_mask, contact_points, contact_forces, contac
     positive = within & (d2 > 0)
     # w = d^-xi = (d^2)^(-xi / 2), evaluated only where d > 0.
     inverse = jnp.where(positive, _inverse_distance_weight(jnp.where(positive, d2, 1.0), exponent), 0.0)
-    weight = jnp.where(any_exact, exact.astype(d2.dtype), inverse)
+    return jnp.where(any_exact, exact.astype(d2.dtype), inverse), within
+
+
+def _recompute_weights() -> bool:
+    """Whether ``distribute_forces`` computes the weights twice (see there): on an accelerator,
+    where that is cheaper than writing and reading them; not on the CPU, where the powers cost."""
+    return jax.default_backend() != "cpu"
+
+
+def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
+                      *, radius: float, exponent: float, recompute: bool | None = None):
+    """Spreads contact forces over points with inverse-distance weights inside a radius.
+
+    Args:
+      points: (N, 3) observed object points [m]; point_mask: (N,) bool.
+      contact_points: (P, 3) contact points [m]; contact_forces: (P,) magnitudes [N];
+      contact_mask: (P,) bool, real contacts.
+      radius: eps [m]; exponent: xi.
+      recompute: compute the (P, N) weights again for the sum over contacts instead of keeping
+        them from the sum over points (the same bits either way). None: on an accelerator, where
+        keeping them wrote and read 3.2 GB a generation step for 256 dressing frames.
+
+    Returns:
+      force: (N,) [N]; unassigned: () force that reached no point [N].
+    """
+    recompute = _recompute_weights() if recompute is None else recompute
+    contact_forces = jnp.where(contact_mask, contact_forces, 0.0)
+    weight, within = _weights(points, point_mask, contact_points, radius, exponent)
     total = jnp.sum(weight, axis=1, keepdims=True)
+    if recompute:
+        # The barrier keeps XLA from merging the two computations back into one kept array.
+        again = jax.lax.optimization_barrier((points, point_mask, contact_points))
+        weight, _ = _weights(*again, radius, exponent)
     share = safe.safe_div(weight, total)
     # The barrier keeps this sum a reduction of its own: on a GPU, XLA fused it into the replay
     # buffer's scatter of the labels (``data.stream.add``), where each thread summed its point's
