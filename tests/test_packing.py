@@ -1,10 +1,11 @@
-"""``pack_slots`` against a NumPy loop, and the packed scatter it serves."""
+"""``pack_slots`` against a NumPy loop, the packed scatter it serves, and ``packing.searchsorted``."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vhr_jax import packing
 from vhr_jax.packing import pack_slots
 
 
@@ -20,3 +21,16 @@ def test_slots_equal_a_numpy_loop(capacity):
     # The scatter it feeds keeps the first `capacity` True entries in order and drops the rest.
     packed = jnp.full((capacity,), -1).at[pack_slots(mask, capacity)].set(jnp.arange(60), mode="drop")
     np.testing.assert_array_equal(np.asarray(packed), np.pad(np.flatnonzero(mask)[:capacity], (0, max(0, capacity - mask.sum())), constant_values=-1))
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_searchsorted_by_either_method_equals_numpy(side):
+    """``packing.searchsorted``, unrolled (the accelerator default) or as a loop (the CPU's): the
+    indices of ``np.searchsorted``, repeated values and queries past both ends included."""
+    rng = np.random.default_rng(5)
+    values = np.sort(rng.integers(0, 50, 300)).astype(np.int32)
+    queries = np.arange(-3, 55, dtype=np.int32)
+    expect = np.searchsorted(values, queries, side=side)
+    for method in ("scan", "scan_unrolled", None):
+        got = jax.jit(lambda v, q, m=method: packing.searchsorted(v, q, side=side, method=m))(values, queries)
+        np.testing.assert_array_equal(np.asarray(got), expect)

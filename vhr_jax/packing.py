@@ -3,7 +3,8 @@
 The pattern of every capacity-bounded list here (self-collision pairs, neighbour hits, contacts
 for the labels): a running sum gives each kept entry its rank, and a scatter with
 ``mode="drop"`` writes it there; entries not kept, and those past the capacity, get the slot
-``capacity``, which the scatter drops.
+``capacity``, which the scatter drops. Where a list's slots are found by a binary search (bucket
+starts, the render's raster pairs), ``searchsorted`` picks the search's form for the backend.
 """
 
 import jax
@@ -16,3 +17,21 @@ def pack_slots(mask: jax.Array, capacity: int) -> jax.Array:
     entries fill slots 0 .. capacity - 1 in their order."""
     slot = jnp.cumsum(mask, dtype=jnp.int32) - 1
     return jnp.where(mask & (slot < capacity), slot, capacity)
+
+
+def _default_search_method() -> str:
+    return "scan" if jax.default_backend() == "cpu" else "scan_unrolled"
+
+
+def searchsorted(sorted_values: jax.Array, queries: jax.Array, side: str = "left", method: str | None = None):
+    """``jnp.searchsorted`` whose binary search, on an accelerator, is unrolled (``"scan_unrolled"``):
+    XLA then fuses its steps into one kernel, where the default ``"scan"`` is a loop of one kernel
+    (and one pass over every query) per step: 14 steps of a 134 MB pass for the dressing render's
+    raster pairs, 256 scenes. On the CPU the loop is kept. The same indices either way.
+
+    Args:
+      sorted_values: (N,) ascending. queries: any shape. side: ``"left"`` or ``"right"``.
+      method: a ``jnp.searchsorted`` method, or None (the above).
+    """
+    method = _default_search_method() if method is None else method
+    return jnp.searchsorted(sorted_values, queries, side=side, method=method)

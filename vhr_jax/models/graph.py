@@ -51,7 +51,7 @@ import jraph
 import numpy as np
 from flax import struct
 
-from vhr_jax import safe
+from vhr_jax import packing, safe
 from vhr_jax.sense.observation import PointKind
 
 #: The paper's connectivity radius alpha [m].
@@ -162,7 +162,7 @@ def _cell_list(x, kind, mask, radius, r2, edge_capacity, cell_capacity, table_si
     cell = jnp.floor((x - corner) / (radius * (1.0 + CELL_PAD))).astype(jnp.int32)
     bucket = jnp.where(mask, _cell_hash(cell, table_size), table_size)  # masked: never read
     sorted_bucket, order = jax.lax.sort((bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1)
-    start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32)).astype(jnp.int32)
+    start = packing.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32)).astype(jnp.int32)
     occupancy = start[1:] - start[:-1]
     slot = jnp.arange(cell_capacity, dtype=jnp.int32)
     earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)

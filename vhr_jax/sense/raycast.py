@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vhr_jax import packing
 from vhr_jax.safe import EXACT, safe_div, safe_normalize, safe_sqrt
 from vhr_jax.sense import camera as camera_lib
 from vhr_jax.sense.camera import CameraConfig, CameraPose
@@ -446,7 +447,7 @@ def render_cloth_counted(config: CameraConfig, pose: CameraPose, x: jax.Array, f
         end = jnp.cumsum(box_u * box_v)
         pair_count = end[-1]
         slot = jnp.arange(config.raster_pair_capacity, dtype=jnp.int32)
-        face_id = jnp.minimum(jnp.searchsorted(end, slot, side="right"), f - 1).astype(jnp.int32)
+        face_id = jnp.minimum(packing.searchsorted(end, slot, side="right"), f - 1).astype(jnp.int32)
         local = slot - (end[face_id] - box_u[face_id] * box_v[face_id])
         row_len = jnp.maximum(box_u[face_id], 1)
         cu = u_lo[face_id] + local % row_len

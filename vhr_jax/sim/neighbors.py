@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vhr_jax import packing
 from vhr_jax.packing import pack_slots
 
 #: Relative enlargement of the cell edge over ``radius`` [-]. It absorbs the rounding of
@@ -303,7 +304,7 @@ def _grid(x, mask, radius, table_size: int, rest_positions) -> _Grid:
     sorted_bucket, order = jax.lax.sort(
         (bucket, jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True
     )
-    start = jnp.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
+    start = packing.searchsorted(sorted_bucket, jnp.arange(table_size + 1, dtype=jnp.int32))
     start = start.astype(jnp.int32)
     occupancy = start[1:] - start[:-1]  # (T,) particles per bucket (masked bucket excluded)
     # One gather table in bucket order, a row per particle: position, rest position (if any) and
