@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import glob
+import gzip
 import importlib.util
 import json
 import math
@@ -202,6 +203,8 @@ FPS_METHOD = "loop"
 #: time summed per model scope below, per phase (forward / backward) and per op kind.
 PROFILE = False
 PROFILE_TOP = 30
+#: A folder for each compiled program's optimised HLO (``--dump-hlo``), or None.
+DUMP_HLO = None
 #: The imported package's ``EncodeProcessDecode`` fields among these (a BASE package may predate them).
 GNS_NETWORK_FIELDS = {"sorted_receivers"} & {f.name for f in dataclasses.fields(gns.EncodeProcessDecode)}
 #: The imported package's ``GNSConfig`` fields (a row's unset newer fields are dropped for an older package).
@@ -240,6 +243,11 @@ def compile_and_time(fn, args, warmup, iters, donate=None):
         return times[min(len(times) - 1, int(round(p * (len(times) - 1))))]
 
     stats = dict(compile_s=compile_s, median_ms=statistics.median(times), min_ms=times[0], p10_ms=q(0.1), p90_ms=q(0.9), iters=iters)
+    if DUMP_HLO:  # for experiments/hlo_fusions.py: what each kernel writes, how many a call launches
+        os.makedirs(DUMP_HLO, exist_ok=True)
+        stats["hlo"] = os.path.join(DUMP_HLO, f"program_{len(os.listdir(DUMP_HLO)):03d}.hlo.txt.gz")
+        with gzip.open(stats["hlo"], "wt") as f:
+            f.write(compiled.as_text())
     if PROFILE:
         import kernel_profile  # experiments/, beside this script
 
@@ -580,10 +588,13 @@ def main():
     p.add_argument("--peer-args", default="", help="extra arguments for the peer, e.g. '--compile on --tf32 on'")
     p.add_argument("--peer-dump-only", action="store_true", help="use the peer's inputs but do not run its benchmark")
     p.add_argument("--profile", action="store_true", help="add each program's top ops (kernel_profile.py)")
+    p.add_argument("--dump-hlo", default=None, metavar="DIR",
+                   help="write each timed program's optimised HLO (gzipped) into DIR; its row names the file")
     p.add_argument("--inputs", default=None, help="folder of peer-dumped npz inputs (default: experiments/out/peer_inputs with --peer)")
     args = p.parse_args()
-    global PROFILE, FPS_METHOD
+    global PROFILE, FPS_METHOD, DUMP_HLO
     PROFILE = args.profile
+    DUMP_HLO = args.dump_hlo
     FPS_METHOD = args.fps_method
     args.models = args.models.split(",")
     args.fps_unroll = [int(u) for u in args.fps_unroll.split(",")]

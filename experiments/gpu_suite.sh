@@ -215,6 +215,11 @@ if has hlo; then
   step hlo ${HLO_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --override data.color_update=kernel --dump-hlo "$OUT/hlo"
   for f in "$OUT"/hlo/*.hlo.txt.gz; do [ -f "$f" ] && $PY experiments/hlo_fusions.py "$f" --top 40 > "${f%.hlo.txt.gz}.kernels.jsonl" 2> "${f%.hlo.txt.gz}.kernels.txt"; done
 fi
+# The same for the GNS training step on prebuilt graphs (bfloat16, B = 8): its programs' kernels per scope.
+if has hlo_gns; then
+  step hlo_gns ${HLO_GNS_LIMIT:-150} $PY experiments/bench_models.py --models gns --sizes ${GNS_TRAIN_SIZES:-primitive,dressing} --batches 8 --modes train_model --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --iters 3 --train-iters 3 --dump-hlo "$OUT/hlo_gns"
+  for f in "$OUT"/hlo_gns/*.hlo.txt.gz; do [ -f "$f" ] && $PY experiments/hlo_fusions.py "$f" --top 40 --scopes encode,process,decode,radius_graph,compact_batch_edges > "${f%.hlo.txt.gz}.kernels.jsonl" 2> "${f%.hlo.txt.gz}.kernels.txt"; done
+fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
 has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile

@@ -168,6 +168,9 @@ def main(argv=None):
     parser.add_argument("hlo", help="HLO text file (.gz or plain)")
     parser.add_argument("--top", type=int, default=20, help="kernels listed, largest bytes per call first")
     parser.add_argument("--show", default=None, metavar="NAME", help="print one instruction and its fused body")
+    parser.add_argument("--scopes", default=",".join(DEFAULT_SCOPES),
+                        help="comma-separated named scopes to sum over, innermost wins (default: the generation "
+                             "step's; a model's: encode,process,decode,radius_graph,...)")
     args = parser.parse_args(argv)
     opener = gzip.open if args.hlo.endswith(".gz") else open
     with opener(args.hlo, "rt") as f:
@@ -175,7 +178,7 @@ def main(argv=None):
     if args.show:
         print(show(text, args.show))
         return
-    rows = kernels(text)
+    rows = kernels(text, tuple(s for s in args.scopes.split(",") if s))
     rows.sort(key=lambda r: -r["out_bytes_per_call"])
     for r in rows[: args.top]:
         print(json.dumps({"row": "kernel", **r}))
