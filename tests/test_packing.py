@@ -34,3 +34,17 @@ def test_searchsorted_by_either_method_equals_numpy(side):
     for method in ("scan", "scan_unrolled", None):
         got = jax.jit(lambda v, q, m=method: packing.searchsorted(v, q, side=side, method=m))(values, queries)
         np.testing.assert_array_equal(np.asarray(got), expect)
+
+
+def test_select_run_equals_a_search_and_a_gather():
+    """``select_run`` against ``values[min(searchsorted(ends, t, "right"), K - 1)]``: runs of zero length
+    (a bucket read twice), slots past the last run, negative values, under vmap."""
+    rng = np.random.default_rng(9)
+    lengths = rng.integers(0, 6, (50, 14))
+    lengths[:, [2, 3, 9]] = 0
+    ends = np.cumsum(lengths, axis=1).astype(np.int32)
+    values = rng.integers(-1000, 1000, (50, 14)).astype(np.int32)
+    slots = np.arange(80, dtype=np.int32)
+    got = jax.jit(jax.vmap(lambda v, e: packing.select_run(v, e, jnp.asarray(slots))))(values, ends)
+    o = np.minimum(np.stack([np.searchsorted(e, slots, side="right") for e in ends]), 13)
+    np.testing.assert_array_equal(np.asarray(got), np.take_along_axis(values, o, axis=1))

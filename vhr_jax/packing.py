@@ -35,3 +35,22 @@ def searchsorted(sorted_values: jax.Array, queries: jax.Array, side: str = "left
     """
     method = _default_search_method() if method is None else method
     return jnp.searchsorted(sorted_values, queries, side=side, method=method)
+
+
+def select_run(values: jax.Array, ends: jax.Array, slots: jax.Array) -> jax.Array:
+    """``values[o]`` for every slot t of `slots`, o = min(searchsorted(ends, t, "right"), K - 1): the
+    value of the run holding slot t when K runs with non-decreasing running ends `ends` (a cumsum
+    of their lengths) lie end to end, past the last run the last's.
+
+    As ``values[0]`` plus, for each later run c, ``values[c] - values[c - 1]`` where
+    ``ends[c - 1] <= t``: K - 1 compares and adds a slot, no search and no gather. Under ``vmap``
+    over the particles of 256 dressing scenes, the search and its three gathers made XLA write
+    their (particle, candidate, 3) gather indices, 3.1 GB a frame. Exact for integer values.
+
+    Args:
+      values: (K,) per run. ends: (K,) non-decreasing. slots: (S,) int slots.
+    """
+    out = jnp.broadcast_to(values[0], slots.shape)
+    for c in range(1, values.shape[0]):
+        out = out + jnp.where(ends[c - 1] <= slots, values[c] - values[c - 1], 0)
+    return out

@@ -171,7 +171,7 @@ def _cell_list(x, kind, mask, radius, r2, edge_capacity, cell_capacity, table_si
     def candidates(i, cell_i):
         """(S,) candidate indices of point i, whether each slot is read, and how many its buckets hold.
         S = 27 C slots, the first C of each bucket; or the L = `candidate_capacity` occupied ones packed,
-        a running sum of the 27 occupancies mapping slot t to its bucket (a binary search over 27 sums)."""
+        a running sum of the 27 occupancies mapping slot t to its bucket (``packing.select_run``)."""
         b = _cell_hash(cell_i + offsets, table_size)
         repeated = jnp.any((b[:, None] == b[None, :]) & earlier, axis=1)  # same bucket twice
         held = jnp.where(repeated, 0, jnp.minimum(occupancy[b], cell_capacity))  # (27,)
@@ -180,8 +180,8 @@ def _cell_list(x, kind, mask, radius, r2, edge_capacity, cell_capacity, table_si
             return order[s].reshape(-1), (slot < held[:, None]).reshape(-1), jnp.sum(held)
         ends = jnp.cumsum(held)  # slot t lies in bucket o with ends[o - 1] <= t < ends[o]
         t = jnp.arange(candidate_capacity, dtype=jnp.int32)
-        o = jnp.minimum(jnp.searchsorted(ends, t, side="right", method="scan_unrolled"), 26)
-        s = jnp.minimum(start[b[o]] + t - (ends[o] - held[o]), max(n - 1, 0))
+        # Slot t of bucket o is start[b[o]] + t - (ends[o] - held[o]) (``packing.select_run``: no search).
+        s = jnp.minimum(packing.select_run(start[b] - (ends - held), ends, t) + t, max(n - 1, 0))
         return order[s], t < ends[-1], ends[-1]
 
     j, read, held = jax.vmap(candidates)(jnp.arange(n, dtype=jnp.int32), cell)  # (N, S)

@@ -338,8 +338,8 @@ def _candidate_reader(grid: _Grid, cells: int, cell_capacity: int, candidate_cap
             return jnp.minimum(s, last), (slot < held[:, None]).reshape(-1), jnp.sum(held)
         ends = jnp.cumsum(held)  # candidate t lies in bucket o with ends[o-1] <= t < ends[o]
         t = jnp.arange(candidate_capacity, dtype=jnp.int32)
-        o = jnp.minimum(jnp.searchsorted(ends, t, side="right", method="scan_unrolled"), cells - 1)  # no loop
-        s = grid.start[b[o]] + t - (ends[o] - held[o])
+        # Slot t of bucket o is table slot start[b[o]] + t - (ends[o] - held[o]).
+        s = packing.select_run(grid.start[b] - (ends - held), ends, t) + t
         return jnp.minimum(s, last), t < ends[-1], ends[-1]
 
     return read
