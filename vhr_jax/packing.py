@@ -4,7 +4,9 @@ The pattern of every capacity-bounded list here (self-collision pairs, neighbour
 for the labels): a running sum gives each kept entry its rank, and a scatter with
 ``mode="drop"`` writes it there; entries not kept, and those past the capacity, get the slot
 ``capacity``, which the scatter drops. Where a list's slots are found by a binary search (bucket
-starts, the render's raster pairs), ``searchsorted`` picks the search's form for the backend.
+starts, the render's raster pairs), ``searchsorted`` picks the search's form for the backend;
+where a packed slot needs the value of the few runs it falls in (a candidate's bucket among the
+14 or 27 a point reads), ``select_run`` finds it by compares alone.
 """
 
 import jax
