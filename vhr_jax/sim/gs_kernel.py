@@ -129,36 +129,7 @@ def _root(sq):
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, sq, 1.0)), 0.0)
 
 
-class _Separate:
-    """A particle of the separate x0 and dx arrays: one read of each, relative coordinates from
-    differences of both, the correction written into dx (the ``components`` and ``vec4`` layouts)."""
-
-    @classmethod
-    def arrays(cls, x0, dx):
-        """The kernel's x0 input and its in-out state made from the (P, 3) arrays."""
-        if cls.width == x0.shape[-1]:
-            return x0, dx
-        return tuple(jnp.pad(a, [(0, 0), (0, cls.width - a.shape[-1])]) for a in (x0, dx))
-
-    @staticmethod
-    def dx_of(state, width):
-        return state[:, :width]
-
-    @classmethod
-    def particles(cls, x0_ref, dx_ref, i):
-        return cls.load(x0_ref, i), cls.load(dx_ref, i)
-
-    @classmethod
-    def rel(cls, a, b):
-        """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a)."""
-        return cls.add(cls.sub(b[0], a[0]), cls.sub(b[1], a[1]))
-
-    @classmethod
-    def add_to_dx(cls, dx_ref, i, p, corr, m):
-        cls.store(dx_ref, i, cls.add(p[1], corr), m)
-
-
-class _Components(_Separate):
+class _Components:
     """Vector algebra of the ``"components"`` layout: positions (P, 3); a vector of a chunk's
     rows is a list of three (rows,) arrays, a particle read or written as three 4-byte words."""
 
@@ -184,7 +155,7 @@ class _Components(_Separate):
     of_components = staticmethod(list)
 
 
-class _Vec4(_Separate):
+class _Vec4:
     """Vector algebra of the ``"vec4"`` layout: positions (P, 4), the fourth lane zero; a vector
     of a chunk's rows is one (rows, 4) array, a particle read or written as one 16-byte row
     (one aligned vector load or store a particle instead of three scattered words)."""
@@ -238,16 +209,19 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
         lam_refs = dict.fromkeys([k for k, _, _ in KINDS]) if fresh else dict(zip([k for k, _, _ in KINDS], outs[1:]))
 
         def gather(i):
-            """Particles i as x0 and dx, relative coordinates come from differences (``V.rel``)."""
-            return V.particles(x0_ref, dx_ref, i)
+            """Positions x0 + dx of particles i, relative coordinates come from differences."""
+            return V.load(x0_ref, i), V.load(dx_ref, i)
 
-        rel = V.rel
-        n_particles = dx_ref.shape[0]
+        def rel(a, b):
+            """(x_b - x_a) evaluated as (x0_b - x0_a) + (dx_b - dx_a)."""
+            return V.add(V.sub(b[0], a[0]), V.sub(b[1], a[1]))
 
-        def add(i, p, corr, m):
+        n_particles = x0_ref.shape[0]
+
+        def add(i, d, corr, m):
             # Padding rows point at particle 0: masked, and also sent out of bounds, where the
             # interpret mode's scatter (which writes masked lanes' old values) drops them.
-            V.add_to_dx(dx_ref, jnp.where(m, i, n_particles), p, corr, m)
+            V.store(dx_ref, jnp.where(m, i, n_particles), V.add(d, corr), m)
 
         for name, arity, n_lam in KINDS:
             idx_ref, w_ref, rest_ref, comp_ref, aux_ref, mask_ref = sets[name]
@@ -306,7 +280,7 @@ def _kernel(colors: dict, chunk: int, alpha_scale: float, barrier: bool, V=_Comp
                     dlam_v = V.of_components(dlams)
                     corr = [V.scale(dlam_v, ws[a] * kw[a]) for a in range(4)]
                 for a in range(arity):
-                    add(ids[a], pts[a], corr[a], m)
+                    add(ids[a], pts[a][1], corr[a], m)
                 if not fresh:
                     for q in range(n_lam):
                         lam_ref[q, sl] = lams[q] + dlams[q]
@@ -360,7 +334,8 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
         interpret = jax.default_backend() != "gpu"
     algebra = LAYOUTS[layout]
     width = x0.shape[-1]
-    x0, dx = algebra.arrays(x0, dx)
+    if algebra.width != width:
+        x0, dx = (jnp.pad(a, [(0, 0), (0, algebra.width - width)]) for a in (x0, dx))
     names = [name for name, _, _ in KINDS]
     fresh = lams is None
     carried = [] if fresh else names
@@ -378,4 +353,4 @@ def sweep(packed: dict, colors: dict, x0, dx, lams: dict, alpha_scale: float, *,
         name="xpbd_gauss_seidel_sweep",
         **extra,
     )(*args)
-    return algebra.dx_of(out[0], width), (None if fresh else dict(zip(names, out[1:])))
+    return out[0][:, :width], (None if fresh else dict(zip(names, out[1:])))

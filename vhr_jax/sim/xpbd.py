@@ -529,31 +529,22 @@ def _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams):
     return dx, out
 
 
-def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, dx, lams):
-    """The Pallas sweep, differentiable: its backward pass is the XLA scatter sweep's. `lams`
-    None: the multipliers start at zero and are not wanted back (a substep of one iteration):
-    the kernel neither reads nor writes them, and (dx, None) is returned."""
+def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, dx, lams, fresh=False):
+    """The Pallas sweep, differentiable: its backward pass is the XLA scatter sweep's. `fresh`:
+    `lams` are zeros and not wanted back (a substep of one iteration): the kernel neither reads
+    nor writes multipliers, and (dx, None) is returned."""
     sweep = functools.partial(gs_kernel.sweep, colors=colors, alpha_scale=alpha_scale, chunk=config.kernel_rows,
                               num_warps=config.kernel_warps, layout=config.kernel_layout)
-    if lams is None:
-        shapes = {name: (n_lam, packed[name].rest.shape[0]) for name, _, n_lam in gs_kernel.KINDS}
-
-        def fresh_reference(packed, x0, dx):
-            zeros = {name: jnp.zeros(shape, dx.dtype) for name, shape in shapes.items()}
-            return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, zeros)[0]
-
-        def fresh_kernel(packed, x0, dx):
-            return sweep(packed, x0=x0, dx=dx, lams=None)[0]
-
-        return _with_backward_of(fresh_reference, fresh_kernel)(packed, x0, dx), None
 
     def reference(packed, x0, dx, lams):
-        return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)
+        out = _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)
+        return out[0] if fresh else out
 
     def kernel(packed, x0, dx, lams):
-        return sweep(packed, x0=x0, dx=dx, lams=lams)
+        return sweep(packed, x0=x0, dx=dx, lams=None)[0] if fresh else sweep(packed, x0=x0, dx=dx, lams=lams)
 
-    return _with_backward_of(reference, kernel)(packed, x0, dx, lams)
+    out = _with_backward_of(reference, kernel)(packed, x0, dx, lams)
+    return (out, None) if fresh else out
 
 
 def _with_backward_of(reference, fast):
@@ -918,8 +909,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
             with jax.named_scope("cloth_constraints"):
                 if config.color_update == "kernel" and config.method == "gauss_seidel":
                     # One iteration: its multipliers start at zero and nothing reads them after.
-                    carried = lams if config.iterations > 1 else None
-                    dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, carried)
+                    dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams,
+                                             fresh=config.iterations == 1)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
                     dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
