@@ -57,6 +57,7 @@ import sys
 import time
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -94,7 +95,13 @@ LEARNING_RATE = 1e-4
 #: ``--optimizers`` names: Adam over the parameter tree (one update per leaf), or over the parameters raveled
 #: into one vector (``optax.flatten``: the same arithmetic in a few large kernels, as PyTorch's multi-tensor Adam
 #: does it; ``vhr_jax.train``'s default, ``train.flat_optimizer``).
-OPTIMIZERS = {"adam": lambda: optax.adam(LEARNING_RATE), "flat_adam": lambda: optax.flatten(optax.adam(LEARNING_RATE))}
+#: ``flat_params`` (``train_model`` rows only): the parameters themselves live raveled between steps, so the step
+#: takes the gradient of one vector (the leaves' cotangents written into it by one concatenate) and updates it in
+#: place, where ``optax.flatten`` ravels the gradients, then unravels and applies the updates leaf by leaf.
+OPTIMIZERS = {"adam": lambda: optax.adam(LEARNING_RATE), "flat_adam": lambda: optax.flatten(optax.adam(LEARNING_RATE)),
+              "flat_params": lambda: optax.adam(LEARNING_RATE)}
+#: Names that only the train_model rows time.
+MODEL_ONLY_OPTIMIZERS = {"flat_params"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,17 +442,31 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
             updates, opt_state = tx.update(grads, opt_state, params)
             return optax.apply_updates(params, updates), opt_state, loss
 
+        raveled, unravel = jax.flatten_util.ravel_pytree(params)
+
+        def raveled_step(vector, opt_state, flat, live, valid, target):
+            def loss_fn(v):
+                out = net.apply({"params": unravel(v)}, flat, live)[:, 0].reshape(batch, n + 1)[:, :-1]
+                return losses.force_loss(jnp.where(valid, out.astype(jnp.float32), 0.0), target, valid)
+
+            loss, grads = jax.value_and_grad(loss_fn)(vector)
+            updates, opt_state = tx.update(grads, opt_state, vector)
+            return vector + updates, opt_state, loss
+
         target = jnp.asarray(data["target"])
         for optimizer in args.optimizers:
             tx = OPTIMIZERS[optimizer]()
-            own = jax.tree_util.tree_map(jnp.copy, params)  # donated to the step; the rows below need params
-            stats, _ = compile_and_time(model_step, (own, tx.init(own), flat, live, valid, target), args.warmup,
+            if optimizer == "flat_params":
+                step, own = raveled_step, jnp.copy(raveled)
+            else:
+                step, own = model_step, jax.tree_util.tree_map(jnp.copy, params)  # donated; the rows below need params
+            stats, _ = compile_and_time(step, (own, tx.init(own), flat, live, valid, target), args.warmup,
                                         args.train_iters, donate=(0, 1))
             emit(dict(rec, mode="train_model", optimizer=optimizer,
                       samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
     if "train" in modes:
         target = jnp.asarray(data["target"])
-        for optimizer in args.optimizers:
+        for optimizer in (o for o in args.optimizers if o not in MODEL_ONLY_OPTIMIZERS):
             tx = OPTIMIZERS[optimizer]()
             step = train_step_fn(model, tx)
             own = jax.tree_util.tree_map(jnp.copy, params)
@@ -527,7 +548,7 @@ def table_line(r):
         + (f" budget{r['batch_edges_per_frame']}" if r.get("batch_edges_per_frame") else "")
         + (f" L{r['cell_candidates']}" if r.get("cell_candidates") else "")
         + (" unsorted" if r.get("sorted_receivers") is False else "")
-        + (" flat_adam" if r.get("optimizer") == "flat_adam" else ""))
+        + (f" {r['optimizer']}" if r.get("optimizer") not in (None, "adam") else ""))
     if r.get("mode") == "fps":
         extra = (f"kernel {r.get('fps_reduction')} warps {r.get('fps_warps') or 'auto'}" if r.get("fps_method") == "kernel"
                  else f"unroll {r['fps_unroll']}")
@@ -580,7 +601,8 @@ def main():
                         "point reads all 27 C slots of its buckets; L: the occupied ones packed into L)")
     p.add_argument("--optimizers", default="flat_adam",
                    help=f"comma list of {sorted(OPTIMIZERS)} timed in the train and train_model rows: Adam per "
-                        "parameter leaf, or over the raveled parameters (optax.flatten; the same updates)")
+                        "parameter leaf, or over the raveled parameters (optax.flatten; the same updates), or "
+                        "(train_model rows only) on parameters kept raveled between steps (flat_params)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")

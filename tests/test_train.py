@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -9,6 +10,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -212,6 +214,39 @@ def test_flat_optimizer_makes_the_same_updates_and_skips_the_same_steps():
         for a, b in zip(jax.tree.leaves(tree_p), jax.tree.leaves(flat_p)):
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-7)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(runs[0][1][0]), jax.tree.leaves(runs[0][2][0])))
+
+
+def test_raveled_training_steps_equal_adam_over_the_tree(uninterrupted):
+    """With train.flat_optimizer the chunk's steps run on the parameters raveled into one vector: five steps on
+    one buffer give the parameters and moments of Adam over the parameter tree (flat_optimizer=false), step
+    counts and losses alike, and hand back the tree."""
+    config, _, _ = uninterrupted
+    assert config.train.flat_optimizer  # the default: the raveled steps are what the fixture's run trained with
+    trainer = train_lib.trainer_for(config)
+    carry = trainer.initial(jax.random.PRNGKey(3))
+    carry, _ = trainer.generate(carry)
+    params = jax.tree.map(np.asarray, carry.train.params)
+    per_leaf = dataclasses.replace(config, train=dataclasses.replace(config.train, flat_optimizer=False))
+    tree_trainer = train_lib.trainer_for(per_leaf)
+    runs = []
+    for t in (trainer, tree_trainer):
+        state = train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=jax.tree.map(jnp.asarray, params),
+                                     opt_state=t.optimizer.init(params), key=carry.train.key)
+        state, loss, finite, _ = jax.jit(lambda s, b, t=t: t._train_steps(s, b, 5))(state, carry.buffer)
+        runs.append((state, np.asarray(loss), np.asarray(finite)))
+    (flat, flat_loss, flat_finite), (tree, tree_loss, tree_finite) = runs
+    assert flat_finite.all() and tree_finite.all() and int(flat.step) == int(tree.step) == 5
+    np.testing.assert_allclose(flat_loss, tree_loss, rtol=1e-5)
+    assert jax.tree.structure(flat.params) == jax.tree.structure(tree.params)
+    moved = 0.0
+    for a, b, p0 in zip(jax.tree.leaves(flat.params), jax.tree.leaves(tree.params), jax.tree.leaves(params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+        moved = max(moved, float(np.abs(np.asarray(a) - p0).max()))
+    assert moved > 1e-4  # five Adam steps at the tiny run's learning rate moved the parameters
+    flat_mu = optax.tree_utils.tree_get(flat.opt_state, "mu")
+    tree_mu = jax.flatten_util.ravel_pytree(optax.tree_utils.tree_get(tree.opt_state, "mu"))[0]
+    assert flat_mu.shape == tree_mu.shape
+    np.testing.assert_allclose(np.asarray(flat_mu), np.asarray(tree_mu), rtol=1e-5, atol=1e-9)
 
 
 def test_out_of_memory_names_the_sizes(uninterrupted):

@@ -47,6 +47,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -71,11 +72,17 @@ from vhr_jax.tasks import Split
 _NEVER = 2**30
 
 
-def make_optimizer(train: config_lib.TrainConfig) -> optax.GradientTransformation:
+def finite_adam(train: config_lib.TrainConfig) -> optax.GradientTransformation:
     """Adam at ``train.learning_rate`` that skips a step whose gradient is not finite (``optax.apply_if_finite``;
-    the host stops the run after ``train.max_consecutive_nonfinite`` in a row), over the parameter tree or, with
-    ``train.flat_optimizer``, over the parameters raveled into one vector (the same updates and counts)."""
-    optimizer = optax.apply_if_finite(optax.adam(train.learning_rate), _NEVER)
+    the host stops the run after ``train.max_consecutive_nonfinite`` in a row)."""
+    return optax.apply_if_finite(optax.adam(train.learning_rate), _NEVER)
+
+
+def make_optimizer(train: config_lib.TrainConfig) -> optax.GradientTransformation:
+    """:func:`finite_adam` over the parameter tree or, with ``train.flat_optimizer``, over the parameters raveled
+    into one vector (``optax.flatten``; the same updates and counts). The training chunk itself runs the raveled
+    form on parameters kept raveled over its steps (``Trainer._train_steps``), with this state."""
+    optimizer = finite_adam(train)
     return optax.flatten(optimizer) if train.flat_optimizer else optimizer
 
 
@@ -311,6 +318,20 @@ class Trainer:
 
     def _train_steps(self, state: TrainState, buffer, steps: int):
         batch_size = self.config.train.batch_size
+        raveled = self.config.train.flat_optimizer
+        if raveled:
+            # The parameters stay one vector over the chunk's steps: a step's gradient is that vector's (the
+            # leaves' cotangents written into it at once) and Adam updates it in place, where optax.flatten
+            # ravels the gradients and unravels and applies the updates leaf by leaf each step (some 200 small
+            # kernels a GNS step on a GPU). The same arithmetic: optax.flatten's state is its inner optimiser's
+            # on this vector (jax.tree.flatten's leaf order both ways).
+            vector, unravel = jax.flatten_util.ravel_pytree(state.params)
+            state, optimizer = state.replace(params=vector), finite_adam(self.config.train)
+        else:
+            unravel, optimizer = (lambda params: params), self.optimizer
+
+        def loss_fn(params, batch, noise_key):
+            return self.loss(unravel(params), batch, noise_key)
 
         def train_step(state: TrainState, _):
             key = jax.random.fold_in(state.key, state.step)
@@ -319,14 +340,16 @@ class Trainer:
             with jax.named_scope("sample"):
                 batch, _ = stream_lib.sample(buffer, sample_key, batch_size)
             batch = jax.lax.with_sharding_constraint(batch, distributed.split_leading(self.mesh))
-            (loss, overflowed), grads = jax.value_and_grad(self.loss, has_aux=True)(state.params, batch, noise_key)
+            (loss, overflowed), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, noise_key)
             with jax.named_scope("optimizer"):
-                updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+                updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
                 params = optax.apply_updates(state.params, updates)
             finite = jnp.isfinite(loss) & opt_state.last_finite
             return state.replace(step=state.step + 1, params=params, opt_state=opt_state), (loss, finite, overflowed)
 
         state, (loss, finite, overflowed) = jax.lax.scan(train_step, state, None, length=steps)
+        if raveled:
+            state = state.replace(params=unravel(state.params))
         return state, loss, finite, overflowed
 
     def _predict(self, params, obs, key):
