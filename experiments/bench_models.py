@@ -95,13 +95,21 @@ LEARNING_RATE = 1e-4
 #: ``--optimizers`` names: Adam over the parameter tree (one update per leaf), or over the parameters raveled
 #: into one vector (``optax.flatten``: the same arithmetic in a few large kernels, as PyTorch's multi-tensor Adam
 #: does it; ``vhr_jax.train``'s default, ``train.flat_optimizer``).
-#: ``flat_params`` (``train_model`` rows only): the parameters themselves live raveled between steps, so the step
-#: takes the gradient of one vector (the leaves' cotangents written into it by one concatenate) and updates it in
-#: place, where ``optax.flatten`` ravels the gradients, then unravels and applies the updates leaf by leaf.
+#: ``flat_params``: the parameters themselves live raveled between steps (as ``vhr_jax.train``'s chunk keeps them over
+#: its steps), so a step takes the gradient of one vector (the leaves' cotangents written into it by one concatenate)
+#: and updates it in place, where ``optax.flatten`` ravels the gradients, then unravels and applies the updates leaf
+#: by leaf. The same updates as ``flat_adam``.
 OPTIMIZERS = {"adam": lambda: optax.adam(LEARNING_RATE), "flat_adam": lambda: optax.flatten(optax.adam(LEARNING_RATE)),
               "flat_params": lambda: optax.adam(LEARNING_RATE)}
-#: Names that only the train_model rows time.
-MODEL_ONLY_OPTIMIZERS = {"flat_params"}
+
+
+def start_params(optimizer: str, params):
+    """(the step's parameter argument, the map from it to the tree) for an ``--optimizers`` name: a copy (the
+    step donates it) of the tree, or of the raveled vector."""
+    if optimizer == "flat_params":
+        vector, unravel = jax.flatten_util.ravel_pytree(params)
+        return jnp.copy(vector), unravel
+    return jax.tree_util.tree_map(jnp.copy, params), (lambda p: p)
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,10 +331,10 @@ def gns_variants(args) -> list[dict]:
             for c in args.gns_cell_candidates]
 
 
-def train_step_fn(model, tx):
+def train_step_fn(model, tx, unravel=lambda p: p):
     def step(params, opt_state, obs, target):
         def loss_fn(p):
-            pred = model.apply_batch(p, obs)
+            pred = model.apply_batch(unravel(p), obs)
             return losses.force_loss(pred.value, target, pred.valid)
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
@@ -433,45 +441,33 @@ def bench_model(name, size, batch, data, args, base, emit, gns_fields=None):
 
         flat, live, valid = jax.jit(batch_graph)(obs)
 
-        def model_step(params, opt_state, flat, live, valid, target):
-            def loss_fn(p):
-                out = net.apply({"params": p}, flat, live)[:, 0].reshape(batch, n + 1)[:, :-1]
-                return losses.force_loss(jnp.where(valid, out.astype(jnp.float32), 0.0), target, valid)
+        def model_step_fn(unravel):
+            def model_step(params, opt_state, flat, live, valid, target):
+                def loss_fn(p):
+                    out = net.apply({"params": unravel(p)}, flat, live)[:, 0].reshape(batch, n + 1)[:, :-1]
+                    return losses.force_loss(jnp.where(valid, out.astype(jnp.float32), 0.0), target, valid)
 
-            loss, grads = jax.value_and_grad(loss_fn)(params)
-            updates, opt_state = tx.update(grads, opt_state, params)
-            return optax.apply_updates(params, updates), opt_state, loss
+                loss, grads = jax.value_and_grad(loss_fn)(params)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return optax.apply_updates(params, updates), opt_state, loss
 
-        raveled, unravel = jax.flatten_util.ravel_pytree(params)
-
-        def raveled_step(vector, opt_state, flat, live, valid, target):
-            def loss_fn(v):
-                out = net.apply({"params": unravel(v)}, flat, live)[:, 0].reshape(batch, n + 1)[:, :-1]
-                return losses.force_loss(jnp.where(valid, out.astype(jnp.float32), 0.0), target, valid)
-
-            loss, grads = jax.value_and_grad(loss_fn)(vector)
-            updates, opt_state = tx.update(grads, opt_state, vector)
-            return vector + updates, opt_state, loss
+            return model_step
 
         target = jnp.asarray(data["target"])
         for optimizer in args.optimizers:
             tx = OPTIMIZERS[optimizer]()
-            if optimizer == "flat_params":
-                step, own = raveled_step, jnp.copy(raveled)
-            else:
-                step, own = model_step, jax.tree_util.tree_map(jnp.copy, params)  # donated; the rows below need params
-            stats, _ = compile_and_time(step, (own, tx.init(own), flat, live, valid, target), args.warmup,
-                                        args.train_iters, donate=(0, 1))
+            own, unravel = start_params(optimizer, params)  # donated to the step; the rows below need params
+            stats, _ = compile_and_time(model_step_fn(unravel), (own, tx.init(own), flat, live, valid, target),
+                                        args.warmup, args.train_iters, donate=(0, 1))
             emit(dict(rec, mode="train_model", optimizer=optimizer,
                       samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
     if "train" in modes:
         target = jnp.asarray(data["target"])
-        for optimizer in (o for o in args.optimizers if o not in MODEL_ONLY_OPTIMIZERS):
+        for optimizer in args.optimizers:
             tx = OPTIMIZERS[optimizer]()
-            step = train_step_fn(model, tx)
-            own = jax.tree_util.tree_map(jnp.copy, params)
-            stats, _ = compile_and_time(step, (own, tx.init(own), obs, target), args.warmup, args.train_iters,
-                                        donate=(0, 1))
+            own, unravel = start_params(optimizer, params)
+            stats, _ = compile_and_time(train_step_fn(model, tx, unravel), (own, tx.init(own), obs, target),
+                                        args.warmup, args.train_iters, donate=(0, 1))
             emit(dict(rec, mode="train", optimizer=optimizer, samples_per_s=batch / (stats["median_ms"] / 1e3), **stats))
 
 
@@ -599,10 +595,10 @@ def main():
     p.add_argument("--gns-cell-candidates", default="0",
                    help="comma list of GNSConfig.cell_candidates values timed for each GNS variant (0: none, every "
                         "point reads all 27 C slots of its buckets; L: the occupied ones packed into L)")
-    p.add_argument("--optimizers", default="flat_adam",
+    p.add_argument("--optimizers", default="flat_params",
                    help=f"comma list of {sorted(OPTIMIZERS)} timed in the train and train_model rows: Adam per "
-                        "parameter leaf, or over the raveled parameters (optax.flatten; the same updates), or "
-                        "(train_model rows only) on parameters kept raveled between steps (flat_params)")
+                        "parameter leaf, over the raveled parameters (optax.flatten), or on parameters kept raveled "
+                        "between steps (flat_params, as vhr_jax.train's chunk runs them); the same updates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--peer", default=None, help="folder holding the PyTorch peer's bench.py (run in the same invocation)")
     p.add_argument("--peer-python", default=sys.executable, help="Python with torch for the peer")

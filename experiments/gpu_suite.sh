@@ -173,8 +173,9 @@ has gns_edge_profile && XLA_FLAGS=$NOCB VHR_JAX_GPU_AUTOTUNE=${GNS_EDGE_AUTOTUNE
 # GNSConfig.cell_candidates values (0: none).
 has gns_train && step gns_train ${GNS_TRAIN_LIMIT:-200} $PY experiments/bench_models.py --models gns --sizes ${GNS_TRAIN_SIZES:-dressing,bathing,primitive} --batches 8 --modes ${GNS_TRAIN_MODES:-train,train_model} --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --gns-sorted-receivers ${GNS_TRAIN_SORTED:-1} --gns-cell-candidates ${GNS_TRAIN_CANDIDATES:-0} --peer .peers/torch_models --peer-python $PY --peer-batches 8 --peer-args "--tf32 on --modes train"
 # Adam per parameter leaf against Adam over the raveled parameters (optax.flatten: the same updates in a few kernels
-# instead of ~2 per leaf, 202 leaves), beside the peer (its Adam is PyTorch's multi-tensor one), one process.
-has gns_optimizer && step gns_optimizer ${GNS_OPT_LIMIT:-170} $PY experiments/bench_models.py --models gns --sizes ${GNS_OPT_SIZES:-dressing,bathing} --batches 8 --modes ${GNS_OPT_MODES:-train_model} --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --optimizers adam,flat_adam --peer .peers/torch_models --peer-python $PY --peer-batches 8 --peer-args "--tf32 on --modes train"
+# instead of ~2 per leaf, 202 leaves) and on parameters kept raveled between steps (flat_params, no per-leaf update
+# at all), beside the peer (its Adam is PyTorch's multi-tensor one), one process.
+has gns_optimizer && step gns_optimizer ${GNS_OPT_LIMIT:-170} $PY experiments/bench_models.py --models gns --sizes ${GNS_OPT_SIZES:-dressing,bathing} --batches 8 --modes ${GNS_OPT_MODES:-train_model} --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --optimizers ${GNS_OPTIMIZERS:-adam,flat_adam,flat_params} --peer .peers/torch_models --peer-python $PY --peer-batches 8 --peer-args "--tf32 on --modes train"
 # The same rows (no peer) with an older package (BASE, as gen_base: a folder holding an exported vhr_jax/), the
 # baseline of the same call; GNS_TRAIN_BASES="dir ..." runs one step per folder (gns_train_base_<folder name>).
 if has gns_train_base; then

@@ -233,13 +233,15 @@ class TrainConfig:
         a force error counts linearly (Huber): force labels are heavy-tailed (a smoke dressing set:
         1 % of the contact points carry 60-87 % of the squared force), and under the squared error
         those few points steer the fit. The validation loss (the best checkpoint) uses the same loss.
-      flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``, the default):
-        the same updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes some six
-        small ones (moments, update, finite check); a GPU step pays for each. On an H100 (2026-12-24) it took
-        the GNS training step at batch 8 in bfloat16 from 25.7 to 21.0 ms (dressing), 13.1 to 6.0 ms
-        (bathing) and 13.8 to 12.5 ms (primitive shapes); on a CPU the two are alike. False: one Adam per
-        leaf. Its optimiser state is one vector, so checkpoints of the two layouts do not load into each
-        other.
+      flat_optimizer: run Adam over the parameters raveled into one vector (``optax.flatten``'s state, the
+        default): the same updates in a few large kernels, where per parameter leaf (202 in the GNS) it takes
+        some six small ones (moments, update, finite check); a GPU step pays for each. A training chunk keeps
+        the parameters raveled over its steps (the gradient is one vector, updated in place). On an H100
+        (2026-12-24) the GNS training step at batch 8 in bfloat16 took 25.7 ms per leaf against 21.0 with
+        ``optax.flatten`` (dressing size; primitive shapes 13.8 / 12.5), and in a later call 21.0 with
+        ``optax.flatten`` against 18.0 kept raveled (primitive shapes 11.0 / 8.8); on a CPU they are alike.
+        False: one Adam per leaf. Its optimiser state is one vector, so checkpoints of the two layouts do not
+        load into each other.
     """
 
     steps: int = 2000
