@@ -134,6 +134,21 @@ if has train_optimizer; then
     done
   done
 fi
+# The stream's training (bench_train's train_only rows) with this package and with an older one (BASE, a folder holding
+# an exported vhr_jax/, e.g. `git archive b845000 vhr_jax | tar -x -C .peers/train_prev`, carried), one process each,
+# per task in TRAIN_TASKS (default dressing bathing) and model in TRAIN_MODELS (default gnn); TRAIN_ARGS as above.
+if has train_base; then
+  for task in ${TRAIN_TASKS:-dressing bathing}; do
+    for model in ${TRAIN_MODELS:-gnn}; do
+      step "train_now_${task}_$model" ${TRAIN_LIMIT:-150} $PY experiments/bench_train.py --tasks $task --models $model --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel ${TRAIN_ARGS:-}
+      if [ -n "${BASE:-}" ] && [ -d "$BASE/vhr_jax" ]; then
+        PYTHONPATH="$BASE:${PYTHONPATH:-}" step "train_base_${task}_$model" ${TRAIN_LIMIT:-150} $PY experiments/bench_train.py --tasks $task --models $model --envs ${TRAIN_ENVS:-256} --repeats 2 --override data.color_update=kernel ${TRAIN_ARGS:-}
+      else
+        echo "== train_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
+      fi
+    done
+  done
+fi
 # The stream's training step profiled (command buffers off): op time per named scope (sample, noise, radius
 # graph, encode / process / decode, optimizer), per phase and op kind, and the top ops; TRAIN_TASKS, TRAIN_MODELS
 # and TRAIN_ARGS as train_optimizer (e.g. TRAIN_ARGS="--override train.flat_optimizer=true").
