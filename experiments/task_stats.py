@@ -28,7 +28,9 @@ label of the observed object points in contact: the paper's "mean ground-truth f
 `mean_contact_points` (observed object points in contact per frame), `max/mean_raster_pairs`,
 `max/mean_cloth_pixels` and `max/mean_label_contacts` (the packed observation's and labels' counts
 against their capacities), `max_points` (valid points of a frame), `max/mean/p99_gns_edges` (the paper
-GNS's radius-graph edges of a frame, against its per-frame and batch edge budgets), `max/p99_gns_candidates`
+GNS's radius-graph edges of a frame, against its per-frame and batch edge budgets), `p50/p99/p999/max_batch_mean_gns_edges`
+and `batch_overflow_share` (the mean edges of 100,000 training batches drawn from those frames, and the share above the
+paper preset's shared batch budget, and above three quarters of it), `max/p99_gns_candidates`
 (the most candidates a point's cell-list buckets held in a frame, against ``GNSConfig.cell_candidates``), the camera size and, per
 trajectory, the mean object points after and before the crop (`object_points_per_trajectory`,
 `object_points_before_crop_per_trajectory`). A plot of the total contact force over time of trajectory 0 of
@@ -87,6 +89,30 @@ def frame_counts(sense, scene, view, x, contacts, frame):
             "in_trajectory": scene.frame_mask[frame], "raster_pairs": info.raster_pair_count,
             "cloth_pixels": info.cloth_pixel_count, "label_contacts": labels.contact_count,
             "points": jnp.sum(obs.mask), "gns_edges": edges.count, "gns_candidates": edges.max_candidates}
+
+
+#: Training batches drawn (with replacement, seeded) from the counted frames to estimate what a batch's shared
+#: edge budget (``GNSConfig.batch_edges_per_frame``) must hold: a batch overflows when its frames' mean exceeds it.
+BATCH_DRAWS = 100_000
+
+
+def batch_edge_columns(edges: np.ndarray, task, batch: int = config_lib.TrainConfig().batch_size, seed: int = 0) -> dict:
+    """The mean GNS edges of `batch` frames drawn from the counted frames' `edges`, against the paper preset's
+    budget for `task`: the median, 99th and 99.9th percentile and largest mean of ``BATCH_DRAWS`` draws, and the
+    share of draws above the budget and above three quarters of it."""
+    if edges.size == 0:
+        return {}
+    budget = config_lib.paper_gns(task.name.lower()).batch_edges_per_frame
+    means = edges[np.random.default_rng(seed).integers(0, edges.size, (BATCH_DRAWS, batch))].mean(axis=1)
+    columns = {"batch_size": batch, "p50_batch_mean_gns_edges": float(np.percentile(means, 50)),
+               "p99_batch_mean_gns_edges": float(np.percentile(means, 99)),
+               "p999_batch_mean_gns_edges": float(np.percentile(means, 99.9)),
+               "max_batch_mean_gns_edges": float(means.max())}
+    if budget is not None:
+        columns.update({"batch_edge_budget": int(budget),
+                        "batch_overflow_share": float(np.mean(means > budget)),
+                        "batch_overflow_share_at_0.75_budget": float(np.mean(means > 0.75 * budget))})
+    return columns
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
@@ -172,6 +198,7 @@ def run_task(task, args):
     if in_pass:
         summary, counts, valid = result
         table1 = table1_columns(counts, valid & counts["in_trajectory"], args.trajectories, sense, args)
+        table1.update(batch_edge_columns(counts["gns_edges"][valid & counts["in_trajectory"]], task))
         table1["observe_pass"] = "same"
 
     frames = summary.frames.astype(np.float64)
@@ -255,7 +282,8 @@ def observe_task(task, args):
     t0 = time.perf_counter()
     counts, used = jax.device_get(jax.jit(jax.vmap(one))(keys))
     observe_s = time.perf_counter() - t0
-    return dict(table1_columns(counts, used, count, sense, args), observe_pass="separate", observe_s=round(observe_s, 2))
+    return dict(table1_columns(counts, used, count, sense, args), **batch_edge_columns(counts["gns_edges"][used], task),
+                observe_pass="separate", observe_s=round(observe_s, 2))
 
 
 def save_force_plot(path: Path, traces) -> None:
