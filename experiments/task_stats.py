@@ -104,15 +104,12 @@ def batch_edge_columns(edges: np.ndarray, task, batch: int = config_lib.TrainCon
         return {}
     budget = config_lib.paper_gns(task.name.lower()).batch_edges_per_frame
     means = edges[np.random.default_rng(seed).integers(0, edges.size, (BATCH_DRAWS, batch))].mean(axis=1)
-    columns = {"batch_size": batch, "p50_batch_mean_gns_edges": float(np.percentile(means, 50)),
-               "p99_batch_mean_gns_edges": float(np.percentile(means, 99)),
-               "p999_batch_mean_gns_edges": float(np.percentile(means, 99.9)),
-               "max_batch_mean_gns_edges": float(means.max())}
-    if budget is not None:
-        columns.update({"batch_edge_budget": int(budget),
-                        "batch_overflow_share": float(np.mean(means > budget)),
-                        "batch_overflow_share_at_0.75_budget": float(np.mean(means > 0.75 * budget))})
-    return columns
+    return {"batch_size": batch, "p50_batch_mean_gns_edges": float(np.percentile(means, 50)),
+            "p99_batch_mean_gns_edges": float(np.percentile(means, 99)),
+            "p999_batch_mean_gns_edges": float(np.percentile(means, 99.9)),
+            "max_batch_mean_gns_edges": float(means.max()), "batch_edge_budget": int(budget),  # the preset sets one per task
+            "batch_overflow_share": float(np.mean(means > budget)),
+            "batch_overflow_share_at_0.75_budget": float(np.mean(means > 0.75 * budget))}
 
 
 def table1_columns(counts, used, trajectories, sense, args) -> dict:
