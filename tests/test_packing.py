@@ -48,3 +48,28 @@ def test_select_run_equals_a_search_and_a_gather():
     got = jax.jit(jax.vmap(lambda v, e: packing.select_run(v, e, jnp.asarray(slots))))(values, ends)
     o = np.minimum(np.stack([np.searchsorted(e, slots, side="right") for e in ends]), 13)
     np.testing.assert_array_equal(np.asarray(got), np.take_along_axis(values, o, axis=1))
+
+
+@pytest.mark.parametrize("shape,density,size", [((60,), 0.4, 7), ((60,), 0.4, 100), ((9, 13), 0.3, 20),
+                                                ((9, 13), 0.3, 200), ((4, 5, 6), 0.5, 60), ((8, 8), 0.0, 10),
+                                                ((8, 8), 1.0, 64)])
+def test_nonzero_equals_numpy_and_jnp_nonzero(shape, density, size):
+    """``packing.nonzero``: NumPy's indices of the first `size` True entries, row-major, then the fill
+    (one value per dimension); more True entries than slots, fewer, none, exactly as many, under vmap."""
+    rng = np.random.default_rng(int(size + 100 * density))
+    masks = rng.uniform(size=(3,) + shape) < density
+    fill = tuple(range(-1, -1 - len(shape), -1))
+    got = jax.jit(jax.vmap(lambda m: packing.nonzero(m, size, fill)))(masks)
+    for b, mask in enumerate(masks):
+        want = [np.concatenate([i[:size], np.full(max(0, size - i.size), f)]) for i, f in zip(np.nonzero(mask), fill)]
+        for g, w, j in zip(got, want, jnp.nonzero(mask, size=size, fill_value=fill)):
+            assert g.dtype == jnp.int32
+            np.testing.assert_array_equal(np.asarray(g[b]), w)
+            np.testing.assert_array_equal(np.asarray(g[b]), np.asarray(j))
+
+
+def test_nonzero_names_bad_input():
+    with pytest.raises(ValueError, match="at least one dimension"):
+        packing.nonzero(jnp.asarray(True), 3)
+    with pytest.raises(ValueError, match="one value per dimension"):
+        packing.nonzero(jnp.zeros((2, 3), bool), 3, fill_value=(0, 0, 0))

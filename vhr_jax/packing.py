@@ -11,6 +11,7 @@ where a packed slot needs the value of the few runs it falls in (a candidate's b
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def pack_slots(mask: jax.Array, capacity: int) -> jax.Array:
@@ -19,6 +20,41 @@ def pack_slots(mask: jax.Array, capacity: int) -> jax.Array:
     entries fill slots 0 .. capacity - 1 in their order."""
     slot = jnp.cumsum(mask, dtype=jnp.int32) - 1
     return jnp.where(mask & (slot < capacity), slot, capacity)
+
+
+def nonzero(mask: jax.Array, size: int, fill_value=0) -> tuple[jax.Array, ...]:
+    """``jnp.nonzero(mask, size=size, fill_value=fill_value)`` as int32 index arrays, by `pack_slots`.
+
+    jnp.nonzero ranks the True entries with a ``bincount`` of their running sum: a scatter-add of
+    every entry of `mask`, in long runs onto one index wherever the mask is sparse, so on a GPU the
+    atomics of a run queue on one address (2.9 ms a step for the GNS radius graphs of a training
+    batch, 8 frames x 4,096 points x 384 candidates). Here each True entry below `size` writes its
+    own flat index to its own slot (no two share one), and the rest are dropped.
+
+    Args:
+      mask: bool array of any shape (at most 2**31 - 1 entries). size: number of slots (static).
+      fill_value: a scalar or one per dimension, for the slots past the True entries.
+
+    Returns:
+      mask.ndim (size,) int32 arrays: the indices of the first `size` True entries in row-major
+      order, then `fill_value`.
+    """
+    mask = jnp.asarray(mask, bool)
+    if mask.ndim == 0:
+        raise ValueError("nonzero needs an array of at least one dimension")
+    if mask.size >= 2**31:
+        raise ValueError(f"nonzero indexes at most 2**31 - 1 entries, got {mask.size}")
+    fills = tuple(fill_value) if isinstance(fill_value, tuple) else (fill_value,) * mask.ndim
+    if len(fills) != mask.ndim:
+        raise ValueError(f"fill_value needs one value per dimension ({mask.ndim}), got {len(fills)}")
+    flat = mask.reshape(-1)
+    slot = pack_slots(flat, size)
+    index = jnp.full((size,), flat.shape[0], jnp.int32).at[slot].set(
+        jnp.arange(flat.shape[0], dtype=jnp.int32), mode="drop")
+    found = index < flat.shape[0]
+    strides = [int(np.prod(mask.shape[d + 1:])) for d in range(mask.ndim)]
+    return tuple(jnp.where(found, (index // stride) % dim, fill).astype(jnp.int32)
+                 for stride, dim, fill in zip(strides, mask.shape, fills))
 
 
 def _default_search_method() -> str:

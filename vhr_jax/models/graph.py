@@ -17,7 +17,7 @@ by run in registers, one atomic add per run, instead of one per edge (``vhr_jax.
 
 Construction (both give the same edge set; :class:`GraphMethod`):
 
-- ``BRUTE_FORCE``: all N^2 pairs in one fused comparison, then ``jnp.nonzero(size=E)``.
+- ``BRUTE_FORCE``: all N^2 pairs in one fused comparison, then ``packing.nonzero(size=E)``.
 - ``CELL_LIST``: points sorted by hashed cell (edge >= alpha), each point reads the first C
   points of the 27 neighbouring cells' buckets, then the hits are compacted the same way.
   A bucket holding more than C points sets ``cell_overflow``. With a candidate capacity L
@@ -131,7 +131,7 @@ def _compact(hit: jax.Array, targets: jax.Array, edge_capacity: int, n: int):
     receivers come out non-decreasing. The relation is symmetric (a pair within the radius is an
     edge both ways), so this is the same edge set as reading row i as the edges out of i.
     """
-    rows, cols = jnp.nonzero(hit, size=edge_capacity, fill_value=(n, 0))
+    rows, cols = packing.nonzero(hit, size=edge_capacity, fill_value=(n, 0))
     real = rows < n
     receivers = rows.astype(jnp.int32)
     senders = jnp.where(real, targets[jnp.minimum(rows, n - 1), cols], n).astype(jnp.int32)
@@ -366,7 +366,7 @@ def compact_batch_edges(
     slots = live.shape[0]
     if slots % frames:
         raise ValueError(f"{slots} edge slots do not split into {frames} frames")
-    index = jnp.nonzero(live, size=capacity, fill_value=0)[0]
+    index = packing.nonzero(live, size=capacity, fill_value=0)[0]
     per_frame = live.reshape(frames, -1).sum(axis=1)
     ends = jnp.cumsum(per_frame)
     kept_live = jnp.arange(capacity) < ends[-1]
