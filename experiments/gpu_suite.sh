@@ -250,6 +250,9 @@ if has kernel_chunks; then
     XLA_FLAGS=$NOCB step "kernel_${rw%:*}_${rw#*:}" 60 $PY experiments/bench_sim.py --sizes 68 --batches 256 --methods gauss_seidel --color-update kernel --kernel-rows ${rw%:*} --kernel-warps ${rw#*:} --frames 2 --max-particles 0 --profile
   done
 fi
+# The sweep as a shared-memory CUDA kernel behind jax.ffi (experiments/cuda_sweep, compiled here with nvcc) against
+# the Pallas kernel and the XLA sweep: the gown and a 68 x 68 sheet, CUDA_SWEEP_SCENES scenes, threads per scene.
+has cuda_sweep && step cuda_sweep ${CUDA_SWEEP_LIMIT:-240} $PY experiments/bench_cuda_sweep.py --cloths ${CUDA_SWEEP_CLOTHS:-gown,68} --scenes ${CUDA_SWEEP_SCENES:-64,256} --threads ${CUDA_SWEEP_THREADS:-256,512,1024}
 # The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, or three 4-byte
 # words of each) on the same sheet, alternated, one process.
 has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-100} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout ${KERNEL_LAYOUTS:-vec4,components,vec4,components} --frames 2 --max-particles 0

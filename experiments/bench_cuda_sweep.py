@@ -1,0 +1,140 @@
+"""The constraint sweep as a shared-memory CUDA kernel (``experiments/cuda_sweep``) against the Pallas one.
+
+For each cloth (the dressing gown, or an N x N grid sheet) and scene count B: one sweep from the
+same displaced state by the XLA sweep (the reference), the Pallas kernel (``gs_kernel.sweep``,
+what the solver runs) and the CUDA kernel, the largest difference of each from the reference
+beside the largest displacement the sweep made; then the time of ``--sweeps`` sweeps in a row
+(one jitted ``fori_loop``, median of ``--repeats`` calls after a warm-up) of each kernel. The
+sweep's own bandwidth floor: every scene's x0 and dx read and dx written once as (P, 4) rows, the
+shared constraint arrays read once, over ``--bandwidth-gbs``. One JSON line per (cloth, B,
+kernel) on stdout, a table on stderr. Needs a CUDA GPU and nvcc (the kernel is compiled on first
+use into ``experiments/cuda_sweep/build``).
+
+  python experiments/bench_cuda_sweep.py --cloths gown,68 --scenes 256 --sweeps 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from cuda_sweep import ffi_sweep  # noqa: E402
+
+from vhr_jax.sim import cloth as cloth_lib  # noqa: E402
+from vhr_jax.sim import gs_kernel, xpbd  # noqa: E402
+
+H100_SXM_GBS = 3350.0
+
+
+def make_cloth(name: str):
+    if name == "gown":
+        from vhr_jax.tasks import dressing
+
+        c = dressing.default()
+        return dressing.gown_cloth(c.gown, c.material, c.pose, c.tether_slack)[0]
+    n = int(name)
+    mesh = cloth_lib.grid_mesh(0.5, 0.5, n, n, z=0.4)
+    return cloth_lib.make_cloth(mesh, grasp_particles=[0, n - 1], grasp_point=np.asarray(mesh.vertices)[n // 2])
+
+
+def timed(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def host_check(args) -> None:
+    """The kernel's arithmetic (``VhrXpbdSweepHost``, the same device functions run on the host) against
+    the XLA sweep, one displaced scene per cloth: one JSON line each."""
+    lib = ffi_sweep.build(args.build_dir)
+    alpha = (60.0 * args.substeps) ** 2
+    for name in args.cloths.split(","):
+        model = make_cloth(name)
+        w = model.inv_mass
+        blocks = {k: xpbd._color_blocks(cs, w) for k, cs, _, _ in xpbd._sets(model)}
+        packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+        zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+        rng = np.random.default_rng(0)
+        x0 = jnp.asarray(model.rest_positions, jnp.float32)
+        dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
+        want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
+        got = ffi_sweep.host_sweep(lib, packed, colors, x0, dx, alpha)
+        moved = float(np.abs(want - np.asarray(dx)).max())
+        row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla",
+               "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
+        print(json.dumps(row), flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cloths", default="gown,68", help="comma list: gown and/or grid sizes N")
+    ap.add_argument("--scenes", default="256", help="comma list of scene counts B")
+    ap.add_argument("--sweeps", type=int, default=40, help="sweeps per timed call")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
+    ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
+    ap.add_argument("--bandwidth-gbs", type=float, default=H100_SXM_GBS)
+    ap.add_argument("--build-dir", default=None)
+    ap.add_argument("--host-check", action="store_true",
+                    help="no GPU: run the kernel's projection on the host (one scene a cloth) against the XLA sweep")
+    args = ap.parse_args()
+    if args.host_check:
+        return host_check(args)
+    if jax.default_backend() != "gpu":
+        sys.exit("bench_cuda_sweep needs a CUDA GPU (the kernel is CUDA only); the default backend is "
+                 f"{jax.default_backend()!r}")
+    ffi_sweep.register(ffi_sweep.build(args.build_dir))
+    device = jax.devices()[0].device_kind
+    alpha = (60.0 * args.substeps) ** 2
+    print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>12} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
+          f"{'max diff':>10} {'moved':>9}", file=sys.stderr)
+    for name in args.cloths.split(","):
+        model = make_cloth(name)
+        w = model.inv_mass
+        blocks = {k: xpbd._color_blocks(cs, w) for k, cs, _, _ in xpbd._sets(model)}
+        packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+        zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+        shared = sum(a.size * a.dtype.itemsize for k in packed for a in packed[k])
+        for b in (int(s) for s in args.scenes.split(",")):
+            rng = np.random.default_rng(b)
+            p = model.particle_count
+            x0 = jnp.asarray(np.asarray(model.rest_positions)[None] + rng.normal(size=(b, 1, 3)) * 0.1, jnp.float32)
+            dx = jnp.asarray(rng.normal(size=(b, p, 3)) * 5e-3, jnp.float32)
+            ref = jax.jit(jax.vmap(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))
+            want = np.asarray(ref(x0, dx))
+            moved = float(np.abs(want - np.asarray(dx)).max())
+            floor_us = 1e6 * (3 * b * p * 16 + shared) / (args.bandwidth_gbs * 1e9)
+            kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
+            for t in (int(s) for s in args.threads.split(",")):
+                kernels[f"cuda_t{t}"] = lambda x, d, t=t: ffi_sweep.sweep(packed, colors, x, d, alpha, threads=t)
+            base = None
+            for kname, one in kernels.items():
+                got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
+                many = jax.jit(lambda x, d, one=one: jax.lax.fori_loop(
+                    0, args.sweeps, lambda i, dd: jax.vmap(one)(x, dd), d))
+                us = 1e6 * timed(many, x0, dx, repeats=args.repeats) / args.sweeps
+                base = us if kname == "pallas" else base
+                row = {"cloth": name, "particles": p, "scenes": b, "kernel": kname, "us_per_sweep": round(us, 2),
+                       "speedup_vs_pallas": round(base / us, 3), "max_abs_diff_vs_xla": float(np.abs(got - want).max()),
+                       "moved": moved, "floor_us_per_sweep": round(floor_us, 3),
+                       "floor_fraction": round(floor_us / us, 4), "colors": dict(colors), "device": device}
+                print(json.dumps(row), flush=True)
+                print(f"{name:>6} {p:6d} {b:5d} {kname:>12} {us:10.1f} {base / us:9.2f} {floor_us / us:6.3f} "
+                      f"{row['max_abs_diff_vs_xla']:10.2e} {moved:9.2e}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
