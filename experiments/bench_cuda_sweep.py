@@ -1,4 +1,4 @@
-"""The constraint sweep as a shared-memory CUDA kernel (``experiments/cuda_sweep``) against the Pallas one.
+"""The constraint sweep as a shared-memory CUDA kernel (``vhr_jax.sim.cuda_sweep``) against the Pallas one.
 
 For each cloth (the dressing gown, or an N x N grid sheet) and scene count B: one sweep from the
 same displaced state by the XLA sweep (the reference), the Pallas kernel (``gs_kernel.sweep``,
@@ -8,7 +8,7 @@ beside the largest displacement the sweep made; then the time of ``--sweeps`` sw
 sweep's own bandwidth floor: every scene's x0 and dx read and dx written once as (P, 4) rows, the
 shared constraint arrays read once, over ``--bandwidth-gbs``. One JSON line per (cloth, B,
 kernel) on stdout, a table on stderr. Needs a CUDA GPU and nvcc (the kernel is compiled on first
-use into ``experiments/cuda_sweep/build``).
+use, ``cuda_sweep.build``); ``--host-check`` runs the kernel's arithmetic on the host instead.
 
   python experiments/bench_cuda_sweep.py --cloths gown,68 --scenes 256 --sweeps 40
 """
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import statistics
 import sys
 import time
@@ -26,11 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from cuda_sweep import ffi_sweep  # noqa: E402
-
-from vhr_jax.sim import cloth as cloth_lib  # noqa: E402
-from vhr_jax.sim import gs_kernel, xpbd  # noqa: E402
+from vhr_jax.sim import cloth as cloth_lib
+from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
 
 H100_SXM_GBS = 3350.0
 
@@ -59,7 +55,7 @@ def timed(fn, *args, repeats: int) -> float:
 def host_check(args) -> None:
     """The kernel's arithmetic (``VhrXpbdSweepHost``, the same device functions run on the host) against
     the XLA sweep, one displaced scene per cloth: one JSON line each."""
-    lib = ffi_sweep.build(args.build_dir)
+    lib = cuda_sweep.build_host(args.build_dir)
     alpha = (60.0 * args.substeps) ** 2
     for name in args.cloths.split(","):
         model = make_cloth(name)
@@ -71,7 +67,7 @@ def host_check(args) -> None:
         x0 = jnp.asarray(model.rest_positions, jnp.float32)
         dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
         want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
-        got = ffi_sweep.host_sweep(lib, packed, colors, x0, dx, alpha)
+        got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha)
         moved = float(np.abs(want - np.asarray(dx)).max())
         row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla",
                "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
@@ -87,7 +83,7 @@ def main() -> None:
     ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
     ap.add_argument("--bandwidth-gbs", type=float, default=H100_SXM_GBS)
-    ap.add_argument("--build-dir", default=None)
+    ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
     ap.add_argument("--host-check", action="store_true",
                     help="no GPU: run the kernel's projection on the host (one scene a cloth) against the XLA sweep")
     args = ap.parse_args()
@@ -96,7 +92,7 @@ def main() -> None:
     if jax.default_backend() != "gpu":
         sys.exit("bench_cuda_sweep needs a CUDA GPU (the kernel is CUDA only); the default backend is "
                  f"{jax.default_backend()!r}")
-    ffi_sweep.register(ffi_sweep.build(args.build_dir))
+    cuda_sweep.ensure_registered()
     device = jax.devices()[0].device_kind
     alpha = (60.0 * args.substeps) ** 2
     print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>12} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
@@ -119,7 +115,7 @@ def main() -> None:
             floor_us = 1e6 * (3 * b * p * 16 + shared) / (args.bandwidth_gbs * 1e9)
             kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
             for t in (int(s) for s in args.threads.split(",")):
-                kernels[f"cuda_t{t}"] = lambda x, d, t=t: ffi_sweep.sweep(packed, colors, x, d, alpha, threads=t)
+                kernels[f"cuda_t{t}"] = lambda x, d, t=t: cuda_sweep.sweep(packed, colors, x, d, alpha, threads=t)
             base = None
             for kname, one in kernels.items():
                 got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))

@@ -31,6 +31,8 @@ has gather && XLA_FLAGS=$NOCB step gather 150 $PY experiments/bench_sim.py --siz
 has gpu_tests && step gpu_tests ${GPU_TESTS_LIMIT:-150} $PY -m pytest -q -o addopts= -p no:cacheprovider ${GPU_TESTS_FILES:-tests/sim/test_gs_kernel.py tests/models/test_pointnet2.py} -k "${GPU_TESTS_K:-kernel or fps}"
 # The fused GNS edge update (models/edge_kernel.py) compiled by Triton against its references.
 has gpu_tests_edge && step gpu_tests_edge ${GPU_TESTS_EDGE_LIMIT:-90} $PY -m pytest -q -o addopts= -p no:cacheprovider tests/models/test_edge_kernel.py
+# The CUDA sweep (SolverConfig.color_update="cuda": nvcc builds it on first use) against the XLA sweep, on the GPU.
+has gpu_tests_cuda && step gpu_tests_cuda ${GPU_TESTS_CUDA_LIMIT:-120} $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_cuda_sweep.py
 has gpu_tests_coalesced && step gpu_tests_coalesced 100 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_coalesced.py
 # The particle-major batched sweep against the scatter (and the kernel), each program's top ops.
 has coalesced && XLA_FLAGS=$NOCB step coalesced ${COALESCED_LIMIT:-200} $PY experiments/bench_sim.py --sizes ${COALESCED_SIZES:-25,100} --batches ${COALESCED_BATCHES:-64,1024} --methods gauss_seidel --color-update ${COALESCED_UPDATES:-scatter,coalesced} --frames 2 --max-particles 0 --profile
@@ -250,7 +252,7 @@ if has kernel_chunks; then
     XLA_FLAGS=$NOCB step "kernel_${rw%:*}_${rw#*:}" 60 $PY experiments/bench_sim.py --sizes 68 --batches 256 --methods gauss_seidel --color-update kernel --kernel-rows ${rw%:*} --kernel-warps ${rw#*:} --frames 2 --max-particles 0 --profile
   done
 fi
-# The sweep as a shared-memory CUDA kernel behind jax.ffi (experiments/cuda_sweep, compiled here with nvcc) against
+# The sweep as a shared-memory CUDA kernel behind jax.ffi (vhr_jax/sim/cuda_sweep, compiled here with nvcc) against
 # the Pallas kernel and the XLA sweep: the gown and a 68 x 68 sheet, CUDA_SWEEP_SCENES scenes, threads per scene.
 has cuda_sweep && step cuda_sweep ${CUDA_SWEEP_LIMIT:-240} $PY experiments/bench_cuda_sweep.py --cloths ${CUDA_SWEEP_CLOTHS:-gown,68} --scenes ${CUDA_SWEEP_SCENES:-64,256} --threads ${CUDA_SWEEP_THREADS:-256,512,1024}
 # The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, or three 4-byte

@@ -74,7 +74,7 @@ class DataConfig:
       spacing_scale: multiplies the cloth particle spacing (2 gives a quarter of the particles).
       substeps: solver substeps per frame (None: the task's).
       color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather``,
-        ``kernel`` or ``coalesced`` (``xpbd.SolverConfig.color_update``; None: the task's).
+        ``kernel``, ``coalesced`` or ``cuda`` (``xpbd.SolverConfig.color_update``; None: the task's).
       kernel_layout: how the ``kernel`` sweep reads a particle, ``components`` or ``vec4``
         (``xpbd.SolverConfig.kernel_layout``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
@@ -147,8 +147,9 @@ class DataConfig:
             errors.append(f"data.max_frames must be >= 2 or none, got {self.max_frames}")
         if self.substeps is not None and self.substeps < 1:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
-        if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced"):
-            errors.append(f"data.color_update must be scatter, gather, kernel, coalesced or none, got {self.color_update!r}")
+        if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced", "cuda"):
+            errors.append(f"data.color_update must be scatter, gather, kernel, coalesced, cuda or none, "
+                          f"got {self.color_update!r}")
         if self.kernel_layout not in (None, "components", "vec4"):
             errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
         if not self.spacing_scale > 0:

@@ -67,7 +67,7 @@ from vhr_jax import safe
 from vhr_jax.packing import pack_slots
 from vhr_jax.safe import EXACT
 from vhr_jax.sim import colliders as colliders_lib
-from vhr_jax.sim import gs_kernel, pair_kernel
+from vhr_jax.sim import cuda_sweep, gs_kernel, pair_kernel
 from vhr_jax.sim import neighbors as neighbors_lib
 from vhr_jax.sim.cloth import ClothModel, ConstraintSet, dihedral_angle
 
@@ -146,6 +146,8 @@ class SolverConfig:
         ``"coalesced"``: under ``vmap`` over scenes that share the cloth, the colour loop runs on particle-major (P, B, 3)
         arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
         instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
+        ``"cuda"``: as ``"kernel"``, the sweep by a CUDA kernel that holds each scene's particles in
+        shared memory through the sweep (``cuda_sweep``; a CUDA GPU and nvcc, one iteration a substep).
       kernel_rows: rows the ``"kernel"`` sweep projects at once (a power of two); a colour runs
         as whole chunks, then its remainder as power-of-two pieces of whole lanes.
       kernel_warps: GPU warps of the ``"kernel"`` sweep's program per scene; a lane is one row
@@ -184,7 +186,7 @@ class SolverConfig:
     grasp_force_limit: float | None = None
     remat_frames: bool = False
     color_unroll: int | bool = 1
-    color_update: Literal["scatter", "gather", "kernel", "coalesced"] = "scatter"
+    color_update: Literal["scatter", "gather", "kernel", "coalesced", "cuda"] = "scatter"
     kernel_rows: int = 1024
     kernel_warps: int = 4
     kernel_layout: Literal["components", "vec4"] = "vec4"
@@ -207,8 +209,12 @@ class SolverConfig:
             errors.append(f"contact_distance must be in [0, 0.1) m, got {self.contact_distance}")
         if not 0 <= self.kinetic_friction_ratio <= 1:
             errors.append(f"kinetic_friction_ratio must be in [0, 1], got {self.kinetic_friction_ratio}")
-        if self.color_update not in ("scatter", "gather", "kernel", "coalesced"):
-            errors.append(f"color_update must be 'scatter', 'gather', 'kernel' or 'coalesced', got {self.color_update!r}")
+        if self.color_update not in ("scatter", "gather", "kernel", "coalesced", "cuda"):
+            errors.append(f"color_update must be 'scatter', 'gather', 'kernel', 'coalesced' or 'cuda', "
+                          f"got {self.color_update!r}")
+        if self.color_update == "cuda" and (self.iterations != 1 or self.method != "gauss_seidel"):
+            errors.append("color_update='cuda' sweeps Gauss-Seidel from zero multipliers: it needs iterations == 1 "
+                          f"and method 'gauss_seidel', got {self.iterations} and {self.method!r}")
         if self.kernel_rows < 16 or self.kernel_rows & (self.kernel_rows - 1):
             errors.append(f"kernel_rows must be a power of two >= 16, got {self.kernel_rows}")
         if self.kernel_warps not in (1, 2, 4, 8, 16, 32):
@@ -547,6 +553,19 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     return (out, None) if fresh else out
 
 
+def _solve_cuda(model, colors, alpha_scale, packed, x0, dx, lams):
+    """The CUDA sweep (``cuda_sweep``) of a substep's only iteration, differentiable like
+    `_solve_kernel`'s: its backward pass is the XLA scatter sweep's. Returns (dx, None)."""
+
+    def reference(packed, x0, dx, lams):
+        return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)[0]
+
+    def kernel(packed, x0, dx, lams):
+        return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale)
+
+    return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
+
+
 def _with_backward_of(reference, fast):
     """`fast`, another form of the function `reference`, with `reference`'s VJP as its backward pass."""
     wrapped = jax.custom_vjp(fast)
@@ -864,9 +883,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         lam_shapes = {name: cs.colors.shape + shape for name, cs, _, shape in _sets(model)}
         if config.color_update == "gather":
             slots = {name: _color_slots(rows, model.particle_count) for name, rows in blocks.items()}
-        elif config.color_update == "kernel":
+        elif config.color_update in ("kernel", "cuda"):
             if model.bending != "isometric":
-                raise ValueError(f"color_update='kernel' needs isometric bending, the cloth has "
+                raise ValueError(f"color_update={config.color_update!r} needs isometric bending, the cloth has "
                                  f"{model.bending!r}")
             packed, colors = _kernel_blocks(blocks, config.kernel_rows, config.kernel_warps)
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
@@ -911,6 +930,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     # One iteration: its multipliers start at zero and nothing reads them after.
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams,
                                              fresh=config.iterations == 1)
+                elif config.color_update == "cuda":
+                    dx, lams = _solve_cuda(model, colors, alpha_scale, packed, x, dx, lams)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
                     dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
@@ -927,7 +948,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                           config.self_collision_friction * config.kinetic_friction_ratio)
                     if pairs is None:
                         dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance, *mu)
-                    elif config.color_update == "kernel":
+                    elif config.color_update in ("kernel", "cuda"):
                         dx, shift = _solve_self_collision_kernel(x, dx, w, *pairs, pair_count,
                                                                  config.self_collision_distance, *mu, config)
                     else:

@@ -1,7 +1,8 @@
 // One coloured Gauss-Seidel sweep of the cloth constraints (stretch, shear, isometric bend) per
-// scene, with the scene's x0 and dx held in shared memory through the whole sweep: an XLA FFI
-// handler for `experiments/bench_cuda_sweep.py`, the same projection as vhr_jax/sim/gs_kernel.py
-// (its first iteration of a substep: multipliers start at zero and are not returned).
+// scene, with the scene's x0 and dx held in shared memory through the whole sweep: the XLA FFI
+// handler behind vhr_jax/sim/cuda_sweep.py (SolverConfig.color_update="cuda"), the projection of
+// vhr_jax/sim/gs_kernel.py for a substep's only iteration (multipliers start at zero and are not
+// returned).
 //
 // The Pallas (Triton) kernel of gs_kernel.py gathers every particle of every row from global
 // memory (L1 / L2) because Triton cannot gather from a scratch buffer; here a block of threads
@@ -16,14 +17,24 @@
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
 // the scenes' (read per scene). Output: dx (P, 4) per scene. Attributes: the colour count of each
 // kind, alpha_scale = 1 / h^2, threads per block.
+//
+// Compiled by nvcc for the GPU; compiled as plain C++ (no CUDA) it is the same projection on the
+// host, rows one after another (VhrXpbdSweepHost), which the tests compare with the XLA sweep.
+#include <cmath>
 #include <cstdint>
 #include <string>
 
+#ifdef __CUDACC__
 #include <cuda_runtime.h>
 
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
+#else
+#define __host__
+#define __device__
+#define __forceinline__ inline
+#endif
 
 namespace {
 
@@ -42,18 +53,9 @@ struct Kind {
   int n_aux;
 };
 
-struct Params {
-  Kind kind[3];
-  const float4* x0;
-  const float4* dx_in;
-  float4* dx_out;
-  int particles;
-  float alpha_scale;
-};
-
 __host__ __device__ __forceinline__ float safe_div(float num, float den) { return den != 0.0f ? num / den : 0.0f; }
 
-__host__ __device__ __forceinline__ float root(float sq) { return sq > kTinySq ? sqrtf(sq) : 0.0f; }
+__host__ __device__ __forceinline__ float root(float sq) { return sq > kTinySq ? std::sqrt(sq) : 0.0f; }
 
 struct V3 {
   float x, y, z;
@@ -148,6 +150,16 @@ __host__ __device__ inline void project(const Kind& k, int t, int64_t scene, int
   else if (t == 1) shear(k, scene, row, a_scale, x0, dx);
   else bend(k, scene, row, a_scale, x0, dx);
 }
+
+#ifdef __CUDACC__
+struct Params {
+  Kind kind[3];
+  const float4* x0;
+  const float4* dx_in;
+  float4* dx_out;
+  int particles;
+  float alpha_scale;
+};
 
 __global__ void sweep_kernel(Params p) {
   extern __shared__ float smem[];
@@ -279,6 +291,8 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
   return ffi::Error::Success();
 }
 
+#endif  // __CUDACC__
+
 }  // namespace
 
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
@@ -324,6 +338,7 @@ extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int pa
   return 0;
 }
 
+#ifdef __CUDACC__
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::PlatformStream<cudaStream_t>>()
@@ -338,3 +353,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads"));
+#endif  // __CUDACC__

@@ -1,0 +1,64 @@
+"""The shared-memory CUDA sweep (SolverConfig.color_update="cuda", ``cuda_sweep``) against the XLA sweep.
+
+On a GPU the kernel itself runs (``jax.ffi``, scenes under ``vmap``, shared constraint rows); on a
+machine without one, the same source compiled as plain C++ (``cuda_sweep.build_host``: the
+projection's arithmetic, rows one after another, which within a colour is the kernel's result).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
+
+from test_gs_kernel import H, _grid_sheet, _irregular_sheet, _larger_grid_sheet
+
+ON_GPU = jax.default_backend() == "gpu"
+
+
+def _gown():
+    from vhr_jax.tasks import dressing
+
+    c = dressing.default()
+    return dressing.gown_cloth(c.gown, c.material, c.pose, c.tether_slack)[0]
+
+
+@pytest.fixture(scope="module")
+def host_lib(tmp_path_factory):
+    return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep"))
+
+
+@pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet, _larger_grid_sheet, _gown])
+def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
+    """Three scenes displaced at random from the rest shape: dx after one sweep from zero multipliers
+    equals the XLA scatter sweep on the kernel's packed rows, scene by scene."""
+    model = make()
+    blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
+    packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+    zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+    rng = np.random.default_rng(0)
+    x0 = jnp.asarray(np.asarray(model.rest_positions)[None] + rng.normal(size=(3, 1, 3)) * 0.1, jnp.float32)
+    dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
+    alpha = 1.0 / H**2
+    want = np.asarray(jax.jit(jax.vmap(
+        lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))(x0, dx))
+    moved = float(np.abs(want - np.asarray(dx)).max())
+    assert moved > 1e-3  # the sweep does real work on these states
+    if ON_GPU:
+        got = np.asarray(jax.jit(jax.vmap(lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha)))(x0, dx))
+    else:
+        got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha) for b in range(3)])
+    np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
+
+
+def test_cuda_needs_one_iteration_and_names_what_it_lacks():
+    with pytest.raises(ValueError, match="iterations == 1"):
+        xpbd.SolverConfig(color_update="cuda", iterations=2)
+    with pytest.raises(ValueError, match="'scatter', 'gather', 'kernel', 'coalesced' or 'cuda'"):
+        xpbd.SolverConfig(color_update="triton")
+    if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
+        model = _grid_sheet()
+        state = xpbd.init_state(model, jnp.zeros(3))
+        with pytest.raises(RuntimeError, match="needs a CUDA GPU"):
+            xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="cuda"))

@@ -1,0 +1,121 @@
+"""The constraint sweep as a shared-memory CUDA kernel (``cuda_sweep.cu``) behind ``jax.ffi``.
+
+``sweep`` is ``gs_kernel.sweep(..., lams=None)`` (a substep's only iteration: the multipliers
+start at zero and are not returned) on the same packed layout (``gs_kernel.Packed``), for a CUDA
+GPU; ``xpbd`` runs it for ``SolverConfig(color_update="cuda")``, with the XLA sweep's backward
+pass. Where the Pallas kernel gathers each row's particles from global memory (Triton cannot
+gather from a scratch buffer), a block of threads here holds its scene's x0 and dx in shared
+memory through the whole sweep.
+
+The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
+one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
+named by a hash of the source, the architecture and the JAX headers, so it is built once per
+machine. Compiled as plain C++ (``build_host``, any C++ compiler) the same source is the
+projection on the host, rows one after another: ``host_sweep``, which the tests compare with
+the XLA sweep where no GPU is.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vhr_jax.sim import gs_kernel
+
+SOURCE = pathlib.Path(__file__).resolve().with_suffix(".cu")
+TARGET = "vhr_xpbd_sweep"
+_registered: set[str] = set()
+
+
+def cache_dir() -> pathlib.Path:
+    """Where compiled kernels are kept: ``$VHR_JAX_CACHE_DIR`` or ``~/.cache/vhr_jax``."""
+    return pathlib.Path(os.environ.get("VHR_JAX_CACHE_DIR") or pathlib.Path.home() / ".cache" / "vhr_jax")
+
+
+def _compile(cmd_head: list[str], name: str, out_dir) -> pathlib.Path:
+    out = pathlib.Path(out_dir) if out_dir is not None else cache_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    key = hashlib.sha256(SOURCE.read_bytes() + " ".join(cmd_head).encode()).hexdigest()[:16]
+    lib = out / f"{name}_{key}.so"
+    if not lib.exists():
+        tmp = out / f".{lib.name}.{os.getpid()}.tmp"
+        result = subprocess.run(cmd_head + [str(SOURCE), "-o", str(tmp)], capture_output=True, text=True)
+        if result.returncode:
+            raise RuntimeError(f"compiling {SOURCE.name} failed ({' '.join(cmd_head)}):\n{result.stderr[-4000:]}")
+        os.replace(tmp, lib)  # atomic: a half-written library is never loaded
+    return lib
+
+
+def build(out_dir=None, arch: str = "sm_90") -> pathlib.Path:
+    """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200)."""
+    nvcc = os.environ.get("VHR_JAX_NVCC") or shutil.which("nvcc")
+    if nvcc is None:
+        raise RuntimeError("color_update='cuda' compiles its kernel with nvcc (the CUDA toolkit), which is not on "
+                           "PATH; set VHR_JAX_NVCC to it, or use color_update='kernel'")
+    return _compile([nvcc, "-O3", "-std=c++17", f"-arch={arch}", "--shared", "-Xcompiler", "-fPIC,-Wno-return-type",
+                     f"-I{jax.ffi.include_dir()}"], f"cuda_sweep_{arch}", out_dir)
+
+
+def build_host(out_dir=None) -> pathlib.Path:
+    """The host library (a C++ compiler: ``$CXX``, ``c++`` or ``g++``), no CUDA."""
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if cxx is None:
+        raise RuntimeError("building the sweep's host check needs a C++ compiler (CXX, c++ or g++)")
+    return _compile([cxx, "-x", "c++", "-O2", "-std=c++17", "-shared", "-fPIC"], "cuda_sweep_host", out_dir)
+
+
+def ensure_registered() -> None:
+    """Builds the GPU library if needed and registers its handler as the CUDA FFI target (once a process)."""
+    if TARGET in _registered:
+        return
+    if jax.default_backend() != "gpu":
+        raise RuntimeError(f"color_update='cuda' needs a CUDA GPU; the default backend is {jax.default_backend()!r} "
+                           "(color_update='kernel' runs the same sweep everywhere)")
+    handle = ctypes.cdll.LoadLibrary(str(build()))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweep), platform="CUDA")
+    _registered.add(TARGET)
+
+
+def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *, threads: int = 512):
+    """One sweep over every colour of stretch, shear and bend from zero multipliers.
+
+    Args:
+      packed: kind -> ``gs_kernel.Packed`` (shared by all scenes or batched with them).
+      colors: kind -> number of colours K. x0: (P, 3) substep-start positions; dx: (P, 3).
+      alpha_scale: 1 / h^2. threads: CUDA threads of a scene's block (a multiple of 32, <= 1024).
+
+    Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
+    """
+    ensure_registered()
+    width = x0.shape[-1]
+    x0, dx = (jnp.pad(a.astype(jnp.float32), [(0, 0), (0, 4 - width)]) for a in (x0, dx))
+    args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]] + [x0, dx]
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
+                            input_output_aliases={len(args) - 1: 0})
+    out = call(*args, stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
+               bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads))
+    return out[:, :width]
+
+
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float) -> np.ndarray:
+    """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
+              for name, _, _ in gs_kernel.KINDS for a in packed[name]]
+    p = np.asarray(x0).shape[0]
+    arrays += [np.ascontiguousarray(np.pad(np.asarray(a, np.float32), [(0, 0), (0, 1)])) for a in (x0, dx)]
+    ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
+    dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
+                       for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
+    out = np.zeros((p, 4), np.float32)
+    handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
+                            ctypes.c_float(alpha_scale), out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
+    return out[:, :3]
