@@ -371,7 +371,8 @@ def main(argv=None):
     ap.add_argument("--color-update", default="scatter",
                     help="how a colour's corrections reach the particles (SolverConfig.color_update: scatter, "
                          "gather, kernel (the whole sweep as one Pallas kernel), coalesced (particle-major "
-                         "under vmap)); a comma list times each in the same process")
+                         "under vmap), cuda (the shared-memory CUDA kernel, a GPU only)); a comma list times each "
+                         "in the same process")
     ap.add_argument("--kernel-layout", type=_strs, default=["vec4"],
                     help="'kernel' sweep particle layouts, comma-separated: vec4 (the default), components "
                          "(SolverConfig.kernel_layout)")

@@ -57,6 +57,9 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", iterations=2)
     with pytest.raises(ValueError, match="'scatter', 'gather', 'kernel', 'coalesced' or 'cuda'"):
         xpbd.SolverConfig(color_update="triton")
+    big = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // cuda_sweep.BYTES_PER_PARTICLE + 1, 3), np.float32)
+    with pytest.raises(ValueError, match="9686 particles need 232464 bytes"):  # before any GPU is asked for
+        cuda_sweep.sweep({}, {}, big, big, 1.0)
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))

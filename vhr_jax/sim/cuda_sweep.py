@@ -31,6 +31,10 @@ import numpy as np
 from vhr_jax.sim import gs_kernel
 
 SOURCE = pathlib.Path(__file__).resolve().with_suffix(".cu")
+#: Shared memory a block may opt into on an H100 / H200 (227 KB): x0 and dx of at most 9,685 particles.
+SHARED_MEMORY_BYTES = 232_448
+#: Shared-memory bytes a particle takes (x0 and dx, three float32 each).
+BYTES_PER_PARTICLE = 24
 TARGET = "vhr_xpbd_sweep"
 _registered: set[str] = set()
 
@@ -94,6 +98,10 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
+    if x0.shape[0] * BYTES_PER_PARTICLE > SHARED_MEMORY_BYTES:
+        raise ValueError(f"color_update='cuda' holds a scene's particles in shared memory: {x0.shape[0]} particles "
+                         f"need {x0.shape[0] * BYTES_PER_PARTICLE} bytes, a block has at most {SHARED_MEMORY_BYTES} "
+                         f"({SHARED_MEMORY_BYTES // BYTES_PER_PARTICLE} particles); use color_update='kernel'")
     ensure_registered()
     width = x0.shape[-1]
     x0, dx = (jnp.pad(a.astype(jnp.float32), [(0, 0), (0, 4 - width)]) for a in (x0, dx))
