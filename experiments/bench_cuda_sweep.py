@@ -67,11 +67,12 @@ def host_check(args) -> None:
         x0 = jnp.asarray(model.rest_positions, jnp.float32)
         dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
         want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
-        got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha)
         moved = float(np.abs(want - np.asarray(dx)).max())
-        row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla",
-               "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
-        print(json.dumps(row), flush=True)
+        for where in args.x0.split(","):
+            got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared")
+            row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
+                   "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
+            print(json.dumps(row), flush=True)
 
 
 def main() -> None:
@@ -81,6 +82,8 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=40, help="sweeps per timed call")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
+    ap.add_argument("--x0", default="shared,global",
+                    help="where the CUDA kernel reads x0: shared (copied beside dx), global, or both")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
     ap.add_argument("--bandwidth-gbs", type=float, default=H100_SXM_GBS)
     ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
@@ -115,7 +118,11 @@ def main() -> None:
             floor_us = 1e6 * (3 * b * p * 16 + shared) / (args.bandwidth_gbs * 1e9)
             kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
             for t in (int(s) for s in args.threads.split(",")):
-                kernels[f"cuda_t{t}"] = lambda x, d, t=t: cuda_sweep.sweep(packed, colors, x, d, alpha, threads=t)
+                for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory
+                    if where == "shared" and 2 * p * cuda_sweep.BYTES_PER_PARTICLE > cuda_sweep.SHARED_MEMORY_BYTES:
+                        continue
+                    kernels[f"cuda_t{t}_{where}"] = lambda x, d, t=t, s=where == "shared": cuda_sweep.sweep(
+                        packed, colors, x, d, alpha, threads=t, x0_shared=s)
             base = None
             for kname, one in kernels.items():
                 got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))

@@ -256,7 +256,7 @@ fi
 # the Pallas kernel and the XLA sweep: the gown and a 68 x 68 sheet, CUDA_SWEEP_SCENES scenes, threads per scene.
 has cuda_sweep && step cuda_sweep ${CUDA_SWEEP_LIMIT:-240} $PY experiments/bench_cuda_sweep.py --cloths ${CUDA_SWEEP_CLOTHS:-gown,68} --scenes ${CUDA_SWEEP_SCENES:-64,256} --threads ${CUDA_SWEEP_THREADS:-256,512,1024}
 # Issue 2's benchmark rows (particle-substeps/s and the bandwidth floor's fraction) with the Pallas and the CUDA sweep.
-has sim_cuda && step sim_cuda ${SIM_CUDA_LIMIT:-240} $PY experiments/bench_sim.py --sizes ${SIM_CUDA_SIZES:-25,50,68} --batches ${SIM_CUDA_BATCHES:-64,256,1024} --methods gauss_seidel --color-update kernel,cuda --frames 2 --max-particles 0
+has sim_cuda && step sim_cuda ${SIM_CUDA_LIMIT:-240} $PY experiments/bench_sim.py --sizes ${SIM_CUDA_SIZES:-25,50,100} --batches ${SIM_CUDA_BATCHES:-64,256,1024} --methods gauss_seidel --color-update kernel,cuda --frames 2 --max-particles 0
 # The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, or three 4-byte
 # words of each) on the same sheet, alternated, one process.
 has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-100} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout ${KERNEL_LAYOUTS:-vec4,components,vec4,components} --frames 2 --max-particles 0

@@ -45,11 +45,14 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))(x0, dx))
     moved = float(np.abs(want - np.asarray(dx)).max())
     assert moved > 1e-3  # the sweep does real work on these states
-    if ON_GPU:
-        got = np.asarray(jax.jit(jax.vmap(lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha)))(x0, dx))
-    else:
-        got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha) for b in range(3)])
-    np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
+    for x0_shared in (True, False):  # x0 held in shared memory beside dx, or read where it lies
+        if ON_GPU:
+            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared)  # noqa: E731
+            got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
+        else:
+            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared)
+                            for b in range(3)])
+        np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
 
 
 def test_cuda_needs_one_iteration_and_names_what_it_lacks():
@@ -57,9 +60,12 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", iterations=2)
     with pytest.raises(ValueError, match="'scatter', 'gather', 'kernel', 'coalesced' or 'cuda'"):
         xpbd.SolverConfig(color_update="triton")
-    big = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // cuda_sweep.BYTES_PER_PARTICLE + 1, 3), np.float32)
-    with pytest.raises(ValueError, match="9686 particles need 232464 bytes"):  # before any GPU is asked for
-        cuda_sweep.sweep({}, {}, big, big, 1.0)
+    big = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // (2 * cuda_sweep.BYTES_PER_PARTICLE) + 1, 3), np.float32)
+    with pytest.raises(ValueError, match="dx and x0 in shared memory: 9686 particles need 232464 bytes"):
+        cuda_sweep.sweep({}, {}, big, big, 1.0, x0_shared=True)  # before any GPU is asked for
+    bigger = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // cuda_sweep.BYTES_PER_PARTICLE + 1, 3), np.float32)
+    with pytest.raises(ValueError, match="dx in shared memory: 19371 particles need 232452 bytes"):
+        cuda_sweep.sweep({}, {}, bigger, bigger, 1.0)
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))

@@ -9,14 +9,15 @@
 // is one scene: it loads the scene's particles into shared memory once (24 bytes a particle: x0
 // and dx as three floats each; 111 KB for the 4,638-particle gown, so two scenes fit an H100
 // SM's 228 KB), projects every colour of every kind with a barrier between colours (rows of one
-// colour share no particle), and writes dx back once.
+// colour share no particle), and writes dx back once. With x0_shared = 0 (or -1 where 24 bytes a
+// particle do not fit) only dx is held (12 bytes a particle) and x0 is read where it lies.
 //
 // Inputs, in order (the layout of gs_kernel.Packed, per kind stretch, shear, bend): idx (arity, R)
 // int32, w (arity, R), rest (R,), compliance (R,), aux (n_aux, R), mask (R,) int32; then x0 and dx
 // (P, 4) float32 (a zero fourth lane). Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
 // the scenes' (read per scene). Output: dx (P, 4) per scene. Attributes: the colour count of each
-// kind, alpha_scale = 1 / h^2, threads per block.
+// kind, alpha_scale = 1 / h^2, threads per block, x0_shared (1, 0 or -1: 1 where it fits).
 //
 // Compiled by nvcc for the GPU; compiled as plain C++ (no CUDA) it is the same projection on the
 // host, rows one after another (VhrXpbdSweepHost), which the tests compare with the XLA sweep.
@@ -74,14 +75,35 @@ __host__ __device__ __forceinline__ void store3(float* s, int p, V3 v) {
   s[3 * p + 2] = v.z;
 }
 
+// Where x0 is read from: a packed (P, 3) copy (shared memory on the GPU), or the (P, 4) input rows
+// themselves (global memory through the read-only cache on the GPU).
+struct PackedX0 {
+  const float* s;
+  __host__ __device__ __forceinline__ V3 operator()(int p) const { return load3(s, p); }
+};
+
+struct RowX0 {
+  const float* g;
+  __host__ __device__ __forceinline__ V3 operator()(int p) const {
+#ifdef __CUDA_ARCH__
+    float4 v = __ldg(reinterpret_cast<const float4*>(g) + p);
+    return {v.x, v.y, v.z};
+#else
+    return {g[4 * p], g[4 * p + 1], g[4 * p + 2]};
+#endif
+  }
+};
+
 // (x_b - x_a) as (x0_b - x0_a) + (dx_b - dx_a), the kernel's relative coordinates.
-__host__ __device__ __forceinline__ V3 rel(const float* x0, const float* dx, int a, int b) {
-  return (load3(x0, b) - load3(x0, a)) + (load3(dx, b) - load3(dx, a));
+template <class X0>
+__host__ __device__ __forceinline__ V3 rel(const X0& x0, const float* dx, int a, int b) {
+  return (x0(b) - x0(a)) + (load3(dx, b) - load3(dx, a));
 }
 
 __host__ __device__ inline void add(float* dx, int p, V3 corr) { store3(dx, p, load3(dx, p) + corr); }
 
-__host__ __device__ inline void stretch(const Kind& k, int64_t scene, int row, float a_scale, const float* x0, float* dx) {
+template <class X0>
+__host__ __device__ inline void stretch(const Kind& k, int64_t scene, int row, float a_scale, const X0& x0, float* dx) {
   const int R = k.rows;
   const int32_t* idx = k.idx + scene * k.s_idx;
   const float* w = k.w + scene * k.s_w;
@@ -96,7 +118,8 @@ __host__ __device__ inline void stretch(const Kind& k, int64_t scene, int row, f
   add(dx, i1, n * w1 * dlam);
 }
 
-__host__ __device__ inline void shear(const Kind& k, int64_t scene, int row, float a_scale, const float* x0, float* dx) {
+template <class X0>
+__host__ __device__ inline void shear(const Kind& k, int64_t scene, int row, float a_scale, const X0& x0, float* dx) {
   const int R = k.rows;
   const int32_t* idx = k.idx + scene * k.s_idx;
   const float* w = k.w + scene * k.s_w;
@@ -124,7 +147,8 @@ __host__ __device__ inline void shear(const Kind& k, int64_t scene, int row, flo
   add(dx, i2, ge2 * w2 * dlam);
 }
 
-__host__ __device__ inline void bend(const Kind& k, int64_t scene, int row, float a_scale, const float* x0, float* dx) {
+template <class X0>
+__host__ __device__ inline void bend(const Kind& k, int64_t scene, int row, float a_scale, const X0& x0, float* dx) {
   const int R = k.rows;
   const int32_t* idx = k.idx + scene * k.s_idx;
   const float* w = k.w + scene * k.s_w;
@@ -144,7 +168,8 @@ __host__ __device__ inline void bend(const Kind& k, int64_t scene, int row, floa
   for (int a = 0; a < 4; ++a) add(dx, i[a], dlam * (ws[a] * kw[a]));
 }
 
-__host__ __device__ inline void project(const Kind& k, int t, int64_t scene, int row, float a_scale, const float* x0,
+template <class X0>
+__host__ __device__ inline void project(const Kind& k, int t, int64_t scene, int row, float a_scale, const X0& x0,
                                         float* dx) {
   if (t == 0) stretch(k, scene, row, a_scale, x0, dx);
   else if (t == 1) shear(k, scene, row, a_scale, x0, dx);
@@ -161,19 +186,27 @@ struct Params {
   float alpha_scale;
 };
 
+// kSharedX0: x0 copied into shared memory beside dx (24 bytes a particle), or read from global
+// memory where it is (12 bytes a particle of shared memory, for dx alone).
+template <bool kSharedX0>
 __global__ void sweep_kernel(Params p) {
   extern __shared__ float smem[];
-  float* x0 = smem;
-  float* dx = smem + 3 * p.particles;
+  float* dx = smem;
+  float* x0_s = smem + 3 * p.particles;
   const int64_t scene = blockIdx.x;
   const float4* x0_g = p.x0 + scene * p.particles;
   const float4* dx_g = p.dx_in + scene * p.particles;
   for (int q = threadIdx.x; q < p.particles; q += blockDim.x) {
-    float4 a = x0_g[q], b = dx_g[q];
-    store3(x0, q, {a.x, a.y, a.z});
+    float4 b = dx_g[q];
     store3(dx, q, {b.x, b.y, b.z});
+    if (kSharedX0) {
+      float4 a = x0_g[q];
+      store3(x0_s, q, {a.x, a.y, a.z});
+    }
   }
   __syncthreads();
+  const PackedX0 x0_packed{x0_s};
+  const RowX0 x0_rows{reinterpret_cast<const float*>(x0_g)};
   for (int t = 0; t < 3; ++t) {
     const Kind& k = p.kind[t];
     const int padded = k.rows / k.colors;
@@ -182,7 +215,8 @@ __global__ void sweep_kernel(Params p) {
       for (int r = threadIdx.x; r < padded; r += blockDim.x) {
         const int row = c * padded + r;
         if (mask[row] == 0) continue;
-        project(k, t, scene, row, p.alpha_scale, x0, dx);
+        if (kSharedX0) project(k, t, scene, row, p.alpha_scale, x0_packed, dx);
+        else project(k, t, scene, row, p.alpha_scale, x0_rows, dx);
       }
       __syncthreads();  // this colour's corrections before the next colour's reads
     }
@@ -246,7 +280,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                       F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
                       int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads) {
+                      int64_t threads, int64_t x0_shared) {
   auto d = dx.dimensions();
   if (d.size() < 2 || d.back() != 4) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx must be (..., P, 4)");
@@ -271,19 +305,22 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
   p.dx_out = reinterpret_cast<float4*>(out->typed_data());
   p.particles = static_cast<int>(particles);
   p.alpha_scale = alpha_scale;
-  const size_t bytes = static_cast<size_t>(particles) * 6 * sizeof(float);
   int device = 0, limit = 0;
   cudaGetDevice(&device);
   cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+  const size_t per_particle = 3 * sizeof(float);
+  const bool shared_x0 = x0_shared > 0 || (x0_shared < 0 && 2 * per_particle * particles <= static_cast<size_t>(limit));
+  const size_t bytes = (shared_x0 ? 2 : 1) * per_particle * particles;
   if (bytes > static_cast<size_t>(limit)) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
                       "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
                           " bytes of shared memory, a block may have " + std::to_string(limit));
   }
-  cudaFuncSetAttribute(sweep_kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
+  auto kernel = shared_x0 ? sweep_kernel<true> : sweep_kernel<false>;
+  cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   // As much of the SM's L1 / shared memory as shared memory: two gown-sized scenes to an SM.
-  cudaFuncSetAttribute(sweep_kernel, cudaFuncAttributePreferredSharedMemoryCarveout, cudaSharedmemCarveoutMaxShared);
-  sweep_kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(p);
+  cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, cudaSharedmemCarveoutMaxShared);
+  kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(p);
   cudaError_t err = cudaGetLastError();
   if (err != cudaSuccess) {
     return ffi::Error(ffi::ErrorCode::kInternal, std::string("sweep kernel launch: ") + cudaGetErrorString(err));
@@ -298,9 +335,11 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
 // particle, so any order within a colour is the kernel's result): a check of the projection on a
 // machine without a GPU. ptrs: the 18 constraint arrays in the FFI order, then x0 and dx (P, 4);
-// dims: rows, colours and aux rows of each kind (9 ints). Writes dx_out (P, 4); returns 0.
+// dims: rows, colours and aux rows of each kind (9 ints); x0_shared: read x0 from a packed copy
+// (as the kernel's shared memory) or from the (P, 4) rows (as its global reads). Writes dx_out (P, 4);
+// returns 0.
 extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                float* dx_out) {
+                                int x0_shared, float* dx_out) {
   Kind kinds[3];
   for (int t = 0; t < 3; ++t) {
     Kind& k = kinds[t];
@@ -325,7 +364,9 @@ extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int pa
     for (int c = 0; c < k.colors; ++c) {
       for (int r = 0; r < padded; ++r) {
         const int row = c * padded + r;
-        if (k.mask[row] != 0) project(k, t, 0, row, alpha_scale, x0, dx);
+        if (k.mask[row] == 0) continue;
+        if (x0_shared) project(k, t, 0, row, alpha_scale, PackedX0{x0}, dx);
+        else project(k, t, 0, row, alpha_scale, RowX0{x0_g}, dx);
       }
     }
   }
@@ -352,5 +393,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<int64_t>("shear_colors")
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
-                                  .Attr<int64_t>("threads"));
+                                  .Attr<int64_t>("threads")
+                                  .Attr<int64_t>("x0_shared"));
 #endif  // __CUDACC__

@@ -31,10 +31,10 @@ import numpy as np
 from vhr_jax.sim import gs_kernel
 
 SOURCE = pathlib.Path(__file__).resolve().with_suffix(".cu")
-#: Shared memory a block may opt into on an H100 / H200 (227 KB): x0 and dx of at most 9,685 particles.
+#: Shared memory a block may opt into on an H100 / H200 (227 KB).
 SHARED_MEMORY_BYTES = 232_448
-#: Shared-memory bytes a particle takes (x0 and dx, three float32 each).
-BYTES_PER_PARTICLE = 24
+#: Shared-memory bytes of a particle's dx (three float32); x0 held too doubles it.
+BYTES_PER_PARTICLE = 12
 TARGET = "vhr_xpbd_sweep"
 _registered: set[str] = set()
 
@@ -88,19 +88,23 @@ def ensure_registered() -> None:
     _registered.add(TARGET)
 
 
-def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *, threads: int = 512):
+def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *, threads: int = 512,
+          x0_shared: bool | None = None):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
       packed: kind -> ``gs_kernel.Packed`` (shared by all scenes or batched with them).
       colors: kind -> number of colours K. x0: (P, 3) substep-start positions; dx: (P, 3).
       alpha_scale: 1 / h^2. threads: CUDA threads of a scene's block (a multiple of 32, <= 1024).
+      x0_shared: hold x0 in shared memory beside dx (True) or read it from global memory (False);
+        None: True where both fit (at most 9,685 particles), else False (at most 19,370).
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
-    if x0.shape[0] * BYTES_PER_PARTICLE > SHARED_MEMORY_BYTES:
-        raise ValueError(f"color_update='cuda' holds a scene's particles in shared memory: {x0.shape[0]} particles "
-                         f"need {x0.shape[0] * BYTES_PER_PARTICLE} bytes, a block has at most {SHARED_MEMORY_BYTES} "
+    need = x0.shape[0] * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
+    if need > SHARED_MEMORY_BYTES:
+        raise ValueError(f"color_update='cuda' holds a scene's dx{' and x0' if x0_shared else ''} in shared memory: "
+                         f"{x0.shape[0]} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
                          f"({SHARED_MEMORY_BYTES // BYTES_PER_PARTICLE} particles); use color_update='kernel'")
     ensure_registered()
     width = x0.shape[-1]
@@ -109,12 +113,14 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
                             input_output_aliases={len(args) - 1: 0})
     out = call(*args, stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
-               bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads))
+               bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
+               x0_shared=np.int64(-1 if x0_shared is None else int(bool(x0_shared))))
     return out[:, :width]
 
 
-def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float) -> np.ndarray:
-    """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep."""
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
+    """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
+    the kernel reads it from shared memory (`x0_shared`) or from its (P, 4) rows."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
               for name, _, _ in gs_kernel.KINDS for a in packed[name]]
@@ -125,5 +131,6 @@ def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float) -> n
                        for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
     out = np.zeros((p, 4), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                            ctypes.c_float(alpha_scale), out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
+                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
+                            out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
     return out[:, :3]
