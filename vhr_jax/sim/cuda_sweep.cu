@@ -318,8 +318,10 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
   }
   auto kernel = shared_x0 ? sweep_kernel<true> : sweep_kernel<false>;
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
-  // As much of the SM's L1 / shared memory as shared memory: two gown-sized scenes to an SM.
-  cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, cudaSharedmemCarveoutMaxShared);
+  // x0 shared: as much of the SM's L1 / shared memory as shared memory (two gown-sized scenes to an SM);
+  // x0 global: the driver's split, which leaves L1 for the reads of x0.
+  cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
+                       shared_x0 ? cudaSharedmemCarveoutMaxShared : cudaSharedmemCarveoutDefault);
   kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(p);
   cudaError_t err = cudaGetLastError();
   if (err != cudaSuccess) {
