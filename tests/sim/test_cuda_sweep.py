@@ -12,7 +12,7 @@ import pytest
 
 from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
 
-from test_gs_kernel import H, _grid_sheet, _irregular_sheet, _larger_grid_sheet
+from test_gs_kernel import ONE_FRAME_ATOL_M, H, _grasped_drape, _grid_sheet, _irregular_sheet, _larger_grid_sheet
 
 ON_GPU = jax.default_backend() == "gpu"
 
@@ -71,3 +71,42 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         state = xpbd.init_state(model, jnp.zeros(3))
         with pytest.raises(RuntimeError, match="needs a CUDA GPU"):
             xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="cuda"))
+
+
+def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib):
+    """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
+    scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
+    scatter rollout's state at that frame, end where the scatter frames end, with the same contact
+    forces; the gradient of the end positions with respect to the gripper target is the scatter
+    path's. On a CPU the kernel is its host build, called back from the program per scene."""
+    if not ON_GPU:
+        def host(packed, colors, x0, dx, alpha_scale, **_):
+            def call(packed, x0, dx):
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale)
+            return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
+                                     vmap_method="sequential")
+        monkeypatch.setattr(cuda_sweep, "sweep", host)
+    model, colliders, path = _grasped_drape()
+    frames = 10
+    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "cuda")}
+
+    def scatter_frames(state, targets):
+        def body(s, target):
+            new, contacts = xpbd.step(model, colliders, s, target, config=configs["scatter"])
+            return new, (s, new, contacts)
+        return jax.lax.scan(body, state, targets)[1]
+
+    starts, ends, contacts = jax.jit(scatter_frames)(xpbd.init_state(model, path[0]), path[:frames])
+    assert np.abs(np.asarray(ends.x) - np.asarray(starts.x)).max() > 1e-3
+    f0 = np.asarray(contacts.force)
+    assert f0[-1].sum() > 0.01
+    cuda_frame = jax.jit(jax.vmap(lambda s, t: xpbd.step(model, colliders, s, t, config=configs["cuda"])))
+    c_ends, c_contacts = cuda_frame(starts, path[:frames])
+    np.testing.assert_allclose(np.asarray(c_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
+    np.testing.assert_allclose(np.asarray(c_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / configs["cuda"].frame_dt)
+    np.testing.assert_allclose(np.asarray(c_contacts.force).sum(-1), f0.sum(-1), rtol=1e-3)
+    start = jax.tree.map(lambda a: a[3], starts)
+    grads = {u: np.asarray(jax.jit(jax.grad(lambda t, c=c: jnp.sum(xpbd.step(model, colliders, start, t, config=c)[0].x[:, 2])))(path[3]))
+             for u, c in configs.items()}
+    assert np.all(np.isfinite(grads["cuda"])) and np.abs(grads["scatter"]).max() > 1e-3
+    np.testing.assert_allclose(grads["cuda"], grads["scatter"], rtol=1e-3, atol=1e-4 * np.abs(grads["scatter"]).max())
