@@ -42,6 +42,15 @@ def make_cloth(name: str):
     return cloth_lib.make_cloth(mesh, grasp_particles=[0, n - 1], grasp_point=np.asarray(mesh.vertices)[n // 2])
 
 
+def packed_cloth(name: str):
+    """The cloth `name`, its rows in the kernels' packed layout, the colour counts and zero multipliers."""
+    model = make_cloth(name)
+    blocks = {k: xpbd._color_blocks(cs, model.inv_mass) for k, cs, _, _ in xpbd._sets(model)}
+    packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+    zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+    return model, packed, colors, zero
+
+
 def timed(fn, *args, repeats: int) -> float:
     jax.block_until_ready(fn(*args))
     times = []
@@ -58,11 +67,7 @@ def host_check(args) -> None:
     lib = cuda_sweep.build_host(args.build_dir)
     alpha = (60.0 * args.substeps) ** 2
     for name in args.cloths.split(","):
-        model = make_cloth(name)
-        w = model.inv_mass
-        blocks = {k: xpbd._color_blocks(cs, w) for k, cs, _, _ in xpbd._sets(model)}
-        packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
-        zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+        model, packed, colors, zero = packed_cloth(name)
         rng = np.random.default_rng(0)
         x0 = jnp.asarray(model.rest_positions, jnp.float32)
         dx = jnp.asarray(rng.normal(size=x0.shape) * 5e-3, jnp.float32)
@@ -101,11 +106,7 @@ def main() -> None:
     print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>12} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
           f"{'max diff':>10} {'moved':>9}", file=sys.stderr)
     for name in args.cloths.split(","):
-        model = make_cloth(name)
-        w = model.inv_mass
-        blocks = {k: xpbd._color_blocks(cs, w) for k, cs, _, _ in xpbd._sets(model)}
-        packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
-        zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+        model, packed, colors, zero = packed_cloth(name)
         shared = sum(a.size * a.dtype.itemsize for k in packed for a in packed[k])
         for b in (int(s) for s in args.scenes.split(",")):
             rng = np.random.default_rng(b)
