@@ -5,7 +5,7 @@ same displaced state by the XLA sweep (the reference), the Pallas kernel (``gs_k
 what the solver runs) and the CUDA kernel, the largest difference of each from the reference
 beside the largest displacement the sweep made; then the time of ``--sweeps`` sweeps in a row
 (one jitted ``fori_loop``, median of ``--repeats`` calls after a warm-up) of each kernel. The
-sweep's own bandwidth floor: every scene's x0 and dx read and dx written once as (P, 4) rows, the
+sweep's own bandwidth floor: every scene's x0 and dx read and dx written once as (P, 3) rows, the
 shared constraint arrays read once, over ``--bandwidth-gbs``. One JSON line per (cloth, B,
 kernel) on stdout, a table on stderr. Needs a CUDA GPU and nvcc (the kernel is compiled on first
 use, ``cuda_sweep.build``); ``--host-check`` runs the kernel's arithmetic on the host instead.
@@ -103,7 +103,7 @@ def main() -> None:
     cuda_sweep.ensure_registered()
     device = jax.devices()[0].device_kind
     alpha = (60.0 * args.substeps) ** 2
-    print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>12} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
+    print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>18} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
           f"{'max diff':>10} {'moved':>9}", file=sys.stderr)
     for name in args.cloths.split(","):
         model, packed, colors, zero = packed_cloth(name)
@@ -116,11 +116,11 @@ def main() -> None:
             ref = jax.jit(jax.vmap(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))
             want = np.asarray(ref(x0, dx))
             moved = float(np.abs(want - np.asarray(dx)).max())
-            floor_us = 1e6 * (3 * b * p * 16 + shared) / (args.bandwidth_gbs * 1e9)
+            floor_us = 1e6 * (3 * b * p * 12 + shared) / (args.bandwidth_gbs * 1e9)
             kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
             for t in (int(s) for s in args.threads.split(",")):
                 for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory
-                    if where == "shared" and 2 * p * cuda_sweep.BYTES_PER_PARTICLE > cuda_sweep.SHARED_MEMORY_BYTES:
+                    if p > cuda_sweep.capacity(where == "shared"):
                         continue
                     kernels[f"cuda_t{t}_{where}"] = lambda x, d, t=t, s=where == "shared": cuda_sweep.sweep(
                         packed, colors, x, d, alpha, threads=t, x0_shared=s)
@@ -136,7 +136,7 @@ def main() -> None:
                        "moved": moved, "floor_us_per_sweep": round(floor_us, 3),
                        "floor_fraction": round(floor_us / us, 4), "colors": dict(colors), "device": device}
                 print(json.dumps(row), flush=True)
-                print(f"{name:>6} {p:6d} {b:5d} {kname:>12} {us:10.1f} {base / us:9.2f} {floor_us / us:6.3f} "
+                print(f"{name:>6} {p:6d} {b:5d} {kname:>18} {us:10.1f} {base / us:9.2f} {floor_us / us:6.3f} "
                       f"{row['max_abs_diff_vs_xla']:10.2e} {moved:9.2e}", file=sys.stderr)
 
 

@@ -77,6 +77,10 @@ class DataConfig:
         ``kernel``, ``coalesced`` or ``cuda`` (``xpbd.SolverConfig.color_update``; None: the task's).
       kernel_layout: how the ``kernel`` sweep reads a particle, ``components`` or ``vec4``
         (``xpbd.SolverConfig.kernel_layout``; None: the task's).
+      cuda_threads: threads of a scene's block in the ``cuda`` sweep (``xpbd.SolverConfig.cuda_threads``;
+        None: the task's).
+      cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared`` or ``global``
+        (``xpbd.SolverConfig.cuda_x0``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -108,6 +112,8 @@ class DataConfig:
     substeps: int | None = None
     color_update: str | None = None
     kernel_layout: str | None = None
+    cuda_threads: int | None = None
+    cuda_x0: str | None = None
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -152,6 +158,10 @@ class DataConfig:
                           f"got {self.color_update!r}")
         if self.kernel_layout not in (None, "components", "vec4"):
             errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
+        if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
+            errors.append(f"data.cuda_threads must be a multiple of 32 in [32, 1024] or none, got {self.cuda_threads}")
+        if self.cuda_x0 not in (None, "auto", "shared", "global"):
+            errors.append(f"data.cuda_x0 must be auto, shared, global or none, got {self.cuda_x0!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:
@@ -407,11 +417,12 @@ def task_config(data: DataConfig, task: tasks.Task):
     else:
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
-    if (data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and data.color_update is None
-            and data.kernel_layout is None):
+    solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0")}
+    if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and all(
+            v is None for v in solver.values()):
         return base
     return tasks.scaled_config(base, spacing_scale=data.spacing_scale, max_frames=max_frames, substeps=data.substeps,
-                               color_update=data.color_update, kernel_layout=data.kernel_layout)
+                               **solver)
 
 
 def check_task_configs(data: DataConfig) -> list[str]:

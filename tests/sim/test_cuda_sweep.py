@@ -60,12 +60,17 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", iterations=2)
     with pytest.raises(ValueError, match="'scatter', 'gather', 'kernel', 'coalesced' or 'cuda'"):
         xpbd.SolverConfig(color_update="triton")
-    big = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // (2 * cuda_sweep.BYTES_PER_PARTICLE) + 1, 3), np.float32)
+    assert cuda_sweep.capacity(x0_shared=True) == 9685 and cuda_sweep.capacity() == 19370
+    big = np.zeros((cuda_sweep.capacity(x0_shared=True) + 1, 3), np.float32)
     with pytest.raises(ValueError, match="dx and x0 in shared memory: 9686 particles need 232464 bytes"):
         cuda_sweep.sweep({}, {}, big, big, 1.0, x0_shared=True)  # before any GPU is asked for
-    bigger = np.zeros((cuda_sweep.SHARED_MEMORY_BYTES // cuda_sweep.BYTES_PER_PARTICLE + 1, 3), np.float32)
+    bigger = np.zeros((cuda_sweep.capacity() + 1, 3), np.float32)
     with pytest.raises(ValueError, match="dx in shared memory: 19371 particles need 232452 bytes"):
         cuda_sweep.sweep({}, {}, bigger, bigger, 1.0)
+    with pytest.raises(ValueError, match="cuda_threads must be a multiple of 32"):
+        xpbd.SolverConfig(color_update="cuda", cuda_threads=100)
+    with pytest.raises(ValueError, match="cuda_x0 must be"):
+        xpbd.SolverConfig(color_update="cuda", cuda_x0="texture")
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))
@@ -80,9 +85,9 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     forces; the gradient of the end positions with respect to the gripper target is the scatter
     path's. On a CPU the kernel is its host build, called back from the program per scene."""
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, **_):
+        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
             def call(packed, x0, dx):
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale)
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)

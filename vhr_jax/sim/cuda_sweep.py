@@ -88,49 +88,59 @@ def ensure_registered() -> None:
     _registered.add(TARGET)
 
 
-def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *, threads: int = 512,
-          x0_shared: bool | None = None):
+def capacity(x0_shared: bool = False) -> int:
+    """The most particles a scene may have: dx (and x0 where `x0_shared`) in a block's shared memory."""
+    return SHARED_MEMORY_BYTES // (BYTES_PER_PARTICLE * (2 if x0_shared else 1))
+
+
+def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
+          threads: int | None = None, x0_shared: bool | None = None):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
       packed: kind -> ``gs_kernel.Packed`` (shared by all scenes or batched with them).
       colors: kind -> number of colours K. x0: (P, 3) substep-start positions; dx: (P, 3).
-      alpha_scale: 1 / h^2. threads: CUDA threads of a scene's block (a multiple of 32, <= 1024).
+      alpha_scale: 1 / h^2. threads: CUDA threads of a scene's block (a multiple of 32, <= 1024);
+        None: 512 where two blocks fit an SM's shared memory, else 1,024 (on an H100, 256 gowns:
+        185 us a sweep at 512 against 206 at 1,024; 1,024 100 x 100 sheets: 1.72 ms at 1,024, 2.32 at 512).
       x0_shared: hold x0 in shared memory beside dx (True) or read it from global memory (False);
-        None: True where both fit (at most 9,685 particles), else False (at most 19,370).
+        None: True where both fit (``capacity(True)``, 9,685 particles), else False (up to 19,370).
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
-    need = x0.shape[0] * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
-    if need > SHARED_MEMORY_BYTES:
+    p = x0.shape[0]
+    if p > capacity(bool(x0_shared)):
+        need = p * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
         raise ValueError(f"color_update='cuda' holds a scene's dx{' and x0' if x0_shared else ''} in shared memory: "
-                         f"{x0.shape[0]} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
-                         f"({SHARED_MEMORY_BYTES // BYTES_PER_PARTICLE} particles); use color_update='kernel'")
+                         f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
+                         f"({capacity(bool(x0_shared))} particles); use color_update='kernel'")
+    if x0_shared is None:
+        x0_shared = p <= capacity(True)
+    if threads is None:
+        threads = 512 if 2 * p * BYTES_PER_PARTICLE * (2 if x0_shared else 1) <= SHARED_MEMORY_BYTES else 1024
     ensure_registered()
-    width = x0.shape[-1]
-    x0, dx = (jnp.pad(a.astype(jnp.float32), [(0, 0), (0, 4 - width)]) for a in (x0, dx))
+    x0, dx = (a.astype(jnp.float32) for a in (x0, dx))
     args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]] + [x0, dx]
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
                             input_output_aliases={len(args) - 1: 0})
-    out = call(*args, stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
-               bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-               x0_shared=np.int64(-1 if x0_shared is None else int(bool(x0_shared))))
-    return out[:, :width]
+    return call(*args, stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
+                bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
+                x0_shared=np.int64(int(bool(x0_shared))))
 
 
 def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
     """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
-    the kernel reads it from shared memory (`x0_shared`) or from its (P, 4) rows."""
+    the kernel reads it from shared memory (`x0_shared`) or from its (P, 3) rows."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
               for name, _, _ in gs_kernel.KINDS for a in packed[name]]
     p = np.asarray(x0).shape[0]
-    arrays += [np.ascontiguousarray(np.pad(np.asarray(a, np.float32), [(0, 0), (0, 1)])) for a in (x0, dx)]
+    arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
     ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
     dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
                        for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
-    out = np.zeros((p, 4), np.float32)
+    out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
                             ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
                             out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
-    return out[:, :3]
+    return out

@@ -159,6 +159,11 @@ class SolverConfig:
         89 ms per two frames and dressing generation from 2,344 to 3,355 frames/s (RESULTS.md).
         A third layout, x0 and dx side by side in one 32-byte row, was removed: on an H200 it ran
         the sweep 1.58x slower than vec4 (``gs_kernel``).
+      cuda_threads: CUDA threads of a scene's block in the ``"cuda"`` sweep (a multiple of 32, <= 1024;
+        None: ``cuda_sweep.sweep``'s choice, 512 where two scenes fit an SM, else 1,024).
+      cuda_x0: where the ``"cuda"`` sweep reads x0: ``"shared"`` (copied into shared memory beside
+        dx), ``"global"`` (where it lies, through the read-only cache; half the shared memory a
+        scene, so more scenes to an SM), ``"auto"`` (shared where both fit a block).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -190,6 +195,8 @@ class SolverConfig:
     kernel_rows: int = 1024
     kernel_warps: int = 4
     kernel_layout: Literal["components", "vec4"] = "vec4"
+    cuda_threads: int | None = None
+    cuda_x0: Literal["auto", "shared", "global"] = "auto"
 
     def __post_init__(self):
         errors = []
@@ -221,6 +228,10 @@ class SolverConfig:
             errors.append(f"kernel_warps must be a power of two in [1, 32], got {self.kernel_warps}")
         if self.kernel_layout not in gs_kernel.LAYOUTS:
             errors.append(f"kernel_layout must be one of {sorted(gs_kernel.LAYOUTS)}, got {self.kernel_layout!r}")
+        if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
+            errors.append(f"cuda_threads must be a multiple of 32 in [32, 1024], got {self.cuda_threads}")
+        if self.cuda_x0 not in ("auto", "shared", "global"):
+            errors.append(f"cuda_x0 must be 'auto', 'shared' or 'global', got {self.cuda_x0!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.ellipsoid_capacity is not None and self.ellipsoid_capacity < 1:
@@ -553,15 +564,17 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     return (out, None) if fresh else out
 
 
-def _solve_cuda(model, colors, alpha_scale, packed, x0, dx, lams):
+def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
     """The CUDA sweep (``cuda_sweep``) of a substep's only iteration, differentiable like
     `_solve_kernel`'s: its backward pass is the XLA scatter sweep's. Returns (dx, None)."""
+    x0_shared = {"auto": None, "shared": True, "global": False}[config.cuda_x0]
 
     def reference(packed, x0, dx, lams):
         return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)[0]
 
     def kernel(packed, x0, dx, lams):
-        return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale)
+        return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale, threads=config.cuda_threads,
+                                x0_shared=x0_shared)
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
 
@@ -931,7 +944,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams,
                                              fresh=config.iterations == 1)
                 elif config.color_update == "cuda":
-                    dx, lams = _solve_cuda(model, colors, alpha_scale, packed, x, dx, lams)
+                    dx, lams = _solve_cuda(model, config, colors, alpha_scale, packed, x, dx, lams)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
                     dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
