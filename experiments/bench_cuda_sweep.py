@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench_sim import device_bandwidth_gbs
+
 from vhr_jax.sim import cloth as cloth_lib
 from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
-
-H100_SXM_GBS = 3350.0
 
 
 def make_cloth(name: str):
@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--x0", default="shared,global",
                     help="where the CUDA kernel reads x0: shared (copied beside dx), global, or both")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
-    ap.add_argument("--bandwidth-gbs", type=float, default=H100_SXM_GBS)
+    ap.add_argument("--bandwidth-gbs", type=float, default=None, help="for the floor (default: the card's peak)")
     ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
     ap.add_argument("--host-check", action="store_true",
                     help="no GPU: run the kernel's projection on the host (one scene a cloth) against the XLA sweep")
@@ -102,6 +102,7 @@ def main() -> None:
                  f"{jax.default_backend()!r}")
     cuda_sweep.ensure_registered()
     device = jax.devices()[0].device_kind
+    bandwidth = args.bandwidth_gbs or device_bandwidth_gbs(device)
     alpha = (60.0 * args.substeps) ** 2
     print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>18} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
           f"{'max diff':>10} {'moved':>9}", file=sys.stderr)
@@ -116,7 +117,7 @@ def main() -> None:
             ref = jax.jit(jax.vmap(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))
             want = np.asarray(ref(x0, dx))
             moved = float(np.abs(want - np.asarray(dx)).max())
-            floor_us = 1e6 * (3 * b * p * 12 + shared) / (args.bandwidth_gbs * 1e9)
+            floor_us = 1e6 * (3 * b * p * 12 + shared) / (bandwidth * 1e9)
             kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
             for t in (int(s) for s in args.threads.split(",")):
                 for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory

@@ -13,7 +13,7 @@ projection uses once per iteration: constraint ``idx``, ``rest``, ``compliance``
 ``mask`` (and the colour tables for Gauss-Seidel), particle ``inv_mass`` and ``mask``, the grasp
 arrays and the colliders. With the cloth shared by all scenes (the default) the cloth arrays are
 counted once per batch, with ``--model-per-scene`` once per scene. The bandwidth floor is that
-byte count over ``--bandwidth-gbs`` (default on a GPU: 3350 GB/s, H100 SXM HBM3); the
+byte count over ``--bandwidth-gbs`` (default on a GPU: the card's, 3350 GB/s for an H100 SXM, 4800 for an H200); the
 ``floor_fraction`` is floor time / measured time (1 = at the memory-bandwidth roofline).
 
 Accuracy mode (``--accuracy``): the peers' scenarios (the CPU peer harnesses' MuJoCo and Newton scripts: 0.5 m cloth,
@@ -54,6 +54,13 @@ CLOTH_MASS_KG = 0.1
 DENSITY_KG_M2 = CLOTH_MASS_KG / CLOTH_SIZE_M**2
 #: H100 SXM (HBM3) peak memory bandwidth [GB/s], the default floor on a GPU.
 H100_SXM_GBS = 3350.0
+#: Peak memory bandwidth [GB/s] by device kind (a substring of ``device_kind``), the floor's default.
+DEVICE_GBS = {"H200": 4800.0, "H100": H100_SXM_GBS}
+
+
+def device_bandwidth_gbs(device_kind: str) -> float:
+    """The card's peak memory bandwidth [GB/s]: ``DEVICE_GBS``'s entry, else the H100 SXM's."""
+    return next((gbs for name, gbs in DEVICE_GBS.items() if name in device_kind), H100_SXM_GBS)
 #: Default particle x batch budget per combination on CPU (0 = no limit, the GPU default).
 CPU_MAX_PARTICLES = 50_000
 
@@ -192,7 +199,7 @@ def throughput_row(n, batch, method, args, info, update="scatter", layout="compo
     row.update(substep_bytes(model, one_col, config, batch, args.model_per_scene))
     bw = args.bandwidth_gbs
     if bw is None and info["backend"] in ("gpu", "cuda"):
-        bw = H100_SXM_GBS
+        bw = device_bandwidth_gbs(info["device_kind"])
     if bw:
         floor = row["bytes_per_substep"] / (bw * 1e9)
         row.update(bandwidth_gbs=bw, floor_us_per_substep=round(1e6 * floor, 4),
@@ -387,7 +394,7 @@ def main(argv=None):
     ap.add_argument("--model-per-scene", action="store_true",
                     help="give every scene its own copy of the cloth arrays (vmapped, not shared)")
     ap.add_argument("--bandwidth-gbs", type=float, default=None,
-                    help=f"memory bandwidth for the floor (default on GPU: {H100_SXM_GBS}, H100 SXM)")
+                    help=f"memory bandwidth for the floor (default on GPU: the card's, DEVICE_GBS; else {H100_SXM_GBS})")
     ap.add_argument("--device-label", default="", help="free text copied into every row")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--accuracy", action="store_true", help="run the peers' scenarios instead")

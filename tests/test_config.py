@@ -2,9 +2,10 @@
 
 import dataclasses
 
+import jax
 import pytest
 
-from vhr_jax import cli
+from vhr_jax import cli, tasks
 from vhr_jax import config as config_lib
 from vhr_jax.tasks import Task
 
@@ -95,3 +96,31 @@ def test_paper_gns_edge_slots_follow_the_task_and_the_architecture_does_not():
                                   ["model.gns.edge_capacity=none", "model.gns.batch_edges_per_frame=none"])
     restored, n_bathing = bathing.model.gns, config_lib.sense_config(bathing.data).capacity
     assert restored.edge_capacity_for(n_bathing) == 24 * n_bathing and restored.batch_edges_per_frame is None
+
+
+def test_auto_colour_update_is_the_fastest_sweep_on_a_gpu_and_the_tasks_elsewhere(monkeypatch):
+    """``data.color_update=auto`` (the default): ``cuda`` on a GPU where its kernel builds, ``kernel`` where
+    it does not or the solver needs more than one iteration, the task's own (None) on a CPU; an
+    explicit choice is kept everywhere."""
+    solver = tasks.default_config(tasks.Task.DRESSING).solver_config
+    assert config_lib.DataConfig().color_update == "auto"
+    assert config_lib.resolve_color_update("auto", solver, "gpu", lambda: True) == "cuda"
+    assert config_lib.resolve_color_update("auto", solver, "gpu", lambda: False) == "kernel"
+    two = dataclasses.replace(solver, iterations=2)
+    assert config_lib.resolve_color_update("auto", two, "gpu", lambda: True) == "kernel"
+    assert config_lib.resolve_color_update("auto", solver, "cpu", lambda: True) is None
+    for choice in ("scatter", "kernel", "cuda", None):
+        assert config_lib.resolve_color_update(choice, solver, "gpu", lambda: True) == choice
+    # On this machine's backend the task config follows: on a CPU the preset's own solver, untouched.
+    data = config_lib.DataConfig(task=config_lib.TaskChoice.BATHING)
+    if jax.default_backend() == "cpu":
+        own = config_lib.task_config(dataclasses.replace(data, color_update=None), tasks.Task.BATHING)
+        assert config_lib.task_config(data, tasks.Task.BATHING) == own
+        assert own.solver_config.color_update == "scatter"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    from vhr_jax.sim import cuda_sweep
+
+    monkeypatch.setattr(cuda_sweep, "available", lambda: False)
+    assert config_lib.task_config(data, tasks.Task.BATHING).solver_config.color_update == "kernel"
+    with pytest.raises(ValueError, match="data.color_update must be auto, scatter"):
+        config_lib.DataConfig(color_update="fast")

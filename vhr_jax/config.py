@@ -74,7 +74,9 @@ class DataConfig:
       spacing_scale: multiplies the cloth particle spacing (2 gives a quarter of the particles).
       substeps: solver substeps per frame (None: the task's).
       color_update: the solver's Gauss-Seidel colour update, ``scatter``, ``gather``,
-        ``kernel``, ``coalesced`` or ``cuda`` (``xpbd.SolverConfig.color_update``; None: the task's).
+        ``kernel``, ``coalesced`` or ``cuda`` (``xpbd.SolverConfig.color_update``; None: the task's);
+        ``auto`` (the default): on a GPU the fastest measured there, ``cuda`` where nvcc builds its
+        kernel, else ``kernel`` (``resolve_color_update``); elsewhere the task's.
       kernel_layout: how the ``kernel`` sweep reads a particle, ``components`` or ``vec4``
         (``xpbd.SolverConfig.kernel_layout``; None: the task's).
       cuda_threads: threads of a scene's block in the ``cuda`` sweep (``xpbd.SolverConfig.cuda_threads``;
@@ -110,7 +112,7 @@ class DataConfig:
     max_frames: int | None = None
     spacing_scale: float = 1.0
     substeps: int | None = None
-    color_update: str | None = None
+    color_update: str | None = "auto"
     kernel_layout: str | None = None
     cuda_threads: int | None = None
     cuda_x0: str | None = None
@@ -153,8 +155,8 @@ class DataConfig:
             errors.append(f"data.max_frames must be >= 2 or none, got {self.max_frames}")
         if self.substeps is not None and self.substeps < 1:
             errors.append(f"data.substeps must be >= 1 or none, got {self.substeps}")
-        if self.color_update not in (None, "scatter", "gather", "kernel", "coalesced", "cuda"):
-            errors.append(f"data.color_update must be scatter, gather, kernel, coalesced, cuda or none, "
+        if self.color_update not in (None, "auto", "scatter", "gather", "kernel", "coalesced", "cuda"):
+            errors.append(f"data.color_update must be auto, scatter, gather, kernel, coalesced, cuda or none, "
                           f"got {self.color_update!r}")
         if self.kernel_layout not in (None, "components", "vec4"):
             errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
@@ -410,6 +412,32 @@ def preset(name: Preset | str, task: TaskChoice | str = TaskChoice.BATHING) -> C
     )
 
 
+def resolve_color_update(choice: str | None, solver, backend: str | None = None,
+                         cuda_available=None) -> str | None:
+    """The colour update ``data.color_update`` stands for with a task's `solver` (``xpbd.SolverConfig``).
+
+    ``auto`` on a GPU: ``cuda`` where the solver can take it (one Gauss-Seidel iteration a substep)
+    and ``cuda_sweep.available()`` (nvcc builds the kernel), else ``kernel``; on an H100, dressing
+    generation ran 4,086 (``kernel``) and 5,782 (``cuda``) labelled frames a second, the task's
+    ``scatter`` far fewer (``experiments/RESULTS.md``). ``auto`` elsewhere: None, the task's own
+    (the kernels run interpreted on a CPU, slower than XLA's loop). Any other value is returned as
+    it is. `backend` (default ``jax.default_backend()``) and `cuda_available` (default
+    ``cuda_sweep.available``) are for tests.
+    """
+    if choice != "auto":
+        return choice
+    import jax
+
+    if (backend or jax.default_backend()) != "gpu":
+        return None
+    if solver.iterations == 1 and solver.method == "gauss_seidel":
+        from vhr_jax.sim import cuda_sweep
+
+        if (cuda_available or cuda_sweep.available)():
+            return "cuda"
+    return "kernel"
+
+
 def task_config(data: DataConfig, task: tasks.Task):
     """The task config a run's scenes are built with (the preset's, scaled by the data settings)."""
     if data.preset is Preset.SMOKE:
@@ -418,6 +446,7 @@ def task_config(data: DataConfig, task: tasks.Task):
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
     solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0")}
+    solver["color_update"] = resolve_color_update(data.color_update, base.solver_config)
     if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and all(
             v is None for v in solver.values()):
         return base

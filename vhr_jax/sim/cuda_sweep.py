@@ -18,11 +18,13 @@ the XLA sweep where no GPU is.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import pathlib
 import shutil
 import subprocess
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +76,21 @@ def build_host(out_dir=None) -> pathlib.Path:
     if cxx is None:
         raise RuntimeError("building the sweep's host check needs a C++ compiler (CXX, c++ or g++)")
     return _compile([cxx, "-x", "c++", "-O2", "-std=c++17", "-shared", "-fPIC"], "cuda_sweep_host", out_dir)
+
+
+@functools.cache
+def available() -> bool:
+    """Whether ``color_update="cuda"`` can run here: a CUDA GPU is JAX's default backend and the
+    kernel builds (nvcc found, the compile succeeds; built once a machine, then cached). A failed
+    build is reported as a warning, naming why. Asked once a process."""
+    if jax.default_backend() != "gpu":
+        return False
+    try:
+        build()
+    except RuntimeError as e:
+        warnings.warn(f"color_update='cuda' is not available, using 'kernel': {e}", stacklevel=2)
+        return False
+    return True
 
 
 def ensure_registered() -> None:
