@@ -115,3 +115,24 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
              for u, c in configs.items()}
     assert np.all(np.isfinite(grads["cuda"])) and np.abs(grads["scatter"]).max() > 1e-3
     np.testing.assert_allclose(grads["cuda"], grads["scatter"], rtol=1e-3, atol=1e-4 * np.abs(grads["scatter"]).max())
+
+
+def test_a_failed_build_makes_cuda_unavailable_with_a_warning_that_says_why(monkeypatch, tmp_path):
+    """``data.color_update=auto`` asks ``cuda_sweep.available()``: where nvcc is missing or its compile
+    fails, the answer is False and the warning names the cause (the stream then runs the Pallas kernel);
+    on a CPU it is False without building anything."""
+    monkeypatch.setenv("VHR_JAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert cuda_sweep.available.__wrapped__() is False
+    assert not list(tmp_path.iterdir())
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    nvcc = tmp_path / "nvcc"
+    nvcc.write_text("#!/bin/sh\necho 'fatal: cannot find cuda_runtime.h' >&2\nexit 1\n")
+    nvcc.chmod(0o755)
+    monkeypatch.setenv("VHR_JAX_NVCC", str(nvcc))
+    with pytest.warns(UserWarning, match="(?s)not available, using 'kernel'.*cannot find cuda_runtime.h"):
+        assert cuda_sweep.available.__wrapped__() is False
+    monkeypatch.setenv("VHR_JAX_NVCC", "")
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    with pytest.warns(UserWarning, match="nvcc .* not on PATH"):
+        assert cuda_sweep.available.__wrapped__() is False
