@@ -5,6 +5,8 @@ machine without one, the same source compiled as plain C++ (``cuda_sweep.build_h
 projection's arithmetic, rows one after another, which within a colour is the kernel's result).
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -136,3 +138,88 @@ def test_a_failed_build_makes_cuda_unavailable_with_a_warning_that_says_why(monk
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     with pytest.warns(UserWarning, match="nvcc .* not on PATH"):
         assert cuda_sweep.available.__wrapped__() is False
+
+
+PAIR_ARGS = (0.0125, 0.5, 0.4)  # self-collision distance [m], mu_s, mu_k
+
+
+def _crumpled():
+    """A 9 x 9 sheet crumpled at random (many touching pairs), a displacement, inverse masses with a
+    pinned particle, the cloth's packed rows and the frame's pair list."""
+    from vhr_jax.sim import neighbors
+    from vhr_jax.sim import validation as val
+
+    n = 9
+    model = val.flat_cloth(n, 0.02 * (n - 1), 0.0)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.uniform([-0.05, -0.05, -0.01], [0.05, 0.05, 0.01], size=(n * n, 3)), jnp.float32)
+    dx = jnp.asarray(rng.normal(scale=2e-3, size=x.shape), jnp.float32)
+    w = model.inv_mass.at[3].set(0.0)
+    model = dataclasses.replace(model, inv_mass=w)
+    blocks = {name: xpbd._color_blocks(cs, w) for name, cs, _, _ in xpbd._sets(model)}
+    packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+    nl = neighbors.neighbor_list_brute_force(x, model.mask, 0.03, 48, rest_positions=model.rest_positions,
+                                             exclusion_radius=0.025)
+    pi, pj, count, overflow = xpbd.pair_list(nl, 700)
+    assert not bool(overflow) and int(count) > 50
+    return model, packed, colors, x, dx, w, pi, pj, count
+
+
+def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(host_lib):
+    """``sweep_pairs``: the sweep, then self-collision over the pair list on the sweep's dx, in one
+    kernel, equals the XLA sweep followed by the XLA pair solve (dx and the stale-overlap shift);
+    slots past the count are never read; a pinned particle does not move."""
+    model, packed, colors, x, dx, w, pi, pj, count = _crumpled()
+    alpha = 1.0 / H**2
+    zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
+    swept = xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, dx, zero)[0]
+    want_dx, want_shift = xpbd._solve_self_collision_pairs(x, swept, w, pi, pj, *PAIR_ARGS)
+    assert float(jnp.abs(want_dx - swept).max()) > 1e-4 and float(jnp.abs(want_shift).max()) > 1e-4
+    junk = jnp.arange(pi.shape[0], dtype=jnp.int32) % model.particle_count
+    tail = jnp.arange(pi.shape[0]) >= count
+    lists = {"list": (pi, pj), "garbage past the count": (jnp.where(tail, junk, pi), jnp.where(tail, junk[::-1], pj))}
+    for name, (a, b) in lists.items():
+        for x0_shared in (True, False):
+            if ON_GPU:
+                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared: cuda_sweep.sweep_pairs(
+                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s))
+                got_dx, got_shift = (np.asarray(v) for v in one(x, dx))
+            else:
+                got_dx, got_shift = cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x, dx, alpha, w, a, b, count,
+                                                                *PAIR_ARGS, x0_shared=x0_shared)
+            np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=name)
+            assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
+
+
+def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differentiates(monkeypatch, host_lib):
+    """The solver's "cuda" path with a pair list projects the pairs in the sweep's kernel
+    (``_solve_cuda_pairs``): two crumpled scenes under vmap, one frame each, end where the "kernel"
+    path's frames end (the Pallas sweep and pair kernel, each compared with XLA in its own tests),
+    and the gradient of the end positions with respect to the start positions is the "kernel"
+    path's (both take the XLA forms' backward passes). On a CPU the fused kernel is its host build."""
+    if not ON_GPU:
+        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
+            def call(packed, x0, dx, w, pi, pj, count):
+                return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
+                                                   distance, mu_s, mu_k, x0_shared is not False)
+            shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
+            return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
+        monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
+    model, _, _, x, _, _, _, _, _ = _crumpled()
+    base = xpbd.SolverConfig(damping=2.0, self_collision=True, substeps=4, pair_capacity=2048, kernel_rows=64)
+    configs = {u: dataclasses.replace(base, color_update=u) for u in ("kernel", "cuda")}
+
+    def end(x0, update):
+        state = xpbd.init_state(model, jnp.zeros(3), x=x0)
+        return xpbd.step(model, None, state, jnp.zeros(3), config=configs[update])[0].x
+
+    shifts = jnp.array([[0.0, 0.0, 0.0], [0.01, -0.02, 0.005]])
+    ends = {u: np.asarray(jax.jit(jax.vmap(lambda d, u=u: end(x + d, u)))(shifts)) for u in configs}
+    assert np.abs(ends["kernel"] - (np.asarray(x) + np.asarray(shifts)[:, None])).max() > 1e-3  # the crumple moves
+    np.testing.assert_allclose(ends["cuda"], ends["kernel"], rtol=0, atol=4e-6)
+    grads = {u: np.asarray(jax.jit(jax.grad(lambda x0, u=u: jnp.sum(end(x0, u)[:, 2])))(x)) for u in configs}
+    assert np.all(np.isfinite(grads["cuda"])) and np.abs(grads["kernel"]).max() > 1e-2
+    # Float32 differences of the forward states, amplified by the crumple's contacts, part the two by up
+    # to 2.4e-4 (relative) on this CPU; a backward pass without the pairs' term is off by far more.
+    np.testing.assert_allclose(grads["cuda"], grads["kernel"], rtol=1e-3, atol=1e-4 * np.abs(grads["kernel"]).max())

@@ -25,6 +25,11 @@
 // the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
 // kind, alpha_scale = 1 / h^2, threads per block, x0_shared.
 //
+// A second handler (VhrXpbdSweepPairs, cuda_sweep.sweep_pairs) runs cloth self-collision over the
+// frame's pair list after the sweep in the same kernel (PairList below): extra inputs w (P,), pi,
+// pj (M,) int32 and count (1,) int32, extra attributes distance, mu_s and mu_k; results dx, the
+// stale-overlap shift (P, 3) and two scratch buffers.
+//
 // Compiled by nvcc for the GPU; compiled as plain C++ (no CUDA) it is the same projection on the
 // host, rows one after another (VhrXpbdSweepHost), which the tests compare with the XLA sweep.
 #include <cmath>
@@ -63,6 +68,9 @@ struct Kind {
 __host__ __device__ __forceinline__ float safe_div(float num, float den) { return den != 0.0f ? num / den : 0.0f; }
 
 __host__ __device__ __forceinline__ float root(float sq) { return sq > kTinySq ? std::sqrt(sq) : 0.0f; }
+
+__host__ __device__ __forceinline__ float max_of(float a, float b) { return a > b ? a : b; }
+__host__ __device__ __forceinline__ float min_of(float a, float b) { return a < b ? a : b; }
 
 struct V3 {
   float x, y, z;
@@ -215,6 +223,114 @@ __host__ __device__ __forceinline__ void all_kinds(const Kind* kinds, int64_t sc
   kind_pass<2>(kinds[2], scene, first, step, a_scale, x0, dx);
 }
 
+// Cloth self-collision over a frame's pair list (xpbd._solve_self_collision_pairs, the pass of
+// vhr_jax/sim/pair_kernel.py) after the sweep, on the sweep's dx: a count pass (each particle's
+// touching pairs), then each touching pair's velocity-changing correction and stale-overlap shift
+// added to both ends, every pair computed from the dx the sweep left (Jacobi over the pairs). The
+// sums are the XLA form's in another order; n, vel and shift are one scene's (P,), (P, 3), (P, 3),
+// zero before the passes (global memory on the GPU, summed by atomics).
+struct PairList {
+  const int32_t* pi;
+  const int32_t* pj;
+  const int32_t* count;
+  const float* w;
+  int64_t s_pi, s_pj, s_count, s_w;  // per-scene strides in elements (0: shared)
+  int capacity;                      // M, the list's slots
+  float distance, mu_s, mu_k;
+  float* n;
+  float* vel;
+  float* shift;
+};
+
+__host__ __device__ __forceinline__ void accumulate(float* at, float v) {
+#ifdef __CUDA_ARCH__
+  atomicAdd(at, v);
+#else
+  *at += v;
+#endif
+}
+
+// A value the block's threads summed by atomics (read from L2, past any stale L1 line).
+__host__ __device__ __forceinline__ float summed(const float* at) {
+#ifdef __CUDA_ARCH__
+  return __ldcg(at);
+#else
+  return *at;
+#endif
+}
+
+struct PairGeometry {
+  int a, b;
+  V3 rel, d;
+  float length, c_end, c_start;
+  bool active;
+};
+
+template <class X0, class DX>
+__host__ __device__ __forceinline__ PairGeometry pair_geometry(const PairList& L, int64_t scene, int row, int P,
+                                                               const X0& x0, const DX& dx) {
+  PairGeometry g;
+  int a = L.pi[scene * L.s_pi + row], b = L.pj[scene * L.s_pj + row];
+  const bool valid = a >= 0 && a < P && b >= 0 && b < P;  // the list is padded with the sentinel P
+  g.a = valid ? a : 0;
+  g.b = valid ? b : 0;
+  V3 d0 = x0.get(g.a) - x0.get(g.b);
+  g.rel = dx.get(g.a) - dx.get(g.b);
+  g.d = d0 + g.rel;
+  g.length = root(dot(g.d, g.d));
+  g.c_end = g.length - L.distance;
+  g.c_start = root(dot(d0, d0)) - L.distance;
+  g.active = valid && g.c_end < 0.0f;
+  return g;
+}
+
+template <class X0, class DX>
+__host__ __device__ __forceinline__ void pair_passes(const PairList& L, int64_t scene, int first, int step, int P,
+                                                     const X0& x0, const DX& dx) {
+  const int listed = L.count[scene * L.s_count];
+  const int count = listed < L.capacity ? listed : L.capacity;
+  float* n = L.n + scene * P;
+  float* vel = L.vel + scene * 3 * P;
+  float* shift = L.shift + scene * 3 * P;
+  const float* w = L.w + scene * L.s_w;
+  for (int r = first; r < count; r += step) {
+    PairGeometry g = pair_geometry(L, scene, r, P, x0, dx);
+    if (!g.active) continue;
+    accumulate(n + g.a, 1.0f);
+    accumulate(n + g.b, 1.0f);
+  }
+#ifdef __CUDA_ARCH__
+  __syncthreads();  // every count before any share is read
+#endif
+  for (int r = first; r < count; r += step) {
+    PairGeometry g = pair_geometry(L, scene, r, P, x0, dx);
+    if (!g.active) continue;
+    const float scale = 1.0f / max_of(max_of(summed(n + g.a), summed(n + g.b)), 1.0f);
+    const float wa = w[g.a], wb = w[g.b];
+    const float share_a = safe_div(wa, wa + wb) * scale, share_b = safe_div(wb, wa + wb) * scale;
+    // The pair response (xpbd._pair_response).
+    const float push = -g.c_end;
+    const float stale = min_of(max_of(-g.c_start, 0.0f), push);
+    const V3 nrm = vdiv(g.d, g.length);  // safe_normalize: 0 at |d| ~ 0
+    const V3 slip = g.rel - nrm * dot(g.rel, nrm);
+    const float slip_len = root(dot(slip, slip));
+    const float cancel = slip_len < L.mu_s * push ? slip_len : min_of(L.mu_k * push, slip_len);
+    const float ratio = safe_div(cancel, slip_len);
+    const V3 move = nrm * (push - stale) + slip * -ratio;
+    const V3 shifted = nrm * stale;
+    const float m[3] = {move.x, move.y, move.z}, sh[3] = {shifted.x, shifted.y, shifted.z};
+    for (int c = 0; c < 3; ++c) {
+      accumulate(vel + 3 * g.a + c, share_a * m[c]);
+      accumulate(vel + 3 * g.b + c, -share_b * m[c]);
+      accumulate(shift + 3 * g.a + c, share_a * sh[c]);
+      accumulate(shift + 3 * g.b + c, -share_b * sh[c]);
+    }
+  }
+#ifdef __CUDA_ARCH__
+  __syncthreads();  // every pair's correction summed before dx takes them
+#endif
+}
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -223,10 +339,12 @@ struct Params {
   float* dx_out;
   int particles;
   float alpha_scale;
+  PairList pairs;  // kPairs only
 };
 
 // kSharedX0: x0 copied into shared memory beside dx, or read from global memory where it is.
-template <bool kSharedX0>
+// kPairs: self-collision over the scene's pair list after the sweep (PairList).
+template <bool kSharedX0, bool kPairs>
 __global__ void sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
@@ -238,13 +356,29 @@ __global__ void sweep_kernel(Params p) {
   for (int q = threadIdx.x; q < P; q += blockDim.x) {
     dx.set(q, {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]});
     if (kSharedX0) x0_s.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
+    if (kPairs) {
+      p.pairs.n[scene * P + q] = 0.0f;
+      for (int c = 0; c < 3; ++c) {
+        p.pairs.vel[(scene * P + q) * 3 + c] = 0.0f;
+        p.pairs.shift[(scene * P + q) * 3 + c] = 0.0f;
+      }
+    }
   }
   __syncthreads();
+  const GlobalX0 x0_rows{x0_g};
   if (kSharedX0) all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
-  else all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, GlobalX0{x0_g}, dx);
+  else all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
+  if (kPairs) {
+    if (kSharedX0) pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_s, dx);
+    else pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_rows, dx);
+  }
   float* out = p.dx_out + scene * 3 * P;
   for (int q = threadIdx.x; q < P; q += blockDim.x) {
     V3 v = dx.get(q);
+    if (kPairs) {
+      const float* vel = p.pairs.vel + (scene * P + q) * 3;
+      v = v + V3{summed(vel), summed(vel + 1), summed(vel + 2)};
+    }
     out[3 * q] = v.x;
     out[3 * q + 1] = v.y;
     out[3 * q + 2] = v.z;
@@ -300,7 +434,7 @@ ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 co
 }
 
 ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t x0_shared,
-                  int limit) {
+                  bool pairs, int limit) {
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
   const bool shared_x0 = x0_shared > 0 || (x0_shared < 0 && 2 * per_particle * particles <= static_cast<size_t>(limit));
@@ -310,7 +444,8 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
                       "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
                           " bytes of shared memory, a block may have " + std::to_string(limit));
   }
-  auto kernel = shared_x0 ? sweep_kernel<true> : sweep_kernel<false>;
+  auto kernel = shared_x0 ? (pairs ? sweep_kernel<true, true> : sweep_kernel<true, false>)
+                          : (pairs ? sweep_kernel<false, true> : sweep_kernel<false, false>);
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   // x0 shared: as much of the SM's L1 / shared memory as shared memory; x0 global: the driver's
   // split, which leaves L1 for the reads of x0.
@@ -324,17 +459,18 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
   return ffi::Error::Success();
 }
 
-ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
-                      I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
-                      F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
+// Params of a sweep from the FFI arguments; `limit` the shared memory a block may opt into.
+ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux,
+                      I32 s_mask, I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx,
+                      F32 b_w, F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, float* out,
                       int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t x0_shared) {
+                      int64_t threads) {
   auto d = dx.dimensions();
   if (d.size() < 2 || d.back() != 3) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx must be (..., P, 3)");
   }
   const int64_t particles = d[d.size() - 2];
-  const int64_t scenes = particles ? dx.element_count() / (particles * 3) : 0;
+  *scenes = particles ? dx.element_count() / (particles * 3) : 0;
   if (x0.element_count() != dx.element_count()) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x0 and dx must have the same shape");
   }
@@ -342,21 +478,75 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
                       "threads must be a multiple of 32 in [32, 1024], got " + std::to_string(threads));
   }
-  if (scenes == 0) return ffi::Error::Success();
-  Params p;
-  ffi::Error e = fill_kind(&p.kind[0], "stretch", s_idx, s_w, s_rest, s_comp, s_aux, s_mask, stretch_colors, scenes);
+  if (*scenes == 0) return ffi::Error::Success();
+  ffi::Error e = fill_kind(&p->kind[0], "stretch", s_idx, s_w, s_rest, s_comp, s_aux, s_mask, stretch_colors, *scenes);
   if (e.failure()) return e;
-  if ((e = fill_kind(&p.kind[1], "shear", h_idx, h_w, h_rest, h_comp, h_aux, h_mask, shear_colors, scenes)).failure()) return e;
-  if ((e = fill_kind(&p.kind[2], "bend", b_idx, b_w, b_rest, b_comp, b_aux, b_mask, bend_colors, scenes)).failure()) return e;
-  p.x0 = x0.typed_data();
-  p.dx_in = dx.typed_data();
-  p.dx_out = out->typed_data();
-  p.particles = static_cast<int>(particles);
-  p.alpha_scale = alpha_scale;
-  int device = 0, limit = 0;
+  if ((e = fill_kind(&p->kind[1], "shear", h_idx, h_w, h_rest, h_comp, h_aux, h_mask, shear_colors, *scenes)).failure()) return e;
+  if ((e = fill_kind(&p->kind[2], "bend", b_idx, b_w, b_rest, b_comp, b_aux, b_mask, bend_colors, *scenes)).failure()) return e;
+  p->x0 = x0.typed_data();
+  p->dx_in = dx.typed_data();
+  p->dx_out = out;
+  p->particles = static_cast<int>(particles);
+  p->alpha_scale = alpha_scale;
+  int device = 0;
   cudaGetDevice(&device);
-  cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
-  return launch(stream, p, scenes, threads, x0_shared, limit);
+  cudaDeviceGetAttribute(limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+  return ffi::Error::Success();
+}
+
+ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
+                      I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
+                      F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
+                      int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
+                      int64_t threads, int64_t x0_shared) {
+  Params p;
+  int limit = 0;
+  int64_t scenes = 0;
+  ffi::Error e = fill_sweep(&p, &limit, &scenes, s_idx, s_w, s_rest, s_comp, s_aux, s_mask, h_idx, h_w, h_rest, h_comp,
+                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
+                            stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
+  if (e.failure() || scenes == 0) return e;
+  return launch(stream, p, scenes, threads, x0_shared, false, limit);
+}
+
+// The sweep, then self-collision over the pair list (pi, pj (M,) int32, count (1,) int32, w (P,)
+// inverse masses): results dx (P, 3), the stale-overlap shift (P, 3) and two scratch buffers the
+// kernel sums into, n (P,) and vel (P, 3).
+ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
+                            I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
+                            F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, F32 w, I32 pi, I32 pj,
+                            I32 count, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
+                            ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
+                            int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
+                            int64_t x0_shared, float distance, float mu_s, float mu_k) {
+  Params p;
+  int limit = 0;
+  int64_t scenes = 0;
+  ffi::Error e = fill_sweep(&p, &limit, &scenes, s_idx, s_w, s_rest, s_comp, s_aux, s_mask, h_idx, h_w, h_rest, h_comp,
+                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
+                            stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
+  if (e.failure() || scenes == 0) return e;
+  auto d_pi = pi.dimensions();
+  if (d_pi.size() < 1 || pj.dimensions().size() < 1 || pj.dimensions().back() != d_pi.back()) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "pi and pj must be (M,) lists of one length");
+  }
+  PairList& L = p.pairs;
+  L.capacity = static_cast<int>(d_pi.back());
+  L.pi = pi.typed_data();
+  L.pj = pj.typed_data();
+  L.count = count.typed_data();
+  L.w = w.typed_data();
+  if ((e = stride_of(pi.element_count(), L.capacity, scenes, "pi", &L.s_pi)).failure()) return e;
+  if ((e = stride_of(pj.element_count(), L.capacity, scenes, "pj", &L.s_pj)).failure()) return e;
+  if ((e = stride_of(count.element_count(), 1, scenes, "count", &L.s_count)).failure()) return e;
+  if ((e = stride_of(w.element_count(), p.particles, scenes, "w", &L.s_w)).failure()) return e;
+  L.distance = distance;
+  L.mu_s = mu_s;
+  L.mu_k = mu_k;
+  L.n = n->typed_data();
+  L.vel = vel->typed_data();
+  L.shift = shift->typed_data();
+  return launch(stream, p, scenes, threads, x0_shared, true, limit);
 }
 
 #endif  // __CUDACC__
@@ -365,20 +555,29 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
 // particle, so any order within a colour is the kernel's result): a check of the projection on a
 // machine without a GPU. ptrs: the 18 constraint arrays in the FFI order, then x0 and dx (P, 3);
 // dims: rows, colours and aux rows of each kind (9 ints); x0_shared: read x0 from a packed copy
-// (as the kernel's shared memory) or from the (P, 3) rows (as its global reads). Writes dx_out
-// (P, 3); returns 0.
+// (as the kernel's shared memory) or from the (P, 3) rows (as its global reads); pairs: null, or
+// the self-collision pass after the sweep (its n, vel and shift zeroed here; shift_out gets the
+// shift). Writes dx_out (P, 3).
 void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int particles, float alpha_scale,
-                int x0_shared, float* dx_out) {
+                int x0_shared, PairList* pairs, float* dx_out) {
   float* scratch = new float[6 * particles];
   const Particles dx{scratch}, x0{scratch + 3 * particles};
   for (int q = 0; q < particles; ++q) {
     dx.set(q, {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]});
     x0.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
   }
+  const GlobalX0 x0_rows{x0_g};
   if (x0_shared) all_kinds(kinds, 0, 0, 1, alpha_scale, x0, dx);
-  else all_kinds(kinds, 0, 0, 1, alpha_scale, GlobalX0{x0_g}, dx);
+  else all_kinds(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
+  if (pairs) {
+    for (int q = 0; q < particles; ++q) pairs->n[q] = 0.0f;
+    for (int q = 0; q < 3 * particles; ++q) pairs->vel[q] = pairs->shift[q] = 0.0f;
+    if (x0_shared) pair_passes(*pairs, 0, 0, 1, particles, x0, dx);
+    else pair_passes(*pairs, 0, 0, 1, particles, x0_rows, dx);
+  }
   for (int q = 0; q < particles; ++q) {
     V3 v = dx.get(q);
+    if (pairs) v = v + V3{pairs->vel[3 * q], pairs->vel[3 * q + 1], pairs->vel[3 * q + 2]};
     dx_out[3 * q] = v.x;
     dx_out[3 * q + 1] = v.y;
     dx_out[3 * q + 2] = v.z;
@@ -386,11 +585,7 @@ void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int par
   delete[] scratch;
 }
 
-}  // namespace
-
-extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                int x0_shared, float* dx_out) {
-  Kind kinds[3];
+void host_kinds(const void* const* ptrs, const int* dims, Kind* kinds) {
   for (int t = 0; t < 3; ++t) {
     const void* const* a = ptrs + 6 * t;
     kinds[t] = Kind{static_cast<const int32_t*>(a[0]), static_cast<const float*>(a[1]),
@@ -398,9 +593,35 @@ extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int pa
                     static_cast<const float*>(a[4]), static_cast<const int32_t*>(a[5]),
                     0, 0, 0, 0, 0, 0, dims[3 * t], dims[3 * t + 1], dims[3 * t + 2]};
   }
-  const float* x0_g = static_cast<const float*>(ptrs[18]);
-  const float* dx_g = static_cast<const float*>(ptrs[19]);
-  host_sweep(kinds, x0_g, dx_g, particles, alpha_scale, x0_shared, dx_out);
+}
+
+}  // namespace
+
+extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
+                                int x0_shared, float* dx_out) {
+  Kind kinds[3];
+  host_kinds(ptrs, dims, kinds);
+  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+             x0_shared, nullptr, dx_out);
+  return 0;
+}
+
+// The sweep and the self-collision pass on the host: pair_ptrs w (P,), pi, pj (capacity,), count
+// (1,); writes dx_out and shift_out (P, 3).
+extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
+                                     int x0_shared, const void* const* pair_ptrs, int capacity, float distance,
+                                     float mu_s, float mu_k, float* dx_out, float* shift_out) {
+  Kind kinds[3];
+  host_kinds(ptrs, dims, kinds);
+  float* n = new float[particles];
+  float* vel = new float[3 * particles];
+  PairList L{static_cast<const int32_t*>(pair_ptrs[1]), static_cast<const int32_t*>(pair_ptrs[2]),
+             static_cast<const int32_t*>(pair_ptrs[3]), static_cast<const float*>(pair_ptrs[0]),
+             0, 0, 0, 0, capacity, distance, mu_s, mu_k, n, vel, shift_out};
+  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+             x0_shared, &L, dx_out);
+  delete[] n;
+  delete[] vel;
   return 0;
 }
 
@@ -420,4 +641,30 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
                                   .Attr<int64_t>("x0_shared"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::PlatformStream<cudaStream_t>>()
+                                  .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
+                                  .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
+                                  .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
+                                  .Arg<F32>()   // x0
+                                  .Arg<F32>()   // dx
+                                  .Arg<F32>()   // w
+                                  .Arg<I32>()   // pi
+                                  .Arg<I32>()   // pj
+                                  .Arg<I32>()   // count
+                                  .Ret<F32>()   // dx
+                                  .Ret<F32>()   // shift
+                                  .Ret<F32>()   // n (scratch)
+                                  .Ret<F32>()   // vel (scratch)
+                                  .Attr<int64_t>("stretch_colors")
+                                  .Attr<int64_t>("shear_colors")
+                                  .Attr<int64_t>("bend_colors")
+                                  .Attr<float>("alpha_scale")
+                                  .Attr<int64_t>("threads")
+                                  .Attr<int64_t>("x0_shared")
+                                  .Attr<float>("distance")
+                                  .Attr<float>("mu_s")
+                                  .Attr<float>("mu_k"));
 #endif  // __CUDACC__

@@ -5,7 +5,9 @@ start at zero and are not returned) on the same packed layout (``gs_kernel.Packe
 GPU; ``xpbd`` runs it for ``SolverConfig(color_update="cuda")``, with the XLA sweep's backward
 pass. Where the Pallas kernel gathers each row's particles from global memory (Triton cannot
 gather from a scratch buffer), a block of threads here holds its scene's x0 and dx in shared
-memory through the whole sweep.
+memory through the whole sweep. ``sweep_pairs`` runs self-collision over the frame's pair list
+after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair list), where
+``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
 
 The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
 one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
@@ -38,6 +40,8 @@ SHARED_MEMORY_BYTES = 232_448
 #: Shared-memory bytes of a particle's dx (three float32); x0 held too doubles it.
 BYTES_PER_PARTICLE = 12
 TARGET = "vhr_xpbd_sweep"
+#: The sweep followed by self-collision over the frame's pair list, in the same kernel.
+PAIRS_TARGET = "vhr_xpbd_sweep_pairs"
 _registered: set[str] = set()
 
 
@@ -102,12 +106,34 @@ def ensure_registered() -> None:
                            "(color_update='kernel' runs the same sweep everywhere)")
     handle = ctypes.cdll.LoadLibrary(str(build()))
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweep), platform="CUDA")
+    jax.ffi.register_ffi_target(PAIRS_TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweepPairs), platform="CUDA")
     _registered.add(TARGET)
 
 
 def capacity(x0_shared: bool = False) -> int:
     """The most particles a scene may have: dx (and x0 where `x0_shared`) in a block's shared memory."""
     return SHARED_MEMORY_BYTES // (BYTES_PER_PARTICLE * (2 if x0_shared else 1))
+
+
+def _launch_shape(p: int, threads: int | None, x0_shared: bool | None) -> tuple[int, bool]:
+    """(threads, x0_shared) of a scene of `p` particles, the defaults filled in; raises where dx
+    (and x0) do not fit a block's shared memory."""
+    if p > capacity(bool(x0_shared)):
+        need = p * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
+        raise ValueError(f"color_update='cuda' holds a scene's dx{' and x0' if x0_shared else ''} in shared memory: "
+                         f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
+                         f"({capacity(bool(x0_shared))} particles); use color_update='kernel'")
+    if x0_shared is None:
+        x0_shared = p <= capacity(True)
+    if threads is None:
+        threads = 512 if 2 * p * BYTES_PER_PARTICLE * (2 if x0_shared else 1) <= SHARED_MEMORY_BYTES else 1024
+    return threads, bool(x0_shared)
+
+
+def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool) -> dict:
+    return dict(stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
+                bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
+                x0_shared=np.int64(int(x0_shared)))
 
 
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
@@ -125,24 +151,41 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
-    p = x0.shape[0]
-    if p > capacity(bool(x0_shared)):
-        need = p * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
-        raise ValueError(f"color_update='cuda' holds a scene's dx{' and x0' if x0_shared else ''} in shared memory: "
-                         f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
-                         f"({capacity(bool(x0_shared))} particles); use color_update='kernel'")
-    if x0_shared is None:
-        x0_shared = p <= capacity(True)
-    if threads is None:
-        threads = 512 if 2 * p * BYTES_PER_PARTICLE * (2 if x0_shared else 1) <= SHARED_MEMORY_BYTES else 1024
+    threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
     ensure_registered()
     x0, dx = (a.astype(jnp.float32) for a in (x0, dx))
     args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]] + [x0, dx]
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
                             input_output_aliases={len(args) - 1: 0})
-    return call(*args, stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
-                bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-                x0_shared=np.int64(int(bool(x0_shared))))
+    return call(*args, **_attrs(colors, alpha_scale, threads, x0_shared))
+
+
+def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, w: jax.Array,
+                pi: jax.Array, pj: jax.Array, count: jax.Array, distance: float, mu_s: float, mu_k: float, *,
+                threads: int | None = None, x0_shared: bool | None = None):
+    """`sweep`, then cloth self-collision over the frame's pair list in the same kernel, on the
+    displacements the sweep left (``xpbd._solve_self_collision_pairs``, the pass of ``pair_kernel``).
+
+    Args (beyond `sweep`'s):
+      w: (P,) inverse masses. pi, pj: (M,) int32 pair ends, the first `count` real, the rest the
+        sentinel P. count: () int32 pairs listed (may exceed M: the list holds M).
+      distance: the self-collision distance [m]; mu_s, mu_k: static and kinetic friction.
+
+    Returns (dx (P, 3) after the sweep and the pairs' velocity-changing corrections, the pairs'
+    stale-overlap shift (P, 3)).
+    """
+    threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
+    ensure_registered()
+    p = x0.shape[0]
+    x0, dx, w = (a.astype(jnp.float32) for a in (x0, dx, w))
+    args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]]
+    args += [x0, dx, w, pi.astype(jnp.int32), pj.astype(jnp.int32), jnp.reshape(count, (1,)).astype(jnp.int32)]
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+    call = jax.ffi.ffi_call(PAIRS_TARGET, (f32(p, 3), f32(p, 3), f32(p), f32(p, 3)), vmap_method="expand_dims",
+                            input_output_aliases={19: 0})
+    out, shift, _, _ = call(*args, **_attrs(colors, alpha_scale, threads, x0_shared), distance=np.float32(distance),
+                            mu_s=np.float32(mu_s), mu_k=np.float32(mu_k))
+    return out, shift
 
 
 def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
@@ -161,3 +204,26 @@ def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_s
                             ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
                             out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
     return out
+
+
+def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, w, pi, pj, count, distance: float,
+                     mu_s: float, mu_k: float, x0_shared: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
+              for name, _, _ in gs_kernel.KINDS for a in packed[name]]
+    p = np.asarray(x0).shape[0]
+    arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
+    pairs = [np.ascontiguousarray(np.asarray(w, np.float32))]
+    pairs += [np.ascontiguousarray(np.asarray(a).reshape(-1), dtype=np.int32) for a in (pi, pj, count)]
+    ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
+    pair_ptrs = (ctypes.c_void_p * len(pairs))(*[a.ctypes.data for a in pairs])
+    dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
+                       for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
+    out, shift = np.zeros((p, 3), np.float32), np.zeros((p, 3), np.float32)
+    fp = lambda a: a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))  # noqa: E731
+    handle.VhrXpbdSweepPairsHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
+                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), pair_ptrs,
+                                 ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
+                                 ctypes.c_float(mu_k), fp(out), fp(shift))
+    return out, shift

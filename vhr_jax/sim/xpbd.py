@@ -147,7 +147,8 @@ class SolverConfig:
         arrays, so each row's gather and scatter moves one contiguous (B, 3) block per particle
         instead of B scattered 12-byte reads (``_coalesced_rule``); one scene: the scatter.
         ``"cuda"``: as ``"kernel"``, the sweep by a CUDA kernel that holds each scene's particles in
-        shared memory through the sweep (``cuda_sweep``; a CUDA GPU and nvcc, one iteration a substep).
+        shared memory through the sweep (``cuda_sweep``; a CUDA GPU and nvcc, one iteration a substep),
+        and self-collision over a pair list in the same kernel after the sweep (``cuda_sweep.sweep_pairs``).
       kernel_rows: rows the ``"kernel"`` sweep projects at once (a power of two); a colour runs
         as whole chunks, then its remainder as power-of-two pieces of whole lanes.
       kernel_warps: GPU warps of the ``"kernel"`` sweep's program per scene; a lane is one row
@@ -579,6 +580,28 @@ def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
 
 
+def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi, pj, count):
+    """The CUDA sweep and self-collision over the frame's pair list in one kernel
+    (``cuda_sweep.sweep_pairs``): `_solve_cuda` then `_solve_self_collision_kernel`, in one launch
+    that keeps the scene's particles in shared memory between them. Its backward pass is the XLA
+    forms'. Returns (dx, shift)."""
+    x0_shared = {"auto": None, "shared": True, "global": False}[config.cuda_x0]
+    # Constants (not values traced in the substep): the backward pass may not close over tracers.
+    zero = {name: np.zeros((n_lam, packed[name].rest.shape[0]), dx.dtype) for name, _, n_lam in gs_kernel.KINDS}
+    friction = (config.self_collision_friction, config.self_collision_friction * config.kinetic_friction_ratio)
+
+    def reference(packed, x0, dx, w, pi, pj, count):
+        swept = _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, zero)[0]
+        return _solve_self_collision_pairs(x0, swept, w, pi, pj, config.self_collision_distance, *friction)
+
+    def kernel(packed, x0, dx, w, pi, pj, count):
+        return cuda_sweep.sweep_pairs(packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
+                                      config.self_collision_distance, *friction, threads=config.cuda_threads,
+                                      x0_shared=x0_shared)
+
+    return _with_backward_of(reference, kernel)(packed, x0, dx, w, pi, pj, count)
+
+
 def _with_backward_of(reference, fast):
     """`fast`, another form of the function `reference`, with `reference`'s VJP as its backward pass."""
     wrapped = jax.custom_vjp(fast)
@@ -937,12 +960,17 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         lam_l = zeros_p  # tether multipliers (<= 0) and their force directions summed
         lam_lv = jnp.zeros_like(x)
         phi = normal = geom = surface = None
+        # The CUDA sweep projects the frame's self-collision pairs too, in the same kernel.
+        fused_pairs = config.color_update == "cuda" and config.self_collision and pairs is not None
         for _ in range(config.iterations):
             with jax.named_scope("cloth_constraints"):
                 if config.color_update == "kernel" and config.method == "gauss_seidel":
                     # One iteration: its multipliers start at zero and nothing reads them after.
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams,
                                              fresh=config.iterations == 1)
+                elif fused_pairs:
+                    dx, shift = _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x, dx, w, *pairs,
+                                                  pair_count)
                 elif config.color_update == "cuda":
                     dx, lams = _solve_cuda(model, config, colors, alpha_scale, packed, x, dx, lams)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
@@ -959,7 +987,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                 with jax.named_scope("self_collision"):
                     mu = (config.self_collision_friction,
                           config.self_collision_friction * config.kinetic_friction_ratio)
-                    if pairs is None:
+                    if fused_pairs:
+                        pass  # projected with the sweep: dx and shift are the kernel's
+                    elif pairs is None:
                         dx, shift = _solve_self_collision(x, dx, w, nl, config.self_collision_distance, *mu)
                     elif config.color_update in ("kernel", "cuda"):
                         dx, shift = _solve_self_collision_kernel(x, dx, w, *pairs, pair_count,
