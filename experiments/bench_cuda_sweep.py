@@ -10,7 +10,15 @@ shared constraint arrays read once, over ``--bandwidth-gbs``. One JSON line per 
 kernel) on stdout, a table on stderr. Needs a CUDA GPU and nvcc (the kernel is compiled on first
 use, ``cuda_sweep.build``); ``--host-check`` runs the kernel's arithmetic on the host instead.
 
+With ``--pairs`` each kernel also runs cloth self-collision over a pair list per scene (the cloth
+squashed to half its width along x, a few thousand pairs for the gown, found as the dressing
+solver finds them): the Pallas sweep then the Pallas pair kernel (what ``color_update="kernel"``
+runs), the CUDA sweep then the Pallas pair kernel, and the CUDA sweep with its pair pass in the
+same kernel (``cuda_sweep.sweep_pairs``, what ``"cuda"`` runs), each against the XLA sweep then the
+XLA pair solve.
+
   python experiments/bench_cuda_sweep.py --cloths gown,68 --scenes 256 --sweeps 40
+  python experiments/bench_cuda_sweep.py --cloths gown --scenes 256 --pairs
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import numpy as np
 from bench_sim import device_bandwidth_gbs
 
 from vhr_jax.sim import cloth as cloth_lib
-from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
+from vhr_jax.sim import cuda_sweep, gs_kernel, pair_kernel, xpbd
 
 
 def make_cloth(name: str):
@@ -49,6 +57,13 @@ def packed_cloth(name: str):
     packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
     zero = {k: jnp.zeros((n, packed[k].rest.shape[0]), jnp.float32) for k, _, n in gs_kernel.KINDS}
     return model, packed, colors, zero
+
+
+def dressing_solver():
+    """The dressing task's solver settings (its pair list's capacity and search)."""
+    from vhr_jax.tasks import dressing
+
+    return dressing.default().solver_config
 
 
 def timed(fn, *args, repeats: int) -> float:
@@ -74,10 +89,12 @@ def host_check(args) -> None:
         want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
         moved = float(np.abs(want - np.asarray(dx)).max())
         for where in args.x0.split(","):
-            got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared")
-            row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
-                   "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
-            print(json.dumps(row), flush=True)
+            for rows in (int(s) for s in args.rows.split(",")):
+                got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared", rows=rows)
+                row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
+                       "rows": rows, "max_abs_diff": float(np.abs(got - want).max()), "moved": moved,
+                       "colors": dict(colors)}
+                print(json.dumps(row), flush=True)
 
 
 def main() -> None:
@@ -87,11 +104,14 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=40, help="sweeps per timed call")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
+    ap.add_argument("--rows", default="1", help="comma list: a thread's rows of a colour the CUDA kernel takes at once")
     ap.add_argument("--x0", default="shared,global",
                     help="where the CUDA kernel reads x0: shared (copied beside dx), global, or both")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
     ap.add_argument("--bandwidth-gbs", type=float, default=None, help="for the floor (default: the card's peak)")
     ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
+    ap.add_argument("--pairs", action="store_true",
+                    help="each kernel followed by self-collision over a pair list per scene (see the docstring)")
     ap.add_argument("--host-check", action="store_true",
                     help="no GPU: run the kernel's projection on the host (one scene a cloth) against the XLA sweep")
     args = ap.parse_args()
@@ -104,7 +124,7 @@ def main() -> None:
     device = jax.devices()[0].device_kind
     bandwidth = args.bandwidth_gbs or device_bandwidth_gbs(device)
     alpha = (60.0 * args.substeps) ** 2
-    print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>18} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
+    print(f"{'cloth':>6} {'P':>6} {'B':>5} {'kernel':>30} {'us/sweep':>10} {'x pallas':>9} {'floor':>6} "
           f"{'max diff':>10} {'moved':>9}", file=sys.stderr)
     for name in args.cloths.split(","):
         model, packed, colors, zero = packed_cloth(name)
@@ -112,32 +132,71 @@ def main() -> None:
         for b in (int(s) for s in args.scenes.split(",")):
             rng = np.random.default_rng(b)
             p = model.particle_count
-            x0 = jnp.asarray(np.asarray(model.rest_positions)[None] + rng.normal(size=(b, 1, 3)) * 0.1, jnp.float32)
-            dx = jnp.asarray(rng.normal(size=(b, p, 3)) * 5e-3, jnp.float32)
-            ref = jax.jit(jax.vmap(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))
-            want = np.asarray(ref(x0, dx))
-            moved = float(np.abs(want - np.asarray(dx)).max())
-            floor_us = 1e6 * (3 * b * p * 12 + shared) / (bandwidth * 1e9)
-            kernels = {"pallas": lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]}
+            rest = np.asarray(model.rest_positions)
+            if args.pairs:  # half as wide along x, each scene a little apart: folds with a few thousand pairs
+                rest = rest * np.asarray([0.5, 1.0, 1.0]) + np.asarray([rest[:, 0].mean() / 2, 0.0, 0.0])
+                x0 = jnp.asarray(rest[None] + rng.normal(size=(b, p, 3)) * 1e-3, jnp.float32)
+            else:
+                x0 = jnp.asarray(rest[None] + rng.normal(size=(b, 1, 3)) * 0.1, jnp.float32)
+            dx = jnp.asarray(rng.normal(size=(b, p, 3)) * (5e-4 if args.pairs else 5e-3), jnp.float32)
+            sweep_ref = lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]  # noqa: E731
+            pallas = lambda x, d: gs_kernel.sweep(packed, colors, x, d, None, alpha, chunk=1024, num_warps=4)[0]  # noqa: E731
+            kernels = {"pallas": pallas}
+            cuda = {}
             for t in (int(s) for s in args.threads.split(",")):
                 for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory
-                    if p > cuda_sweep.capacity(where == "shared"):
-                        continue
-                    kernels[f"cuda_t{t}_{where}"] = lambda x, d, t=t, s=where == "shared": cuda_sweep.sweep(
-                        packed, colors, x, d, alpha, threads=t, x0_shared=s)
+                    for rows in (int(s) for s in args.rows.split(",")):
+                        if p > cuda_sweep.capacity(where == "shared"):
+                            continue
+                        key = f"t{t}_{where}" + ("" if rows == 1 else f"_r{rows}")
+                        cuda[key] = dict(threads=t, x0_shared=where == "shared", rows=rows)
+            if args.pairs:
+                solver = dressing_solver()
+                found = jax.jit(jax.vmap(lambda x: xpbd.self_collision_pairs(model, solver, x)))(x0)
+                lists = (found.i, found.j, found.count)
+                mu = (solver.self_collision_friction, solver.self_collision_friction * solver.kinetic_friction_ratio)
+                sc = (solver.self_collision_distance,) + mu
+                w = model.inv_mass
+
+                def then_pairs(sweep):
+                    def run(x, d, pi, pj, n):
+                        swept = sweep(x, d)
+                        vel, _ = pair_kernel.solve(x, swept, w, pi, pj, n, *sc)
+                        return swept + vel
+                    return run
+
+                ref_one = lambda x, d, pi, pj, n: xpbd._solve_self_collision_pairs(x, sweep_ref(x, d), w, pi, pj, *sc)[0]  # noqa: E731
+                kernels = {"pallas+pallas_pairs": then_pairs(pallas)}
+                for key, kw in cuda.items():
+                    kernels[f"cuda_{key}+pallas_pairs"] = then_pairs(
+                        lambda x, d, kw=kw: cuda_sweep.sweep(packed, colors, x, d, alpha, **kw))
+                    kernels[f"cuda_{key}_fused_pairs"] = lambda x, d, pi, pj, n, kw=kw: cuda_sweep.sweep_pairs(
+                        packed, colors, x, d, alpha, w, pi, pj, n, *sc, **kw)[0]
+                pair_count = np.asarray(found.count)
+            else:
+                lists = ()
+                ref_one = sweep_ref
+                for key, kw in cuda.items():
+                    kernels[f"cuda_{key}"] = lambda x, d, kw=kw: cuda_sweep.sweep(packed, colors, x, d, alpha, **kw)
+                pair_count = None
+            want = np.asarray(jax.jit(jax.vmap(ref_one))(x0, dx, *lists))
+            moved = float(np.abs(want - np.asarray(dx)).max())
+            floor_us = 1e6 * (3 * b * p * 12 + shared) / (bandwidth * 1e9)
             base = None
             for kname, one in kernels.items():
-                got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
-                many = jax.jit(lambda x, d, one=one: jax.lax.fori_loop(
-                    0, args.sweeps, lambda i, dd: jax.vmap(one)(x, dd), d))
-                us = 1e6 * timed(many, x0, dx, repeats=args.repeats) / args.sweeps
-                base = us if kname == "pallas" else base
+                got = np.asarray(jax.jit(jax.vmap(one))(x0, dx, *lists))
+                many = jax.jit(lambda x, d, *ls, one=one: jax.lax.fori_loop(
+                    0, args.sweeps, lambda i, dd: jax.vmap(one)(x, dd, *ls), d))
+                us = 1e6 * timed(many, x0, dx, *lists, repeats=args.repeats) / args.sweeps
+                base = us if kname.startswith("pallas") else base
                 row = {"cloth": name, "particles": p, "scenes": b, "kernel": kname, "us_per_sweep": round(us, 2),
                        "speedup_vs_pallas": round(base / us, 3), "max_abs_diff_vs_xla": float(np.abs(got - want).max()),
                        "moved": moved, "floor_us_per_sweep": round(floor_us, 3),
                        "floor_fraction": round(floor_us / us, 4), "colors": dict(colors), "device": device}
+                if pair_count is not None:
+                    row.update(pairs_mean=float(pair_count.mean()), pairs_max=int(pair_count.max()))
                 print(json.dumps(row), flush=True)
-                print(f"{name:>6} {p:6d} {b:5d} {kname:>18} {us:10.1f} {base / us:9.2f} {floor_us / us:6.3f} "
+                print(f"{name:>6} {p:6d} {b:5d} {kname:>30} {us:10.1f} {base / us:9.2f} {floor_us / us:6.3f} "
                       f"{row['max_abs_diff_vs_xla']:10.2e} {moved:9.2e}", file=sys.stderr)
 
 

@@ -223,7 +223,7 @@ has gen_components && step gen_components ${GEN_LIMIT:-120} $PY experiments/benc
 # `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
 if has gen_base; then
   if [ -n "${BASE:-}" ] && [ -d "$BASE/vhr_jax" ]; then
-    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel
+    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=${GEN_UPDATE:-kernel}
   else
     echo "== gen_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
   fi
@@ -240,7 +240,7 @@ if has hlo_gns; then
 fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
 # observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
-has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --profile
+has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=${GEN_UPDATE:-kernel} --profile
 # The self-collision neighbour list on real full-size gown states: occupancy, and its time reading all
 # 27 C slots against the task's candidate_capacity and smaller ones, each with both selections (same lists checked bit for bit).
 has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates ${NEIGHBORS_L:-none,task,320,256} --selections ${NEIGHBORS_SELECTIONS:-compact,sort}
@@ -256,6 +256,9 @@ fi
 # the Pallas kernel and the XLA sweep: the gown and a 68 x 68 sheet, CUDA_SWEEP_SCENES scenes, threads per scene.
 has cuda_sweep && step cuda_sweep ${CUDA_SWEEP_LIMIT:-240} $PY experiments/bench_cuda_sweep.py --cloths ${CUDA_SWEEP_CLOTHS:-gown,68} --scenes ${CUDA_SWEEP_SCENES:-64,256} --threads ${CUDA_SWEEP_THREADS:-256,512,1024}
 # Issue 2's benchmark rows (particle-substeps/s and the bandwidth floor's fraction) with the Pallas and the CUDA sweep.
+# The CUDA sweep with its self-collision pass in the same kernel, beside the Pallas sweep + Pallas pair kernel and
+# the CUDA sweep + Pallas pair kernel, on squashed gowns with a few thousand pairs each.
+has cuda_pairs && step cuda_pairs ${CUDA_PAIRS_LIMIT:-150} $PY experiments/bench_cuda_sweep.py --cloths gown --scenes ${CUDA_PAIRS_SCENES:-256} --threads 512 --x0 shared --pairs
 has sim_cuda && step sim_cuda ${SIM_CUDA_LIMIT:-240} $PY experiments/bench_sim.py --sizes ${SIM_CUDA_SIZES:-25,50,100} --batches ${SIM_CUDA_BATCHES:-64,256,1024} --methods gauss_seidel --color-update kernel,cuda --frames 2 --max-particles 0
 # The sweep kernel's particle layouts (one 16-byte row of x0 and one of dx, or three 4-byte
 # words of each) on the same sheet, alternated, one process.

@@ -47,12 +47,13 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))(x0, dx))
     moved = float(np.abs(want - np.asarray(dx)).max())
     assert moved > 1e-3  # the sweep does real work on these states
-    for x0_shared in (True, False):  # x0 held in shared memory beside dx, or read where it lies
+    # x0 held in shared memory beside dx, or read where it lies; a thread's rows one or two at once.
+    for x0_shared, rows in ((True, 1), (False, 1), (True, 2), (False, 2)):
         if ON_GPU:
-            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared)  # noqa: E731
+            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared, rows=rows)  # noqa: E731
             got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
         else:
-            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared)
+            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared, rows)
                             for b in range(3)])
         np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
 
@@ -73,6 +74,10 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", cuda_threads=100)
     with pytest.raises(ValueError, match="cuda_x0 must be"):
         xpbd.SolverConfig(color_update="cuda", cuda_x0="texture")
+    with pytest.raises(ValueError, match="cuda_rows must be 1 or 2"):
+        xpbd.SolverConfig(color_update="cuda", cuda_rows=3)
+    with pytest.raises(ValueError, match=r"rows \(a thread's rows of a colour taken at once\) must be 1 or 2"):
+        cuda_sweep.sweep({}, {"stretch": 1, "shear": 1, "bend": 1}, big[:10], big[:10], 1.0, rows=4)
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))
@@ -87,9 +92,10 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     forces; the gradient of the end positions with respect to the gripper target is the scatter
     path's. On a CPU the kernel is its host build, called back from the program per scene."""
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
+        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared, rows):
             def call(packed, x0, dx):
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False,
+                                             rows)
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
@@ -179,14 +185,14 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
     tail = jnp.arange(pi.shape[0]) >= count
     lists = {"list": (pi, pj), "garbage past the count": (jnp.where(tail, junk, pi), jnp.where(tail, junk[::-1], pj))}
     for name, (a, b) in lists.items():
-        for x0_shared in (True, False):
+        for x0_shared, rows in ((True, 1), (False, 1), (True, 2)):
             if ON_GPU:
-                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared: cuda_sweep.sweep_pairs(
-                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s))
+                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared, rows=rows: cuda_sweep.sweep_pairs(
+                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s, rows=rows))
                 got_dx, got_shift = (np.asarray(v) for v in one(x, dx))
             else:
                 got_dx, got_shift = cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x, dx, alpha, w, a, b, count,
-                                                                *PAIR_ARGS, x0_shared=x0_shared)
+                                                                *PAIR_ARGS, x0_shared=x0_shared, rows=rows)
             np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=name)
             np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=name)
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
@@ -199,16 +205,19 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     and the gradient of the end positions with respect to the start positions is the "kernel"
     path's (both take the XLA forms' backward passes). On a CPU the fused kernel is its host build."""
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
+        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared,
+                 rows):
             def call(packed, x0, dx, w, pi, pj, count):
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
-                                                   distance, mu_s, mu_k, x0_shared is not False)
+                                                   distance, mu_s, mu_k, x0_shared is not False, rows)
             shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
             return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
     model, _, _, x, _, _, _, _, _ = _crumpled()
     base = xpbd.SolverConfig(damping=2.0, self_collision=True, substeps=4, pair_capacity=2048, kernel_rows=64)
-    configs = {u: dataclasses.replace(base, color_update=u) for u in ("kernel", "cuda")}
+    # The cuda path with a thread's rows two at once (the other frame test takes them one at a time).
+    configs = {"kernel": dataclasses.replace(base, color_update="kernel"),
+               "cuda": dataclasses.replace(base, color_update="cuda", cuda_rows=2)}
 
     def end(x0, update):
         state = xpbd.init_state(model, jnp.zeros(3), x=x0)

@@ -23,7 +23,8 @@
 // (P, 3) float32. Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
 // the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
-// kind, alpha_scale = 1 / h^2, threads per block, x0_shared.
+// kind, alpha_scale = 1 / h^2, threads per block, x0_shared, rows (1 or 2: a thread's rows of a
+// colour taken at once, kind_pass).
 //
 // A second handler (VhrXpbdSweepPairs, cuda_sweep.sweep_pairs) runs cloth self-collision over the
 // frame's pair list after the sweep in the same kernel (PairList below): extra inputs w (P,), pi,
@@ -134,28 +135,40 @@ __host__ __device__ __forceinline__ Row<kArity, kAux> load_row(const Kind& k, in
   return r;
 }
 
-// Each projection reads a particle's x0 and dx once, relative coordinates (x0_b - x0_a) + (dx_b -
-// dx_a) as the XLA sweep forms them, and writes each particle's dx once (a colour's rows share no
-// particle, so no other thread touches them until the barrier).
-template <class X0, class DX>
-__host__ __device__ __forceinline__ void stretch(const Row<2, 0>& r, float a_scale, const X0& x0, const DX& dx) {
-  V3 p0 = x0.get(r.i[0]), p1 = x0.get(r.i[1]);
-  V3 d0 = dx.get(r.i[0]), d1 = dx.get(r.i[1]);
-  V3 d = (p1 - p0) + (d1 - d0);
+// A row's particles: x0 and dx of each, read once (gather), before its projection (apply) writes
+// each particle's dx once (a colour's rows share no particle, so no other thread touches them until
+// the barrier, and a thread may gather several rows before it applies any).
+template <int kArity>
+struct Near {
+  V3 p[kArity], d[kArity];
+};
+
+template <int kArity, int kAux, class X0, class DX>
+__host__ __device__ __forceinline__ Near<kArity> gather(const Row<kArity, kAux>& r, const X0& x0, const DX& dx) {
+  Near<kArity> q;
+  for (int a = 0; a < kArity; ++a) {
+    q.p[a] = x0.get(r.i[a]);
+    q.d[a] = dx.get(r.i[a]);
+  }
+  return q;
+}
+
+// The projections, in relative coordinates (x0_b - x0_a) + (dx_b - dx_a) as the XLA sweep forms them.
+template <class DX>
+__host__ __device__ __forceinline__ void apply(const Row<2, 0>& r, const Near<2>& q, float a_scale, const DX& dx) {
+  V3 d = (q.p[1] - q.p[0]) + (q.d[1] - q.d[0]);
   float length = root(dot(d, d));
   V3 n = vdiv(d, length);
   float dlam = safe_div(-(length - r.rest), r.w[0] + r.w[1] + r.comp * a_scale);
   if (!r.active) return;
-  dx.set(r.i[0], d0 + (n * -1.0f) * r.w[0] * dlam);
-  dx.set(r.i[1], d1 + n * r.w[1] * dlam);
+  dx.set(r.i[0], q.d[0] + (n * -1.0f) * r.w[0] * dlam);
+  dx.set(r.i[1], q.d[1] + n * r.w[1] * dlam);
 }
 
-template <class X0, class DX>
-__host__ __device__ __forceinline__ void shear(const Row<3, 4>& r, float a_scale, const X0& x0, const DX& dx) {
+template <class DX>
+__host__ __device__ __forceinline__ void apply(const Row<3, 4>& r, const Near<3>& q, float a_scale, const DX& dx) {
   const float a00 = r.aux[0], a01 = r.aux[1], a10 = r.aux[2], a11 = r.aux[3];
-  V3 p0 = x0.get(r.i[0]), p1 = x0.get(r.i[1]), p2 = x0.get(r.i[2]);
-  V3 d0 = dx.get(r.i[0]), d1 = dx.get(r.i[1]), d2 = dx.get(r.i[2]);
-  V3 e1 = (p1 - p0) + (d1 - d0), e2 = (p2 - p0) + (d2 - d0);
+  V3 e1 = (q.p[1] - q.p[0]) + (q.d[1] - q.d[0]), e2 = (q.p[2] - q.p[0]) + (q.d[2] - q.d[0]);
   V3 f1 = e1 * a00 + e2 * a10;
   V3 f2 = e1 * a01 + e2 * a11;
   float n1 = root(dot(f1, f1)), n2 = root(dot(f2, f2));
@@ -170,57 +183,72 @@ __host__ __device__ __forceinline__ void shear(const Row<3, 4>& r, float a_scale
   float denom = r.w[0] * dot(g0, g0) + r.w[1] * dot(ge1, ge1) + r.w[2] * dot(ge2, ge2) + r.comp * a_scale;
   float dlam = safe_div(-(c - r.rest), denom);
   if (!r.active) return;
-  dx.set(r.i[0], d0 + g0 * r.w[0] * dlam);
-  dx.set(r.i[1], d1 + ge1 * r.w[1] * dlam);
-  dx.set(r.i[2], d2 + ge2 * r.w[2] * dlam);
+  dx.set(r.i[0], q.d[0] + g0 * r.w[0] * dlam);
+  dx.set(r.i[1], q.d[1] + ge1 * r.w[1] * dlam);
+  dx.set(r.i[2], q.d[2] + ge2 * r.w[2] * dlam);
 }
 
-template <class X0, class DX>
-__host__ __device__ __forceinline__ void bend(const Row<4, 4>& r, float a_scale, const X0& x0, const DX& dx) {
+template <class DX>
+__host__ __device__ __forceinline__ void apply(const Row<4, 4>& r, const Near<4>& q, float a_scale, const DX& dx) {
   const float* kw = r.aux;
-  V3 p[4], d[4];
-  for (int a = 0; a < 4; ++a) {
-    p[a] = x0.get(r.i[a]);
-    d[a] = dx.get(r.i[a]);
-  }
-  V3 c = ((p[1] - p[0]) + (d[1] - d[0])) * kw[1] + ((p[2] - p[0]) + (d[2] - d[0])) * kw[2];
-  c = c + ((p[3] - p[0]) + (d[3] - d[0])) * kw[3];
+  V3 c = ((q.p[1] - q.p[0]) + (q.d[1] - q.d[0])) * kw[1] + ((q.p[2] - q.p[0]) + (q.d[2] - q.d[0])) * kw[2];
+  c = c + ((q.p[3] - q.p[0]) + (q.d[3] - q.d[0])) * kw[3];
   float denom = r.w[0] * kw[0] * kw[0] + r.w[1] * kw[1] * kw[1] + r.w[2] * kw[2] * kw[2] + r.w[3] * kw[3] * kw[3] +
                 r.comp * a_scale;
   V3 dlam = {safe_div(-c.x, denom), safe_div(-c.y, denom), safe_div(-c.z, denom)};
   if (!r.active) return;
-  for (int a = 0; a < 4; ++a) dx.set(r.i[a], d[a] + dlam * (r.w[a] * kw[a]));
+  for (int a = 0; a < 4; ++a) dx.set(r.i[a], q.d[a] + dlam * (r.w[a] * kw[a]));
 }
 
-// Row `row` of kind T (0 stretch, 1 shear, 2 bend).
-template <int T, class X0, class DX>
-__host__ __device__ __forceinline__ void project(const Kind& k, int64_t scene, int row, float a_scale, const X0& x0,
-                                                 const DX& dx) {
-  if constexpr (T == 0) stretch(load_row<2, 0>(k, scene, row), a_scale, x0, dx);
-  else if constexpr (T == 1) shear(load_row<3, 4>(k, scene, row), a_scale, x0, dx);
-  else bend(load_row<4, 4>(k, scene, row), a_scale, x0, dx);
-}
+// The row layout of kind T (0 stretch, 1 shear, 2 bend): arity and aux rows.
+template <int T>
+struct KindShape;
+template <>
+struct KindShape<0> {
+  static constexpr int kArity = 2, kAux = 0;
+};
+template <>
+struct KindShape<1> {
+  static constexpr int kArity = 3, kAux = 4;
+};
+template <>
+struct KindShape<2> {
+  static constexpr int kArity = 4, kAux = 4;
+};
 
 // Every colour of kind T, a barrier after each (this colour's corrections before the next colour's
-// reads); `step` rows apart per thread (the block's threads), from `first`.
-template <int T, class X0, class DX>
+// reads); `step` rows apart per thread (the block's threads), from `first`. A thread takes kRows of
+// its rows at once: all their loads, then all their gathers, then the projections, so the loads of
+// several rows are in flight together (a row past the colour repeats the first and stores nothing).
+template <int T, int kRows, class X0, class DX>
 __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene, int first, int step, float a_scale,
                                                    const X0& x0, const DX& dx) {
+  using S = KindShape<T>;
   const int padded = k.rows / k.colors;
   for (int c = 0; c < k.colors; ++c) {
-    for (int r = first; r < padded; r += step) project<T>(k, scene, c * padded + r, a_scale, x0, dx);
+    for (int r = first; r < padded; r += kRows * step) {
+      Row<S::kArity, S::kAux> rows[kRows];
+      Near<S::kArity> near[kRows];
+      for (int u = 0; u < kRows; ++u) {
+        const int at = r + u * step;
+        rows[u] = load_row<S::kArity, S::kAux>(k, scene, c * padded + (at < padded ? at : r));
+        rows[u].active = rows[u].active && at < padded;
+      }
+      for (int u = 0; u < kRows; ++u) near[u] = gather(rows[u], x0, dx);
+      for (int u = 0; u < kRows; ++u) apply(rows[u], near[u], a_scale, dx);
+    }
 #ifdef __CUDA_ARCH__
     __syncthreads();
 #endif
   }
 }
 
-template <class X0, class DX>
+template <int kRows, class X0, class DX>
 __host__ __device__ __forceinline__ void all_kinds(const Kind* kinds, int64_t scene, int first, int step,
                                                    float a_scale, const X0& x0, const DX& dx) {
-  kind_pass<0>(kinds[0], scene, first, step, a_scale, x0, dx);
-  kind_pass<1>(kinds[1], scene, first, step, a_scale, x0, dx);
-  kind_pass<2>(kinds[2], scene, first, step, a_scale, x0, dx);
+  kind_pass<0, kRows>(kinds[0], scene, first, step, a_scale, x0, dx);
+  kind_pass<1, kRows>(kinds[1], scene, first, step, a_scale, x0, dx);
+  kind_pass<2, kRows>(kinds[2], scene, first, step, a_scale, x0, dx);
 }
 
 // Cloth self-collision over a frame's pair list (xpbd._solve_self_collision_pairs, the pass of
@@ -343,9 +371,10 @@ struct Params {
 };
 
 // kSharedX0: x0 copied into shared memory beside dx, or read from global memory where it is.
-// kPairs: self-collision over the scene's pair list after the sweep (PairList).
-template <bool kSharedX0, bool kPairs>
-__global__ void sweep_kernel(Params p) {
+// kPairs: self-collision over the scene's pair list after the sweep (PairList). kRows: rows a
+// thread takes at once (kind_pass). At most 1,024 threads a block, so at most 64 registers a thread.
+template <bool kSharedX0, bool kPairs, int kRows>
+__global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
   const Particles dx{smem};
@@ -366,8 +395,8 @@ __global__ void sweep_kernel(Params p) {
   }
   __syncthreads();
   const GlobalX0 x0_rows{x0_g};
-  if (kSharedX0) all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
-  else all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
+  if (kSharedX0) all_kinds<kRows>(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
+  else all_kinds<kRows>(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
   if (kPairs) {
     if (kSharedX0) pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_s, dx);
     else pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_rows, dx);
@@ -433,8 +462,16 @@ ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 co
   return stride_of(mask.element_count(), R, scenes, "mask", &k->s_mask);
 }
 
+template <bool kSharedX0, bool kPairs>
+void (*kernel_for(int64_t rows))(Params) {
+  return rows == 2 ? sweep_kernel<kSharedX0, kPairs, 2> : sweep_kernel<kSharedX0, kPairs, 1>;
+}
+
 ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t x0_shared,
-                  bool pairs, int limit) {
+                  int64_t rows, bool pairs, int limit) {
+  if (rows != 1 && rows != 2) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "rows must be 1 or 2, got " + std::to_string(rows));
+  }
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
   const bool shared_x0 = x0_shared > 0 || (x0_shared < 0 && 2 * per_particle * particles <= static_cast<size_t>(limit));
@@ -444,8 +481,8 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
                       "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
                           " bytes of shared memory, a block may have " + std::to_string(limit));
   }
-  auto kernel = shared_x0 ? (pairs ? sweep_kernel<true, true> : sweep_kernel<true, false>)
-                          : (pairs ? sweep_kernel<false, true> : sweep_kernel<false, false>);
+  auto kernel = shared_x0 ? (pairs ? kernel_for<true, true>(rows) : kernel_for<true, false>(rows))
+                          : (pairs ? kernel_for<false, true>(rows) : kernel_for<false, false>(rows));
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   // x0 shared: as much of the SM's L1 / shared memory as shared memory; x0 global: the driver's
   // split, which leaves L1 for the reads of x0.
@@ -498,7 +535,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                       F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
                       int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t x0_shared) {
+                      int64_t threads, int64_t x0_shared, int64_t rows) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -506,7 +543,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                             h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
                             stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
   if (e.failure() || scenes == 0) return e;
-  return launch(stream, p, scenes, threads, x0_shared, false, limit);
+  return launch(stream, p, scenes, threads, x0_shared, rows, false, limit);
 }
 
 // The sweep, then self-collision over the pair list (pi, pj (M,) int32, count (1,) int32, w (P,)
@@ -518,7 +555,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
                             I32 count, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
                             ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
                             int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
-                            int64_t x0_shared, float distance, float mu_s, float mu_k) {
+                            int64_t x0_shared, int64_t rows, float distance, float mu_s, float mu_k) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -546,7 +583,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
   L.n = n->typed_data();
   L.vel = vel->typed_data();
   L.shift = shift->typed_data();
-  return launch(stream, p, scenes, threads, x0_shared, true, limit);
+  return launch(stream, p, scenes, threads, x0_shared, rows, true, limit);
 }
 
 #endif  // __CUDACC__
@@ -558,6 +595,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
 // (as the kernel's shared memory) or from the (P, 3) rows (as its global reads); pairs: null, or
 // the self-collision pass after the sweep (its n, vel and shift zeroed here; shift_out gets the
 // shift). Writes dx_out (P, 3).
+template <int kRows>
 void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int particles, float alpha_scale,
                 int x0_shared, PairList* pairs, float* dx_out) {
   float* scratch = new float[6 * particles];
@@ -567,8 +605,8 @@ void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int par
     x0.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
   }
   const GlobalX0 x0_rows{x0_g};
-  if (x0_shared) all_kinds(kinds, 0, 0, 1, alpha_scale, x0, dx);
-  else all_kinds(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
+  if (x0_shared) all_kinds<kRows>(kinds, 0, 0, 1, alpha_scale, x0, dx);
+  else all_kinds<kRows>(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
   if (pairs) {
     for (int q = 0; q < particles; ++q) pairs->n[q] = 0.0f;
     for (int q = 0; q < 3 * particles; ++q) pairs->vel[q] = pairs->shift[q] = 0.0f;
@@ -598,19 +636,20 @@ void host_kinds(const void* const* ptrs, const int* dims, Kind* kinds) {
 }  // namespace
 
 extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                int x0_shared, float* dx_out) {
+                                int x0_shared, int rows, float* dx_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
-  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
-             x0_shared, nullptr, dx_out);
+  auto sweep = rows == 2 ? host_sweep<2> : host_sweep<1>;
+  sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+        x0_shared, nullptr, dx_out);
   return 0;
 }
 
 // The sweep and the self-collision pass on the host: pair_ptrs w (P,), pi, pj (capacity,), count
 // (1,); writes dx_out and shift_out (P, 3).
 extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                     int x0_shared, const void* const* pair_ptrs, int capacity, float distance,
-                                     float mu_s, float mu_k, float* dx_out, float* shift_out) {
+                                     int x0_shared, int rows, const void* const* pair_ptrs, int capacity,
+                                     float distance, float mu_s, float mu_k, float* dx_out, float* shift_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
   float* n = new float[particles];
@@ -618,8 +657,9 @@ extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, i
   PairList L{static_cast<const int32_t*>(pair_ptrs[1]), static_cast<const int32_t*>(pair_ptrs[2]),
              static_cast<const int32_t*>(pair_ptrs[3]), static_cast<const float*>(pair_ptrs[0]),
              0, 0, 0, 0, capacity, distance, mu_s, mu_k, n, vel, shift_out};
-  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
-             x0_shared, &L, dx_out);
+  auto sweep = rows == 2 ? host_sweep<2> : host_sweep<1>;
+  sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+        x0_shared, &L, dx_out);
   delete[] n;
   delete[] vel;
   return 0;
@@ -640,7 +680,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
-                                  .Attr<int64_t>("x0_shared"));
+                                  .Attr<int64_t>("x0_shared")
+                                  .Attr<int64_t>("rows"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                               ffi::Ffi::Bind()
@@ -664,6 +705,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
                                   .Attr<int64_t>("x0_shared")
+                                  .Attr<int64_t>("rows")
                                   .Attr<float>("distance")
                                   .Attr<float>("mu_s")
                                   .Attr<float>("mu_k"));

@@ -130,14 +130,16 @@ def _launch_shape(p: int, threads: int | None, x0_shared: bool | None) -> tuple[
     return threads, bool(x0_shared)
 
 
-def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool) -> dict:
+def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool, rows: int) -> dict:
+    if rows not in (1, 2):
+        raise ValueError(f"rows (a thread's rows of a colour taken at once) must be 1 or 2, got {rows}")
     return dict(stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
                 bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-                x0_shared=np.int64(int(x0_shared)))
+                x0_shared=np.int64(int(x0_shared)), rows=np.int64(rows))
 
 
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
-          threads: int | None = None, x0_shared: bool | None = None):
+          threads: int | None = None, x0_shared: bool | None = None, rows: int = 1):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
@@ -148,21 +150,25 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
         185 us a sweep at 512 against 206 at 1,024; 1,024 100 x 100 sheets: 1.72 ms at 1,024, 2.32 at 512).
       x0_shared: hold x0 in shared memory beside dx (True) or read it from global memory (False);
         None: True where both fit (``capacity(True)``, 9,685 particles), else False (up to 19,370).
+      rows: a thread's rows of a colour taken at once, 1 or 2 (2: the loads of two rows in flight
+        together, within the 64 registers a thread of a 1,024-thread block may have; the same
+        results).
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
     threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
+    attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
     ensure_registered()
     x0, dx = (a.astype(jnp.float32) for a in (x0, dx))
     args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]] + [x0, dx]
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
                             input_output_aliases={len(args) - 1: 0})
-    return call(*args, **_attrs(colors, alpha_scale, threads, x0_shared))
+    return call(*args, **attrs)
 
 
 def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, w: jax.Array,
                 pi: jax.Array, pj: jax.Array, count: jax.Array, distance: float, mu_s: float, mu_k: float, *,
-                threads: int | None = None, x0_shared: bool | None = None):
+                threads: int | None = None, x0_shared: bool | None = None, rows: int = 1):
     """`sweep`, then cloth self-collision over the frame's pair list in the same kernel, on the
     displacements the sweep left (``xpbd._solve_self_collision_pairs``, the pass of ``pair_kernel``).
 
@@ -175,6 +181,7 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     stale-overlap shift (P, 3)).
     """
     threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
+    attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
     ensure_registered()
     p = x0.shape[0]
     x0, dx, w = (a.astype(jnp.float32) for a in (x0, dx, w))
@@ -183,12 +190,13 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     call = jax.ffi.ffi_call(PAIRS_TARGET, (f32(p, 3), f32(p, 3), f32(p), f32(p, 3)), vmap_method="expand_dims",
                             input_output_aliases={19: 0})
-    out, shift, _, _ = call(*args, **_attrs(colors, alpha_scale, threads, x0_shared), distance=np.float32(distance),
+    out, shift, _, _ = call(*args, **attrs, distance=np.float32(distance),
                             mu_s=np.float32(mu_s), mu_k=np.float32(mu_k))
     return out, shift
 
 
-def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True,
+               rows: int = 1) -> np.ndarray:
     """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
     the kernel reads it from shared memory (`x0_shared`) or from its (P, 3) rows."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
@@ -201,13 +209,13 @@ def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_s
                        for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
+                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows),
                             out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
     return out
 
 
 def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, w, pi, pj, count, distance: float,
-                     mu_s: float, mu_k: float, x0_shared: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     mu_s: float, mu_k: float, x0_shared: bool = True, rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
@@ -223,7 +231,7 @@ def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float
     out, shift = np.zeros((p, 3), np.float32), np.zeros((p, 3), np.float32)
     fp = lambda a: a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))  # noqa: E731
     handle.VhrXpbdSweepPairsHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), pair_ptrs,
+                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows), pair_ptrs,
                                  ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
                                  ctypes.c_float(mu_k), fp(out), fp(shift))
     return out, shift
