@@ -210,20 +210,21 @@ fi
 has gns_train_profile && XLA_FLAGS=$NOCB step gns_train_profile ${GNS_PROFILE_LIMIT:-120} $PY experiments/bench_models.py --models gns --sizes ${GNS_TRAIN_SIZES:-dressing} --batches 8 --modes train_model --gns-dtype ${GNS_TRAIN_DTYPES:-bfloat16} --profile
 has gns_b256 && step gns_b256 120 $PY experiments/bench_models.py --models gns --sizes dressing --batches 256 --modes infer_model --gns-dtype float32,bfloat16
 # Dressing generation alone (``--models none``) with each colour update of the sweep, one process each.
-# A row on a fresh H100 took 53-55 s to initialise its carry (2026-12-24): 85 s cut every row before timing.
+# A row on a fresh H100 took 53-55 s to initialise its carry (2026-12-24): 85 s cut every row before timing; on a
+# fresh H200 49 s, then 28-36 s compiling: 100 s cut one (hence 150).
 if has gen_updates; then
   for update in ${GEN_UPDATES:-scatter coalesced kernel}; do
-    step "gen_$update" ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
+    step "gen_$update" ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).
-has gen_components && step gen_components ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components
+has gen_components && step gen_components ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components
 # The kernel row with an older package (BASE: a folder holding an exported vhr_jax/, e.g.
 # `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
 if has gen_base; then
   if [ -n "${BASE:-}" ] && [ -d "$BASE/vhr_jax" ]; then
-    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=${GEN_UPDATE:-kernel}
+    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=${GEN_UPDATE:-kernel}
   else
     echo "== gen_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
   fi
@@ -245,7 +246,7 @@ has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $P
 # 27 C slots against the task's candidate_capacity and smaller ones, each with both selections (same lists checked bit for bit).
 has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates ${NEIGHBORS_L:-none,task,320,256} --selections ${NEIGHBORS_SELECTIONS:-compact,sort}
 # The old observation path (whole raster windows, every pixel voxel filtered) beside the default packed one.
-has gen_windows && step gen_windows ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.raster_pair_capacity=none --override data.cloth_pixel_capacity=none
+has gen_windows && step gen_windows ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.raster_pair_capacity=none --override data.cloth_pixel_capacity=none
 # The sweep kernel's chunk rows / warps on a gown-sized sheet (68 x 68, 256 scenes), one process each.
 if has kernel_chunks; then
   for rw in ${KERNEL_CHUNKS:-1024:4 1024:8 512:4 512:2 256:2 256:1 2048:8 2048:16}; do
@@ -265,7 +266,7 @@ has sim_cuda && step sim_cuda ${SIM_CUDA_LIMIT:-240} $PY experiments/bench_sim.p
 has kernel_layout && step kernel_layout ${KERNEL_LAYOUT_LIMIT:-100} $PY experiments/bench_sim.py --sizes ${KERNEL_LAYOUT_SIZES:-68} --batches ${KERNEL_LAYOUT_BATCHES:-256} --methods gauss_seidel --color-update kernel --kernel-layout ${KERNEL_LAYOUTS:-vec4,components,vec4,components} --frames 2 --max-particles 0
 # The GNS batched at 32 (and 16) in bfloat16 and float32, autotuner on: per-frame inference.
 has gns_b32 && VHR_JAX_GPU_AUTOTUNE=1 step gns_b32 ${GNS_B32_LIMIT:-150} $PY experiments/bench_models.py --models gns --gns-dtype bfloat16,float32 --sizes dressing --batches 32,16 --modes infer_model,infer
-has gen_substeps && step gen_substeps ${GEN_LIMIT:-120} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}
+has gen_substeps && step gen_substeps ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=kernel --override data.substeps=${GEN_SUBSTEPS:-20}
 has gen_envs && step gen_envs ${GEN_ENVS_LIMIT:-110} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_MORE_ENVS:-512} --repeats 1 --override data.color_update=kernel
 # How much of a task's labels a k-NN median on a few geometric features explains, on full-size sets.
 has learnability && step learnability_${LEARN_TASK:-dressing} ${LEARN_LIMIT:-240} $PY experiments/label_learnability.py --task ${LEARN_TASK:-dressing} --preset paper --fit-trajectories ${LEARN_FIT:-16} --eval-dir runs/eval_sets_learn data.val_trajectories=${EVAL_TRAJ:-10} data.eval_frame_stride=5
