@@ -232,3 +232,40 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     # Float32 differences of the forward states, amplified by the crumple's contacts, part the two by up
     # to 2.4e-4 (relative) on this CPU; a backward pass without the pairs' term is off by far more.
     np.testing.assert_allclose(grads["cuda"], grads["kernel"], rtol=1e-3, atol=1e-4 * np.abs(grads["kernel"]).max())
+
+
+def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
+    """What a GPU compiles, lowered without one: one custom call per sweep, with the handlers'
+    operands (18 constraint arrays, x0, dx; for the pairs also w, pi, pj, count), results (dx; dx,
+    shift and two scratch buffers), attributes and dx aliased to the first result; under vmap the
+    shared constraint rows enter once (a size-1 scene axis) and the scenes' arrays with theirs."""
+    monkeypatch.setattr(cuda_sweep, "ensure_registered", lambda: None)
+    model, packed, colors, x, dx, w, pi, pj, count = _crumpled()
+    alpha = 1.0 / H**2
+    batch = lambda a: jnp.stack([a] * 3)  # noqa: E731
+    p = model.particle_count
+    plain = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, rows=2))
+    text = jax.jit(plain).trace(batch(x), batch(dx)).lower(lowering_platforms=("cuda",)).as_text()
+    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep(" in line]
+    assert len(call) == 1
+    assert "rows = 2 : i64" in call[0] and "x0_shared = 1 : i64" in call[0] and "threads = 512 : i64" in call[0]
+    assert "operand_index = 19" in call[0] and call[0].split("-> (")[0].count("tensor<1x") == 18
+    assert call[0].endswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>) -> tensor<3x{p}x3xf32>")
+
+    pairs = jax.vmap(lambda x0, d, a, b, n: cuda_sweep.sweep_pairs(packed, colors, x0, d, alpha, w, a, b, n,
+                                                                    *PAIR_ARGS))
+    text = jax.jit(pairs).trace(*map(batch, (x, dx, pi, pj, count))).lower(lowering_platforms=("cuda",)).as_text()
+    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep_pairs(" in line]
+    assert len(call) == 1
+    call = call[0]
+    assert "operand_index = 19" in call and "output_tuple_indices = [0]" in call
+    for name, value in (("distance", "1.250000e-02 : f32"), ("mu_s", "5.000000e-01 : f32"), ("mu_k", "4.000000e-01 : f32"),
+                        ("rows", "1 : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
+        assert f"{name} = {value}" in call, name
+    m = pi.shape[0]
+    operands = call.split("-> (")[0]
+    # 18 constraint arrays with a size-1 scene axis (shared), then x0, dx, w (shared), pi, pj, count (the scenes').
+    assert operands.count("tensor<1x") == 19 and f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>" in operands
+    assert f"tensor<3x{m}xi32>, tensor<3x{m}xi32>, tensor<3x1xi32>" in operands
+    results = call.split("-> (")[1]
+    assert f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>" in results
