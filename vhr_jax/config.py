@@ -11,12 +11,15 @@ from __future__ import annotations
 import dataclasses
 import enum
 
+import jax
+
 from vhr_jax import labels as labels_lib
 from vhr_jax import tasks
 from vhr_jax.models import gns, mlp, pointnet2
 from vhr_jax.models.common import Target
 from vhr_jax.sense import observe as observe_lib
 from vhr_jax.sense import scene_view
+from vhr_jax.sim import cuda_sweep
 
 
 class TaskChoice(enum.Enum):
@@ -431,13 +434,9 @@ def resolve_color_update(choice: str | None, solver, backend: str | None = None,
     """
     if choice != "auto":
         return choice
-    import jax
-
     if (backend or jax.default_backend()) != "gpu":
         return None
     if solver.iterations == 1 and solver.method == "gauss_seidel":
-        from vhr_jax.sim import cuda_sweep
-
         if (cuda_available or cuda_sweep.available)():
             return "cuda"
     return "kernel"
