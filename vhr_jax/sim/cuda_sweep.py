@@ -138,6 +138,12 @@ def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool, rows
                 x0_shared=np.int64(int(x0_shared)), rows=np.int64(rows))
 
 
+def _sweep_args(packed: dict, x0, dx) -> list:
+    """The handlers' first 20 operands: the 18 packed constraint arrays, then x0 and dx (float32)."""
+    constraints = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]]
+    return constraints + [x0.astype(jnp.float32), dx.astype(jnp.float32)]
+
+
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
           threads: int | None = None, x0_shared: bool | None = None, rows: int = 1):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
@@ -159,8 +165,7 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
     threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
     attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
     ensure_registered()
-    x0, dx = (a.astype(jnp.float32) for a in (x0, dx))
-    args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]] + [x0, dx]
+    args = _sweep_args(packed, x0, dx)
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
                             input_output_aliases={len(args) - 1: 0})
     return call(*args, **attrs)
@@ -184,9 +189,9 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
     ensure_registered()
     p = x0.shape[0]
-    x0, dx, w = (a.astype(jnp.float32) for a in (x0, dx, w))
-    args = [a for name, _, _ in gs_kernel.KINDS for a in packed[name]]
-    args += [x0, dx, w, pi.astype(jnp.int32), pj.astype(jnp.int32), jnp.reshape(count, (1,)).astype(jnp.int32)]
+    args = _sweep_args(packed, x0, dx)
+    args += [w.astype(jnp.float32), pi.astype(jnp.int32), pj.astype(jnp.int32),
+             jnp.reshape(count, (1,)).astype(jnp.int32)]
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     call = jax.ffi.ffi_call(PAIRS_TARGET, (f32(p, 3), f32(p, 3), f32(p), f32(p, 3)), vmap_method="expand_dims",
                             input_output_aliases={19: 0})
@@ -195,22 +200,31 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     return out, shift
 
 
+def _host_args(packed: dict, colors: dict, x0, dx):
+    """What the host entry points take for one scene: (the arrays, which must outlive the call;
+    their pointers; the rows, colours and aux rows of each kind; P)."""
+    arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
+              for name, _, _ in gs_kernel.KINDS for a in packed[name]]
+    arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
+    ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
+    dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
+                       for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
+    return arrays, ptrs, dims, np.asarray(x0).shape[0]
+
+
+def _floats(a: np.ndarray):
+    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
+
+
 def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True,
                rows: int = 1) -> np.ndarray:
     """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
     the kernel reads it from shared memory (`x0_shared`) or from its (P, 3) rows."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
-              for name, _, _ in gs_kernel.KINDS for a in packed[name]]
-    p = np.asarray(x0).shape[0]
-    arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
-    ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
-    dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
-                       for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
+    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows),
-                            out.ctypes.data_as(ctypes.POINTER(ctypes.c_float)))
+                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows), _floats(out))
     return out
 
 
@@ -218,20 +232,13 @@ def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float
                      mu_s: float, mu_k: float, x0_shared: bool = True, rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
-              for name, _, _ in gs_kernel.KINDS for a in packed[name]]
-    p = np.asarray(x0).shape[0]
-    arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
+    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
     pairs = [np.ascontiguousarray(np.asarray(w, np.float32))]
     pairs += [np.ascontiguousarray(np.asarray(a).reshape(-1), dtype=np.int32) for a in (pi, pj, count)]
-    ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
     pair_ptrs = (ctypes.c_void_p * len(pairs))(*[a.ctypes.data for a in pairs])
-    dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
-                       for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
     out, shift = np.zeros((p, 3), np.float32), np.zeros((p, 3), np.float32)
-    fp = lambda a: a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))  # noqa: E731
     handle.VhrXpbdSweepPairsHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows), pair_ptrs,
-                                 ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
-                                 ctypes.c_float(mu_k), fp(out), fp(shift))
+                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows),
+                                 pair_ptrs, ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
+                                 ctypes.c_float(mu_k), _floats(out), _floats(shift))
     return out, shift

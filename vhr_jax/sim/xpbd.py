@@ -570,17 +570,20 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     return (out, None) if fresh else out
 
 
+#: SolverConfig.cuda_x0 as cuda_sweep's x0_shared.
+_CUDA_X0 = {"auto": None, "shared": True, "global": False}
+
+
 def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
     """The CUDA sweep (``cuda_sweep``) of a substep's only iteration, differentiable like
     `_solve_kernel`'s: its backward pass is the XLA scatter sweep's. Returns (dx, None)."""
-    x0_shared = {"auto": None, "shared": True, "global": False}[config.cuda_x0]
 
     def reference(packed, x0, dx, lams):
         return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)[0]
 
     def kernel(packed, x0, dx, lams):
         return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale, threads=config.cuda_threads,
-                                x0_shared=x0_shared, rows=config.cuda_rows)
+                                x0_shared=_CUDA_X0[config.cuda_x0], rows=config.cuda_rows)
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
 
@@ -590,7 +593,6 @@ def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi,
     (``cuda_sweep.sweep_pairs``): `_solve_cuda` then `_solve_self_collision_kernel`, in one launch
     that keeps the scene's particles in shared memory between them. Its backward pass is the XLA
     forms'. Returns (dx, shift)."""
-    x0_shared = {"auto": None, "shared": True, "global": False}[config.cuda_x0]
     # Constants (not values traced in the substep): the backward pass may not close over tracers.
     zero = {name: np.zeros((n_lam, packed[name].rest.shape[0]), dx.dtype) for name, _, n_lam in gs_kernel.KINDS}
     friction = (config.self_collision_friction, config.self_collision_friction * config.kinetic_friction_ratio)
@@ -602,7 +604,7 @@ def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi,
     def kernel(packed, x0, dx, w, pi, pj, count):
         return cuda_sweep.sweep_pairs(packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
                                       config.self_collision_distance, *friction, threads=config.cuda_threads,
-                                      x0_shared=x0_shared, rows=config.cuda_rows)
+                                      x0_shared=_CUDA_X0[config.cuda_x0], rows=config.cuda_rows)
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, w, pi, pj, count)
 
