@@ -133,7 +133,7 @@ def main() -> None:
             rng = np.random.default_rng(b)
             p = model.particle_count
             rest = np.asarray(model.rest_positions)
-            if args.pairs:  # half as wide along x, each scene a little apart: folds with a few thousand pairs
+            if args.pairs:  # half as wide along x, each scene its own 1 mm jitter: folds with a few thousand pairs
                 rest = rest * np.asarray([0.5, 1.0, 1.0]) + np.asarray([rest[:, 0].mean() / 2, 0.0, 0.0])
                 x0 = jnp.asarray(rest[None] + rng.normal(size=(b, p, 3)) * 1e-3, jnp.float32)
             else:
