@@ -89,12 +89,10 @@ def host_check(args) -> None:
         want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
         moved = float(np.abs(want - np.asarray(dx)).max())
         for where in args.x0.split(","):
-            for rows in (int(s) for s in args.rows.split(",")):
-                got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared", rows=rows)
-                row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
-                       "rows": rows, "max_abs_diff": float(np.abs(got - want).max()), "moved": moved,
-                       "colors": dict(colors)}
-                print(json.dumps(row), flush=True)
+            got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared")
+            row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
+                   "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
+            print(json.dumps(row), flush=True)
 
 
 def main() -> None:
@@ -104,7 +102,6 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=40, help="sweeps per timed call")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
-    ap.add_argument("--rows", default="1", help="comma list: a thread's rows of a colour the CUDA kernel takes at once")
     ap.add_argument("--x0", default="shared,global",
                     help="where the CUDA kernel reads x0: shared (copied beside dx), global, or both")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
@@ -145,11 +142,8 @@ def main() -> None:
             cuda = {}
             for t in (int(s) for s in args.threads.split(",")):
                 for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory
-                    for rows in (int(s) for s in args.rows.split(",")):
-                        if p > cuda_sweep.capacity(where == "shared"):
-                            continue
-                        key = f"t{t}_{where}" + ("" if rows == 1 else f"_r{rows}")
-                        cuda[key] = dict(threads=t, x0_shared=where == "shared", rows=rows)
+                    if p <= cuda_sweep.capacity(where == "shared"):
+                        cuda[f"t{t}_{where}"] = dict(threads=t, x0_shared=where == "shared")
             if args.pairs:
                 solver = dressing_solver()
                 found = jax.jit(jax.vmap(lambda x: xpbd.self_collision_pairs(model, solver, x)))(x0)

@@ -86,8 +86,6 @@ class DataConfig:
         None: the task's).
       cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared`` or ``global``
         (``xpbd.SolverConfig.cuda_x0``; None: the task's).
-      cuda_rows: a thread's rows of a colour the ``cuda`` sweep takes at once, 1 or 2
-        (``xpbd.SolverConfig.cuda_rows``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -121,7 +119,6 @@ class DataConfig:
     kernel_layout: str | None = None
     cuda_threads: int | None = None
     cuda_x0: str | None = None
-    cuda_rows: int | None = None
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -168,8 +165,6 @@ class DataConfig:
             errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
         if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
             errors.append(f"data.cuda_threads must be a multiple of 32 in [32, 1024] or none, got {self.cuda_threads}")
-        if self.cuda_rows not in (None, 1, 2):
-            errors.append(f"data.cuda_rows must be 1, 2 or none, got {self.cuda_rows}")
         if self.cuda_x0 not in (None, "auto", "shared", "global"):
             errors.append(f"data.cuda_x0 must be auto, shared, global or none, got {self.cuda_x0!r}")
         if not self.spacing_scale > 0:
@@ -449,8 +444,7 @@ def task_config(data: DataConfig, task: tasks.Task):
     else:
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
-    solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0",
-                                                     "cuda_rows")}
+    solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0")}
     solver["color_update"] = resolve_color_update(data.color_update, base.solver_config)
     if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and all(
             v is None for v in solver.values()):

@@ -47,13 +47,13 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))(x0, dx))
     moved = float(np.abs(want - np.asarray(dx)).max())
     assert moved > 1e-3  # the sweep does real work on these states
-    # x0 held in shared memory beside dx, or read where it lies; a thread's rows one or two at once.
-    for x0_shared, rows in ((True, 1), (False, 1), (True, 2), (False, 2)):
+    # x0 held in shared memory beside dx, or read where it lies.
+    for x0_shared in (True, False):
         if ON_GPU:
-            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared, rows=rows)  # noqa: E731
+            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared)  # noqa: E731
             got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
         else:
-            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared, rows)
+            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared)
                             for b in range(3)])
         np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
 
@@ -74,10 +74,6 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", cuda_threads=100)
     with pytest.raises(ValueError, match="cuda_x0 must be"):
         xpbd.SolverConfig(color_update="cuda", cuda_x0="texture")
-    with pytest.raises(ValueError, match="cuda_rows must be 1 or 2"):
-        xpbd.SolverConfig(color_update="cuda", cuda_rows=3)
-    with pytest.raises(ValueError, match=r"rows \(a thread's rows of a colour taken at once\) must be 1 or 2"):
-        cuda_sweep.sweep({}, {"stretch": 1, "shear": 1, "bend": 1}, big[:10], big[:10], 1.0, rows=4)
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))
@@ -92,10 +88,9 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     forces; the gradient of the end positions with respect to the gripper target is the scatter
     path's. On a CPU the kernel is its host build, called back from the program per scene."""
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared, rows):
+        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
             def call(packed, x0, dx):
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False,
-                                             rows)
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
@@ -185,14 +180,14 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
     tail = jnp.arange(pi.shape[0]) >= count
     lists = {"list": (pi, pj), "garbage past the count": (jnp.where(tail, junk, pi), jnp.where(tail, junk[::-1], pj))}
     for name, (a, b) in lists.items():
-        for x0_shared, rows in ((True, 1), (False, 1), (True, 2)):
+        for x0_shared in (True, False):
             if ON_GPU:
-                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared, rows=rows: cuda_sweep.sweep_pairs(
-                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s, rows=rows))
+                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared: cuda_sweep.sweep_pairs(
+                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s))
                 got_dx, got_shift = (np.asarray(v) for v in one(x, dx))
             else:
                 got_dx, got_shift = cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x, dx, alpha, w, a, b, count,
-                                                                *PAIR_ARGS, x0_shared=x0_shared, rows=rows)
+                                                                *PAIR_ARGS, x0_shared=x0_shared)
             np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=name)
             np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=name)
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
@@ -205,19 +200,16 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     and the gradient of the end positions with respect to the start positions is the "kernel"
     path's (both take the XLA forms' backward passes). On a CPU the fused kernel is its host build."""
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared,
-                 rows):
+        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
             def call(packed, x0, dx, w, pi, pj, count):
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
-                                                   distance, mu_s, mu_k, x0_shared is not False, rows)
+                                                   distance, mu_s, mu_k, x0_shared is not False)
             shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
             return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
     model, _, _, x, _, _, _, _, _ = _crumpled()
     base = xpbd.SolverConfig(damping=2.0, self_collision=True, substeps=4, pair_capacity=2048, kernel_rows=64)
-    # The cuda path with a thread's rows two at once (the other frame test takes them one at a time).
-    configs = {"kernel": dataclasses.replace(base, color_update="kernel"),
-               "cuda": dataclasses.replace(base, color_update="cuda", cuda_rows=2)}
+    configs = {u: dataclasses.replace(base, color_update=u) for u in ("kernel", "cuda")}
 
     def end(x0, update):
         state = xpbd.init_state(model, jnp.zeros(3), x=x0)
@@ -244,11 +236,11 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     alpha = 1.0 / H**2
     batch = lambda a: jnp.stack([a] * 3)  # noqa: E731
     p = model.particle_count
-    plain = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, rows=2))
+    plain = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, x0_shared=False))
     text = jax.jit(plain).trace(batch(x), batch(dx)).lower(lowering_platforms=("cuda",)).as_text()
     call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep(" in line]
     assert len(call) == 1
-    assert "rows = 2 : i64" in call[0] and "x0_shared = 1 : i64" in call[0] and "threads = 512 : i64" in call[0]
+    assert "x0_shared = 0 : i64" in call[0] and "threads = 512 : i64" in call[0]
     assert "operand_index = 19" in call[0] and call[0].split("-> (")[0].count("tensor<1x") == 18
     assert call[0].endswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>) -> tensor<3x{p}x3xf32>")
 
@@ -260,7 +252,7 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     call = call[0]
     assert "operand_index = 19" in call and "output_tuple_indices = [0]" in call
     for name, value in (("distance", "1.250000e-02 : f32"), ("mu_s", "5.000000e-01 : f32"), ("mu_k", "4.000000e-01 : f32"),
-                        ("rows", "1 : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
+                        ("x0_shared", "1 : i64"), ("threads", "512 : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
         assert f"{name} = {value}" in call, name
     m = pi.shape[0]
     operands = call.split("-> (")[0]

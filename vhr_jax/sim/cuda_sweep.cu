@@ -23,8 +23,9 @@
 // (P, 3) float32. Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
 // the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
-// kind, alpha_scale = 1 / h^2, threads per block, x0_shared, rows (1 or 2: a thread's rows of a
-// colour taken at once, kind_pass).
+// kind, alpha_scale = 1 / h^2, threads per block, x0_shared. (A thread taking two of its rows of a
+// colour at once, their loads in flight together, was tried on an H100: 1.27-1.35x slower, its
+// registers spilling under the 1,024-thread launch bounds.)
 //
 // A second handler (VhrXpbdSweepPairs, cuda_sweep.sweep_pairs) runs cloth self-collision over the
 // frame's pair list after the sweep in the same kernel (PairList below): extra inputs w (P,), pi,
@@ -137,7 +138,7 @@ __host__ __device__ __forceinline__ Row<kArity, kAux> load_row(const Kind& k, in
 
 // A row's particles: x0 and dx of each, read once (gather), before its projection (apply) writes
 // each particle's dx once (a colour's rows share no particle, so no other thread touches them until
-// the barrier, and a thread may gather several rows before it applies any).
+// the barrier).
 template <int kArity>
 struct Near {
   V3 p[kArity], d[kArity];
@@ -217,25 +218,16 @@ struct KindShape<2> {
 };
 
 // Every colour of kind T, a barrier after each (this colour's corrections before the next colour's
-// reads); `step` rows apart per thread (the block's threads), from `first`. A thread takes kRows of
-// its rows at once: all their loads, then all their gathers, then the projections, so the loads of
-// several rows are in flight together (a row past the colour repeats the first and stores nothing).
-template <int T, int kRows, class X0, class DX>
+// reads); `step` rows apart per thread (the block's threads), from `first`.
+template <int T, class X0, class DX>
 __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene, int first, int step, float a_scale,
                                                    const X0& x0, const DX& dx) {
   using S = KindShape<T>;
   const int padded = k.rows / k.colors;
   for (int c = 0; c < k.colors; ++c) {
-    for (int r = first; r < padded; r += kRows * step) {
-      Row<S::kArity, S::kAux> rows[kRows];
-      Near<S::kArity> near[kRows];
-      for (int u = 0; u < kRows; ++u) {
-        const int at = r + u * step;
-        rows[u] = load_row<S::kArity, S::kAux>(k, scene, c * padded + (at < padded ? at : r));
-        rows[u].active = rows[u].active && at < padded;
-      }
-      for (int u = 0; u < kRows; ++u) near[u] = gather(rows[u], x0, dx);
-      for (int u = 0; u < kRows; ++u) apply(rows[u], near[u], a_scale, dx);
+    for (int r = first; r < padded; r += step) {
+      const Row<S::kArity, S::kAux> row = load_row<S::kArity, S::kAux>(k, scene, c * padded + r);
+      apply(row, gather(row, x0, dx), a_scale, dx);
     }
 #ifdef __CUDA_ARCH__
     __syncthreads();
@@ -243,12 +235,12 @@ __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene,
   }
 }
 
-template <int kRows, class X0, class DX>
+template <class X0, class DX>
 __host__ __device__ __forceinline__ void all_kinds(const Kind* kinds, int64_t scene, int first, int step,
                                                    float a_scale, const X0& x0, const DX& dx) {
-  kind_pass<0, kRows>(kinds[0], scene, first, step, a_scale, x0, dx);
-  kind_pass<1, kRows>(kinds[1], scene, first, step, a_scale, x0, dx);
-  kind_pass<2, kRows>(kinds[2], scene, first, step, a_scale, x0, dx);
+  kind_pass<0>(kinds[0], scene, first, step, a_scale, x0, dx);
+  kind_pass<1>(kinds[1], scene, first, step, a_scale, x0, dx);
+  kind_pass<2>(kinds[2], scene, first, step, a_scale, x0, dx);
 }
 
 // Cloth self-collision over a frame's pair list (xpbd._solve_self_collision_pairs, the pass of
@@ -371,9 +363,9 @@ struct Params {
 };
 
 // kSharedX0: x0 copied into shared memory beside dx, or read from global memory where it is.
-// kPairs: self-collision over the scene's pair list after the sweep (PairList). kRows: rows a
-// thread takes at once (kind_pass). At most 1,024 threads a block, so at most 64 registers a thread.
-template <bool kSharedX0, bool kPairs, int kRows>
+// kPairs: self-collision over the scene's pair list after the sweep (PairList). At most 1,024
+// threads a block, so at most 64 registers a thread.
+template <bool kSharedX0, bool kPairs>
 __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
@@ -395,8 +387,8 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   }
   __syncthreads();
   const GlobalX0 x0_rows{x0_g};
-  if (kSharedX0) all_kinds<kRows>(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
-  else all_kinds<kRows>(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
+  if (kSharedX0) all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
+  else all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
   if (kPairs) {
     if (kSharedX0) pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_s, dx);
     else pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_rows, dx);
@@ -462,16 +454,8 @@ ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 co
   return stride_of(mask.element_count(), R, scenes, "mask", &k->s_mask);
 }
 
-template <bool kSharedX0, bool kPairs>
-void (*kernel_for(int64_t rows))(Params) {
-  return rows == 2 ? sweep_kernel<kSharedX0, kPairs, 2> : sweep_kernel<kSharedX0, kPairs, 1>;
-}
-
 ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t x0_shared,
-                  int64_t rows, bool pairs, int limit) {
-  if (rows != 1 && rows != 2) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "rows must be 1 or 2, got " + std::to_string(rows));
-  }
+                  bool pairs, int limit) {
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
   const bool shared_x0 = x0_shared > 0 || (x0_shared < 0 && 2 * per_particle * particles <= static_cast<size_t>(limit));
@@ -481,8 +465,8 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
                       "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
                           " bytes of shared memory, a block may have " + std::to_string(limit));
   }
-  auto kernel = shared_x0 ? (pairs ? kernel_for<true, true>(rows) : kernel_for<true, false>(rows))
-                          : (pairs ? kernel_for<false, true>(rows) : kernel_for<false, false>(rows));
+  auto kernel = shared_x0 ? (pairs ? sweep_kernel<true, true> : sweep_kernel<true, false>)
+                          : (pairs ? sweep_kernel<false, true> : sweep_kernel<false, false>);
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   // x0 shared: as much of the SM's L1 / shared memory as shared memory; x0 global: the driver's
   // split, which leaves L1 for the reads of x0.
@@ -535,7 +519,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                       F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
                       int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t x0_shared, int64_t rows) {
+                      int64_t threads, int64_t x0_shared) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -543,7 +527,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                             h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
                             stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
   if (e.failure() || scenes == 0) return e;
-  return launch(stream, p, scenes, threads, x0_shared, rows, false, limit);
+  return launch(stream, p, scenes, threads, x0_shared, false, limit);
 }
 
 // The sweep, then self-collision over the pair list (pi, pj (M,) int32, count (1,) int32, w (P,)
@@ -555,7 +539,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
                             I32 count, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
                             ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
                             int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
-                            int64_t x0_shared, int64_t rows, float distance, float mu_s, float mu_k) {
+                            int64_t x0_shared, float distance, float mu_s, float mu_k) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -583,7 +567,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
   L.n = n->typed_data();
   L.vel = vel->typed_data();
   L.shift = shift->typed_data();
-  return launch(stream, p, scenes, threads, x0_shared, rows, true, limit);
+  return launch(stream, p, scenes, threads, x0_shared, true, limit);
 }
 
 #endif  // __CUDACC__
@@ -595,7 +579,6 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
 // (as the kernel's shared memory) or from the (P, 3) rows (as its global reads); pairs: null, or
 // the self-collision pass after the sweep (its n, vel and shift zeroed here; shift_out gets the
 // shift). Writes dx_out (P, 3).
-template <int kRows>
 void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int particles, float alpha_scale,
                 int x0_shared, PairList* pairs, float* dx_out) {
   float* scratch = new float[6 * particles];
@@ -605,8 +588,8 @@ void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int par
     x0.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
   }
   const GlobalX0 x0_rows{x0_g};
-  if (x0_shared) all_kinds<kRows>(kinds, 0, 0, 1, alpha_scale, x0, dx);
-  else all_kinds<kRows>(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
+  if (x0_shared) all_kinds(kinds, 0, 0, 1, alpha_scale, x0, dx);
+  else all_kinds(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
   if (pairs) {
     for (int q = 0; q < particles; ++q) pairs->n[q] = 0.0f;
     for (int q = 0; q < 3 * particles; ++q) pairs->vel[q] = pairs->shift[q] = 0.0f;
@@ -636,11 +619,10 @@ void host_kinds(const void* const* ptrs, const int* dims, Kind* kinds) {
 }  // namespace
 
 extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                int x0_shared, int rows, float* dx_out) {
+                                int x0_shared, float* dx_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
-  auto sweep = rows == 2 ? host_sweep<2> : host_sweep<1>;
-  sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
         x0_shared, nullptr, dx_out);
   return 0;
 }
@@ -648,7 +630,7 @@ extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int pa
 // The sweep and the self-collision pass on the host: pair_ptrs w (P,), pi, pj (capacity,), count
 // (1,); writes dx_out and shift_out (P, 3).
 extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                     int x0_shared, int rows, const void* const* pair_ptrs, int capacity,
+                                     int x0_shared, const void* const* pair_ptrs, int capacity,
                                      float distance, float mu_s, float mu_k, float* dx_out, float* shift_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
@@ -657,8 +639,7 @@ extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, i
   PairList L{static_cast<const int32_t*>(pair_ptrs[1]), static_cast<const int32_t*>(pair_ptrs[2]),
              static_cast<const int32_t*>(pair_ptrs[3]), static_cast<const float*>(pair_ptrs[0]),
              0, 0, 0, 0, capacity, distance, mu_s, mu_k, n, vel, shift_out};
-  auto sweep = rows == 2 ? host_sweep<2> : host_sweep<1>;
-  sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
+  host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
         x0_shared, &L, dx_out);
   delete[] n;
   delete[] vel;
@@ -680,8 +661,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
-                                  .Attr<int64_t>("x0_shared")
-                                  .Attr<int64_t>("rows"));
+                                  .Attr<int64_t>("x0_shared"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                               ffi::Ffi::Bind()
@@ -705,7 +685,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
                                   .Attr<int64_t>("x0_shared")
-                                  .Attr<int64_t>("rows")
                                   .Attr<float>("distance")
                                   .Attr<float>("mu_s")
                                   .Attr<float>("mu_k"));

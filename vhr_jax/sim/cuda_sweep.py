@@ -130,12 +130,10 @@ def _launch_shape(p: int, threads: int | None, x0_shared: bool | None) -> tuple[
     return threads, bool(x0_shared)
 
 
-def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool, rows: int) -> dict:
-    if rows not in (1, 2):
-        raise ValueError(f"rows (a thread's rows of a colour taken at once) must be 1 or 2, got {rows}")
+def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool) -> dict:
     return dict(stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
                 bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-                x0_shared=np.int64(int(x0_shared)), rows=np.int64(rows))
+                x0_shared=np.int64(int(x0_shared)))
 
 
 def _sweep_args(packed: dict, x0, dx) -> list:
@@ -145,7 +143,7 @@ def _sweep_args(packed: dict, x0, dx) -> list:
 
 
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
-          threads: int | None = None, x0_shared: bool | None = None, rows: int = 1):
+          threads: int | None = None, x0_shared: bool | None = None):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
@@ -156,14 +154,11 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
         185 us a sweep at 512 against 206 at 1,024; 1,024 100 x 100 sheets: 1.72 ms at 1,024, 2.32 at 512).
       x0_shared: hold x0 in shared memory beside dx (True) or read it from global memory (False);
         None: True where both fit (``capacity(True)``, 9,685 particles), else False (up to 19,370).
-      rows: a thread's rows of a colour taken at once, 1 or 2 (2: the loads of two rows in flight
-        together, within the 64 registers a thread of a 1,024-thread block may have; the same
-        results).
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
     threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
-    attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
+    attrs = _attrs(colors, alpha_scale, threads, x0_shared)
     ensure_registered()
     args = _sweep_args(packed, x0, dx)
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
@@ -173,7 +168,7 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
 
 def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, w: jax.Array,
                 pi: jax.Array, pj: jax.Array, count: jax.Array, distance: float, mu_s: float, mu_k: float, *,
-                threads: int | None = None, x0_shared: bool | None = None, rows: int = 1):
+                threads: int | None = None, x0_shared: bool | None = None):
     """`sweep`, then cloth self-collision over the frame's pair list in the same kernel, on the
     displacements the sweep left (``xpbd._solve_self_collision_pairs``, the pass of ``pair_kernel``).
 
@@ -186,7 +181,7 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     stale-overlap shift (P, 3)).
     """
     threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
-    attrs = _attrs(colors, alpha_scale, threads, x0_shared, rows)
+    attrs = _attrs(colors, alpha_scale, threads, x0_shared)
     ensure_registered()
     p = x0.shape[0]
     args = _sweep_args(packed, x0, dx)
@@ -216,20 +211,19 @@ def _floats(a: np.ndarray):
     return a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
 
 
-def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True,
-               rows: int = 1) -> np.ndarray:
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
     """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
     the kernel reads it from shared memory (`x0_shared`) or from its (P, 3) rows."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows), _floats(out))
+                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), _floats(out))
     return out
 
 
 def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, w, pi, pj, count, distance: float,
-                     mu_s: float, mu_k: float, x0_shared: bool = True, rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                     mu_s: float, mu_k: float, x0_shared: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
@@ -238,7 +232,7 @@ def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float
     pair_ptrs = (ctypes.c_void_p * len(pairs))(*[a.ctypes.data for a in pairs])
     out, shift = np.zeros((p, 3), np.float32), np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepPairsHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), ctypes.c_int(rows),
+                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
                                  pair_ptrs, ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
                                  ctypes.c_float(mu_k), _floats(out), _floats(shift))
     return out, shift

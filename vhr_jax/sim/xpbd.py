@@ -165,8 +165,6 @@ class SolverConfig:
       cuda_x0: where the ``"cuda"`` sweep reads x0: ``"shared"`` (copied into shared memory beside
         dx), ``"global"`` (where it lies, through the read-only cache; half the shared memory a
         scene, so more scenes to an SM), ``"auto"`` (shared where both fit a block).
-      cuda_rows: a thread's rows of a colour the ``"cuda"`` sweep takes at once, 1 or 2 (the same
-        results; 2 keeps two rows' loads in flight, not yet timed on a GPU).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -200,7 +198,6 @@ class SolverConfig:
     kernel_layout: Literal["components", "vec4"] = "vec4"
     cuda_threads: int | None = None
     cuda_x0: Literal["auto", "shared", "global"] = "auto"
-    cuda_rows: int = 1
 
     def __post_init__(self):
         errors = []
@@ -234,8 +231,6 @@ class SolverConfig:
             errors.append(f"kernel_layout must be one of {sorted(gs_kernel.LAYOUTS)}, got {self.kernel_layout!r}")
         if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
             errors.append(f"cuda_threads must be a multiple of 32 in [32, 1024], got {self.cuda_threads}")
-        if self.cuda_rows not in (1, 2):
-            errors.append(f"cuda_rows must be 1 or 2, got {self.cuda_rows}")
         if self.cuda_x0 not in ("auto", "shared", "global"):
             errors.append(f"cuda_x0 must be 'auto', 'shared' or 'global', got {self.cuda_x0!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
@@ -583,7 +578,7 @@ def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
 
     def kernel(packed, x0, dx, lams):
         return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale, threads=config.cuda_threads,
-                                x0_shared=_CUDA_X0[config.cuda_x0], rows=config.cuda_rows)
+                                x0_shared=_CUDA_X0[config.cuda_x0])
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
 
@@ -604,7 +599,7 @@ def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi,
     def kernel(packed, x0, dx, w, pi, pj, count):
         return cuda_sweep.sweep_pairs(packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
                                       config.self_collision_distance, *friction, threads=config.cuda_threads,
-                                      x0_shared=_CUDA_X0[config.cuda_x0], rows=config.cuda_rows)
+                                      x0_shared=_CUDA_X0[config.cuda_x0])
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, w, pi, pj, count)
 
