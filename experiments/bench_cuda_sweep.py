@@ -17,8 +17,14 @@ runs), the CUDA sweep then the Pallas pair kernel, and the CUDA sweep with its p
 same kernel (``cuda_sweep.sweep_pairs``, what ``"cuda"`` runs), each against the XLA sweep then the
 XLA pair solve.
 
+With ``--search`` the script times the frame's pair search instead, on the same squashed gowns under
+the dressing solver's settings: the XLA search (``neighbors.neighbor_pairs``, what ``"kernel"``
+runs) and the CUDA one (``cuda_sweep.find_pairs``, what ``"cuda"`` runs), each ``--sweeps`` times in
+a row, and whether the two lists are the same, slot for slot, in every scene.
+
   python experiments/bench_cuda_sweep.py --cloths gown,68 --scenes 256 --sweeps 40
   python experiments/bench_cuda_sweep.py --cloths gown --scenes 256 --pairs
+  python experiments/bench_cuda_sweep.py --scenes 64,256 --search
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import numpy as np
 from bench_sim import device_bandwidth_gbs
 
 from vhr_jax.sim import cloth as cloth_lib
-from vhr_jax.sim import cuda_sweep, gs_kernel, pair_kernel, xpbd
+from vhr_jax.sim import cuda_sweep, gs_kernel, neighbors, pair_kernel, xpbd
 
 
 def make_cloth(name: str):
@@ -95,6 +101,43 @@ def host_check(args) -> None:
             print(json.dumps(row), flush=True)
 
 
+def squashed_gowns(model, b: int, rng) -> jax.Array:
+    """B gowns squashed to half their width along x, each with its own 1 mm jitter: (B, P, 3)."""
+    rest = np.asarray(model.rest_positions)
+    rest = rest * np.asarray([0.5, 1.0, 1.0]) + np.asarray([rest[:, 0].mean() / 2, 0.0, 0.0])
+    return jnp.asarray(rest[None] + rng.normal(size=(b,) + rest.shape) * 1e-3, jnp.float32)
+
+
+def search_rows(args) -> None:
+    """The pair search of B squashed gowns: XLA against CUDA, one JSON line each."""
+    model = make_cloth("gown")
+    solver = dressing_solver()
+    settings = dict(xpbd._search_settings(model, solver), capacity=solver.pair_capacity,
+                    per_particle=solver.neighbor_capacity)
+    device = jax.devices()[0].device_kind
+    searches = {"xla": neighbors.neighbor_pairs, "cuda": cuda_sweep.find_pairs}
+    print(f"{'B':>5} {'search':>6} {'us/search':>10} {'x xla':>7} {'same':>5} {'pairs':>7}", file=sys.stderr)
+    for b in (int(s) for s in args.scenes.split(",")):
+        x = squashed_gowns(model, b, np.random.default_rng(b))
+        found, base = {}, None
+        for name, search in searches.items():
+            one = jax.vmap(lambda a, search=search: search(a, model.mask, **settings))
+            found[name] = jax.jit(one)(x)
+            many = jax.jit(lambda a, one=one: jax.lax.fori_loop(
+                0, args.sweeps, lambda i, acc: acc + one(a + 1e-9 * i).count.sum(), jnp.int32(0)))
+            us = 1e6 * timed(many, x, repeats=args.repeats) / args.sweeps
+            base = us if name == "xla" else base
+            same = all(bool(jnp.array_equal(getattr(found[name], f), getattr(found["xla"], f)))
+                       for f in ("i", "j", "count", "overflow", "max_pairs", "max_cell_count", "max_candidates"))
+            count = np.asarray(found[name].count)
+            row = {"cloth": "gown", "particles": model.particle_count, "scenes": b, "search": name,
+                   "us_per_search": round(us, 2), "speedup_vs_xla": round(base / us, 3), "same_as_xla": same,
+                   "pairs_mean": float(count.mean()), "pairs_max": int(count.max()),
+                   "overflow": int(np.asarray(found[name].overflow).sum()), "device": device}
+            print(json.dumps(row), flush=True)
+            print(f"{b:5d} {name:>6} {us:10.1f} {base / us:7.2f} {str(same):>5} {count.mean():7.0f}", file=sys.stderr)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cloths", default="gown,68", help="comma list: gown and/or grid sizes N")
@@ -109,6 +152,8 @@ def main() -> None:
     ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
     ap.add_argument("--pairs", action="store_true",
                     help="each kernel followed by self-collision over a pair list per scene (see the docstring)")
+    ap.add_argument("--search", action="store_true",
+                    help="time the frame's pair search (XLA against CUDA) on squashed gowns instead of the sweep")
     ap.add_argument("--host-check", action="store_true",
                     help="no GPU: run the kernel's projection on the host (one scene a cloth) against the XLA sweep")
     args = ap.parse_args()
@@ -118,6 +163,8 @@ def main() -> None:
         sys.exit("bench_cuda_sweep needs a CUDA GPU (the kernel is CUDA only); the default backend is "
                  f"{jax.default_backend()!r}")
     cuda_sweep.ensure_registered()
+    if args.search:
+        return search_rows(args)
     device = jax.devices()[0].device_kind
     bandwidth = args.bandwidth_gbs or device_bandwidth_gbs(device)
     alpha = (60.0 * args.substeps) ** 2
@@ -131,8 +178,7 @@ def main() -> None:
             p = model.particle_count
             rest = np.asarray(model.rest_positions)
             if args.pairs:  # half as wide along x, each scene its own 1 mm jitter: folds with a few thousand pairs
-                rest = rest * np.asarray([0.5, 1.0, 1.0]) + np.asarray([rest[:, 0].mean() / 2, 0.0, 0.0])
-                x0 = jnp.asarray(rest[None] + rng.normal(size=(b, p, 3)) * 1e-3, jnp.float32)
+                x0 = squashed_gowns(model, b, rng)
             else:
                 x0 = jnp.asarray(rest[None] + rng.normal(size=(b, 1, 3)) * 0.1, jnp.float32)
             dx = jnp.asarray(rng.normal(size=(b, p, 3)) * (5e-4 if args.pairs else 5e-3), jnp.float32)

@@ -193,13 +193,36 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
 
 
+def _host_search(host_lib, searched):
+    """`cuda_sweep.find_pairs` by its host build, called back from the program scene by scene."""
+    from vhr_jax.sim import neighbors
+
+    def search(x, mask, *, rest_positions=None, capacity, **settings):
+        searched.append(x.shape)
+
+        def call(x, mask, rest):
+            found = cuda_sweep.host_find_pairs(host_lib, x, mask, rest_positions=rest, capacity=capacity, **settings)
+            return tuple(np.asarray(getattr(found, f)) for f in FIELDS)
+        i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
+        shapes = (i32(capacity), i32(capacity), i32(), jax.ShapeDtypeStruct((), bool), i32(), i32(), i32())
+        return neighbors.NeighborPairs(*jax.pure_callback(call, shapes, jax.lax.stop_gradient(x), mask,
+                                                          rest_positions, vmap_method="sequential"))
+    return search
+
+
 def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differentiates(monkeypatch, host_lib):
-    """The solver's "cuda" path with a pair list projects the pairs in the sweep's kernel
-    (``_solve_cuda_pairs``): two crumpled scenes under vmap, one frame each, end where the "kernel"
-    path's frames end (the Pallas sweep and pair kernel, each compared with XLA in its own tests),
-    and the gradient of the end positions with respect to the start positions is the "kernel"
-    path's (both take the XLA forms' backward passes). On a CPU the fused kernel is its host build."""
-    if not ON_GPU:
+    """The solver's "cuda" path with a pair list finds the frame's pairs with the CUDA search
+    (``cuda_sweep.find_pairs``) and projects them in the sweep's kernel (``_solve_cuda_pairs``): two
+    crumpled scenes under vmap, one frame each, end where the "kernel" path's frames end (the XLA
+    search, the Pallas sweep and pair kernel, each compared with its reference in its own tests), and
+    the gradient of the end positions with respect to the start positions is the "kernel" path's
+    (both take the XLA forms' backward passes). On a CPU the kernels are their host builds."""
+    searched = []
+    if ON_GPU:
+        real = cuda_sweep.find_pairs
+        monkeypatch.setattr(cuda_sweep, "find_pairs", lambda x, *a, **k: searched.append(x.shape) or real(x, *a, **k))
+    else:
+        monkeypatch.setattr(cuda_sweep, "find_pairs", _host_search(host_lib, searched))
         def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
             def call(packed, x0, dx, w, pi, pj, count):
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
@@ -217,6 +240,7 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
 
     shifts = jnp.array([[0.0, 0.0, 0.0], [0.01, -0.02, 0.005]])
     ends = {u: np.asarray(jax.jit(jax.vmap(lambda d, u=u: end(x + d, u)))(shifts)) for u in configs}
+    assert searched == [x.shape]  # the cuda frame's search, traced once (under vmap)
     assert np.abs(ends["kernel"] - (np.asarray(x) + np.asarray(shifts)[:, None])).max() > 1e-3  # the crumple moves
     np.testing.assert_allclose(ends["cuda"], ends["kernel"], rtol=0, atol=4e-6)
     grads = {u: np.asarray(jax.jit(jax.grad(lambda x0, u=u: jnp.sum(end(x0, u)[:, 2])))(x)) for u in configs}
@@ -261,3 +285,98 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     assert f"tensor<3x{m}xi32>, tensor<3x{m}xi32>, tensor<3x1xi32>" in operands
     results = call.split("-> (")[1]
     assert f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>" in results
+
+    # The pair search: x and mask the scenes', rest and the three scalars shared; pi, pj and stats out.
+    search = jax.vmap(lambda a, k: cuda_sweep.find_pairs(a, k, radius=0.03, capacity=96, per_particle=12,
+                                                         cell_capacity=8, table_size=200, candidate_capacity=50,
+                                                         rest_positions=model.rest_positions, exclusion_radius=0.025))
+    text = jax.jit(search).trace(batch(x), batch(model.mask)).lower(lowering_platforms=("cuda",)).as_text()
+    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_pair_search(" in line]
+    assert len(call) == 1
+    call = call[0]
+    for name, value in (("per_particle", 12), ("cell_capacity", 8), ("table_size", 200), ("candidate_limit", 50),
+                        ("has_rest", 1), ("threads", 1024)):
+        assert f"{name} = {value} : i64" in call, name
+    assert call.split("-> (")[0].rstrip().endswith(f"(tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<1x{p}x3xf32>, tensor<1x3xf32>)")
+    assert call.split("-> (")[1].startswith("tensor<3x96xi32>, tensor<3x96xi32>, tensor<3x4xi32>)")
+
+
+def _search_cases():
+    """Clouds and settings for the pair search: (name, x (3, P, 3), mask (3, P), rest (P, 3) or None,
+    settings). The gown squashed to half its width with a millimetre of jitter a scene, under the
+    dressing solver's search (thousands of pairs, buckets of up to ~20), with and without the rest
+    exclusion (then the mesh's own neighbours fill the list past its 16,384 slots); with holes in the
+    mask and one scene all masked; and with every budget short (a table of 257 buckets, so cells
+    collide, four slots a bucket, 20 candidates, 4 pairs a particle, 5 slots), where the lists are cut
+    and each statistic says by how much; and with the candidates alone cut, at 24 a particle."""
+    from vhr_jax.tasks import dressing
+
+    config = dressing.default()
+    model = _gown()
+    solver = config.solver_config
+    settings = dict(xpbd._search_settings(model, solver), capacity=solver.pair_capacity,
+                    per_particle=solver.neighbor_capacity)
+    rest = np.asarray(model.rest_positions, np.float32)
+    rng = np.random.default_rng(5)
+    squashed = rest * np.asarray([0.5, 1.0, 1.0], np.float32) + np.asarray([rest[:, 0].mean() / 2, 0.0, 0.0], np.float32)
+    x = (squashed[None] + rng.normal(scale=1e-3, size=(3,) + rest.shape)).astype(np.float32)
+    full = np.ones((3, rest.shape[0]), bool)
+    holes = rng.uniform(size=full.shape) > 0.2
+    holes[2] = False
+    short = dict(settings, table_size=257, cell_capacity=4, candidate_capacity=20, per_particle=4, capacity=5)
+    no_rest = {k: v for k, v in settings.items() if k != "rest_positions"}
+    return [("dressing settings", x, full, settings), ("no rest exclusion", x, full, no_rest),
+            ("holes in the mask, one scene all masked", x, holes, settings), ("every budget short", x, full, short),
+            ("candidates cut at 24", x, full, dict(settings, candidate_capacity=24))]
+
+
+FIELDS = ("i", "j", "count", "overflow", "max_pairs", "max_cell_count", "max_candidates")
+
+
+@pytest.mark.parametrize("case", range(5))
+def test_the_cuda_pair_search_is_the_xla_search_slot_for_slot(case, host_lib):
+    """``find_pairs`` (one block a scene: the grid, the counting sort and the half-shell search in
+    shared memory) lists the pairs of ``neighbors.neighbor_pairs`` in the same slots, with the same
+    count, statistics and overflow, for each scene of a batch (under vmap on a GPU)."""
+    from vhr_jax.sim import neighbors
+
+    name, x, mask, settings = _search_cases()[case]
+    settings = dict(settings)
+    rest = settings.pop("rest_positions", None)
+    want = jax.jit(jax.vmap(lambda a, m: neighbors.neighbor_pairs(a, m, rest_positions=rest, **settings)))(x, mask)
+    if ON_GPU:
+        got = jax.jit(jax.vmap(lambda a, m: cuda_sweep.find_pairs(a, m, rest_positions=rest, **settings)))(x, mask)
+        got = {f: np.asarray(getattr(got, f)) for f in FIELDS}
+    else:
+        scenes = [cuda_sweep.host_find_pairs(host_lib, x[b], mask[b], rest_positions=rest, **settings) for b in range(3)]
+        got = {f: np.stack([np.asarray(getattr(s, f)) for s in scenes]) for f in FIELDS}
+    for f in FIELDS:
+        np.testing.assert_array_equal(got[f], np.asarray(getattr(want, f)), err_msg=f"{name}: {f}")
+    count = np.asarray(want.count)
+    if name == "every budget short":
+        assert np.all(np.asarray(want.overflow)) and np.all(count > settings["capacity"])
+        assert np.all(np.asarray(want.max_cell_count) > 4) and np.all(np.asarray(want.max_candidates) > 20)
+    elif name.startswith("holes"):
+        assert count[2] == 0 and np.all(count[:2] > 1000) and not np.any(np.asarray(want.overflow))
+    elif name.startswith("candidates cut"):
+        assert np.all(np.asarray(want.max_candidates) > 40) and np.all(np.asarray(want.overflow)) and np.all(count > 1000)
+    elif name == "no rest exclusion":
+        assert np.all(count > settings["capacity"]) and np.all(np.asarray(want.overflow))
+    else:
+        assert np.all(count > 1000) and not np.any(np.asarray(want.overflow))
+
+
+def test_the_cuda_pair_search_says_when_a_scene_does_not_fit():
+    """The search holds a scene's table (16 bytes a particle), counts and bucket ends in a block's
+    shared memory: the gown fits (162 KB); a larger scene is refused with the bytes it needs, and
+    the solver then takes the XLA search."""
+    assert cuda_sweep.search_bytes(4638, 16384) == 4 * (5 * 4638 + 16384 + 1025 + 7)
+    assert cuda_sweep.search_fits(4638, 16384) and not cuda_sweep.search_fits(40_000, 65536)
+    big = jnp.zeros((40_000, 3))
+    with pytest.raises(ValueError, match="40000 particles and 65536 buckets need 1066272 bytes"):
+        cuda_sweep.find_pairs(big, jnp.ones(40_000, bool), radius=0.02, capacity=8, per_particle=8, cell_capacity=8,
+                              table_size=65536)
+    config = xpbd.SolverConfig(color_update="cuda", self_collision=True, pair_capacity=1024, hash_table_size=65536)
+    model = dataclasses.replace(_gown(), mask=jnp.ones(40_000, bool))  # only its mask and rest are read
+    found = jax.eval_shape(lambda a: xpbd.self_collision_pairs(dataclasses.replace(model, rest_positions=None), config, a), big)
+    assert found.i.shape == (1024,)  # traced through the XLA search, no FFI call

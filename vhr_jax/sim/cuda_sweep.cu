@@ -36,7 +36,9 @@
 // host, rows one after another (VhrXpbdSweepHost), which the tests compare with the XLA sweep.
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <string>
+#include <vector>
 
 #ifdef __CUDACC__
 #include <cuda_runtime.h>
@@ -351,6 +353,353 @@ __host__ __device__ __forceinline__ void pair_passes(const PairList& L, int64_t 
 #endif
 }
 
+// ---- The frame's self-collision pair search (cuda_sweep.find_pairs) ----
+//
+// neighbors.neighbor_pairs for one scene in one block, every structure in shared memory: the
+// cloud's corner (a block min), each valid particle's cell and hash bucket (the Teschner hash of
+// neighbors._cell_hash), a counting sort of the particles by bucket (occupancies by atomics, a
+// block scan, a scatter, then each bucket's particles put in index order, so the table is
+// neighbors._grid's stable sort), then two passes of the half-shell search: one counts each
+// particle's pairs, a block scan places them, the second writes them. The same list as the XLA
+// search, slot for slot: the pairs grouped by the end that found them in index order, each
+// particle's in candidate order (its 14 buckets in neighbors._HALF_OFFSETS order, a bucket hashed
+// to twice read once, at most cell_capacity particles a bucket, at most candidate_capacity in
+// all), pi = min and pj = max of the two ends, the sentinel P past them; the same statistics
+// (pairs found, most a particle found, fullest bucket, most candidates a particle read). The
+// float tests are the XLA form's operations, unfused: cell = floor((x - corner) * inv_cell),
+// |d|^2 = (dx dx + dy dy) + dz dz against radius^2 and, at rest, exclusion_radius^2.
+
+struct Search {
+  int particles;      // P
+  int capacity;       // M, pair slots
+  int per_particle;   // pairs one particle may keep
+  int cell_capacity;  // C, particles read a bucket
+  int table_size;     // T, buckets
+  int limit;          // candidates read a particle (candidate_capacity, or no limit)
+  float inv_cell, r2, excl2;
+  bool has_rest;
+};
+
+// Where a block's search keeps its scene: float4 table[P] (position, index bits) in bucket order,
+// int end[T] (after the sort: one past each bucket's last slot), int count[P] (pairs a particle
+// keeps, then where its first goes), int scan[threads + 1], float corner[3], int stats[4].
+struct SearchScratch {
+  float* table;  // (P, 4)
+  int* end;
+  int* count;
+  int* scan;
+  float* corner;
+  int* stats;  // pairs found, most a particle found, fullest bucket, most candidates read
+};
+
+constexpr uint32_t kPrimes[3] = {73856093u, 19349663u, 83492791u};  // neighbors._PRIMES
+
+__host__ __device__ __forceinline__ float mul_rn(float a, float b) {
+#ifdef __CUDA_ARCH__
+  return __fmul_rn(a, b);
+#else
+  return a * b;
+#endif
+}
+__host__ __device__ __forceinline__ float add_rn(float a, float b) {
+#ifdef __CUDA_ARCH__
+  return __fadd_rn(a, b);
+#else
+  return a + b;
+#endif
+}
+__host__ __device__ __forceinline__ float sub_rn(float a, float b) {
+#ifdef __CUDA_ARCH__
+  return __fsub_rn(a, b);
+#else
+  return a - b;
+#endif
+}
+
+__host__ __device__ __forceinline__ float norm_sq(V3 d) {
+  return add_rn(add_rn(mul_rn(d.x, d.x), mul_rn(d.y, d.y)), mul_rn(d.z, d.z));
+}
+
+struct Cell {
+  int c[3];
+};
+
+__host__ __device__ __forceinline__ Cell cell_of(V3 x, const float* corner, float inv_cell) {
+  return {{static_cast<int>(floorf(mul_rn(sub_rn(x.x, corner[0]), inv_cell))),
+           static_cast<int>(floorf(mul_rn(sub_rn(x.y, corner[1]), inv_cell))),
+           static_cast<int>(floorf(mul_rn(sub_rn(x.z, corner[2]), inv_cell)))}};
+}
+
+__host__ __device__ __forceinline__ int bucket_of(int cx, int cy, int cz, int table_size) {
+  const uint32_t h = (static_cast<uint32_t>(cx) * kPrimes[0]) ^ (static_cast<uint32_t>(cy) * kPrimes[1]) ^
+                     (static_cast<uint32_t>(cz) * kPrimes[2]);
+  return static_cast<int>(h % static_cast<uint32_t>(table_size));
+}
+
+__host__ __device__ __forceinline__ int add_int(int* at, int v) {
+#ifdef __CUDA_ARCH__
+  return atomicAdd(at, v);
+#else
+  const int old = *at;
+  *at += v;
+  return old;
+#endif
+}
+
+__host__ __device__ __forceinline__ void max_int(int* at, int v) {
+#ifdef __CUDA_ARCH__
+  atomicMax(at, v);
+#else
+  if (v > *at) *at = v;
+#endif
+}
+
+__host__ __device__ __forceinline__ void block_sync() {
+#ifdef __CUDA_ARCH__
+  __syncthreads();
+#endif
+}
+
+// Replaces a[0, n) by its exclusive running sum and returns the sum: each of the block's `step`
+// threads sums a chunk, warp 0 scans the chunk sums (scan[step] the total), each thread rescans its
+// chunk. On the host (one thread) a plain running sum. Ends with a barrier.
+__host__ __device__ __forceinline__ int block_exclusive_scan(int* a, int n, int* scan, int tid, int step) {
+  const int chunk = (n + step - 1) / step;
+  const int lo = tid * chunk < n ? tid * chunk : n;
+  const int hi = lo + chunk < n ? lo + chunk : n;
+  int sum = 0;
+  for (int k = lo; k < hi; ++k) sum += a[k];
+  scan[tid] = sum;
+  block_sync();
+#ifdef __CUDA_ARCH__
+  if (tid < 32) {
+    const int per = (step + 31) / 32;
+    const int first = tid * per < step ? tid * per : step;
+    const int last = first + per < step ? first + per : step;
+    int mine = 0;
+    for (int k = first; k < last; ++k) mine += scan[k];
+    int inclusive = mine;
+    for (int d = 1; d < 32; d <<= 1) {
+      const int v = __shfl_up_sync(0xffffffffu, inclusive, d);
+      if (tid >= d) inclusive += v;
+    }
+    int run = inclusive - mine;
+    for (int k = first; k < last; ++k) {
+      const int v = scan[k];
+      scan[k] = run;
+      run += v;
+    }
+    if (tid == 31) scan[step] = inclusive;
+  }
+#else
+  scan[1] = scan[0];
+  scan[0] = 0;
+#endif
+  block_sync();
+  int run = scan[tid];
+  for (int k = lo; k < hi; ++k) {
+    const int v = a[k];
+    a[k] = run;
+    run += v;
+  }
+  const int total = scan[step];
+  block_sync();
+  return total;
+}
+
+__host__ __device__ __forceinline__ float nan_min(float m, float v) { return (v < m || v != v) ? v : m; }
+
+// The cloud's corner (the smallest valid coordinates; 0 where none is finite), as neighbors._grid.
+__host__ __device__ __forceinline__ void block_corner(const float* x, const int32_t* mask, int P, float* corner,
+                                                      float* scan, int tid, int step) {
+  const float inf = INFINITY;
+  float m[3] = {inf, inf, inf};
+  for (int q = tid; q < P; q += step) {
+    if (!mask[q]) continue;
+    for (int c = 0; c < 3; ++c) m[c] = nan_min(m[c], x[3 * q + c]);
+  }
+#ifdef __CUDA_ARCH__
+  for (int c = 0; c < 3; ++c) {
+    for (int d = 16; d > 0; d >>= 1) m[c] = nan_min(m[c], __shfl_xor_sync(0xffffffffu, m[c], d));
+  }
+  if ((tid & 31) == 0) {
+    for (int c = 0; c < 3; ++c) scan[3 * (tid >> 5) + c] = m[c];
+  }
+  __syncthreads();
+  if (tid == 0) {
+    for (int w = 1; w < (step + 31) / 32; ++w) {
+      for (int c = 0; c < 3; ++c) m[c] = nan_min(m[c], scan[3 * w + c]);
+    }
+  }
+#endif
+  if (tid == 0) {
+    for (int c = 0; c < 3; ++c) corner[c] = (m[c] - m[c] == 0.0f) ? m[c] : 0.0f;  // finite
+  }
+  block_sync();
+}
+
+__host__ __device__ __forceinline__ int int_bits(float f) {
+#ifdef __CUDA_ARCH__
+  return __float_as_int(f);
+#else
+  int i;
+  std::memcpy(&i, &f, sizeof i);
+  return i;
+#endif
+}
+
+__host__ __device__ __forceinline__ float float_bits(int i) {
+#ifdef __CUDA_ARCH__
+  return __int_as_float(i);
+#else
+  float f;
+  std::memcpy(&f, &i, sizeof f);
+  return f;
+#endif
+}
+
+// The pairs particle i (at xi) finds over its half shell: their number, and (kWrite) the first
+// `keep` of them written from slot `first` (slots past the list's capacity dropped). *read: the
+// candidates its buckets hold (at most C a bucket, not capped by the limit), as neighbors' count.
+template <bool kWrite>
+__host__ __device__ __forceinline__ int search_one(const Search& s, const SearchScratch& g, const float* rest, int i,
+                                                   V3 xi, int first, int keep, int32_t* pi, int32_t* pj, int* read) {
+  const Cell ci = cell_of(xi, g.corner, s.inv_cell);
+  V3 ri = {0.0f, 0.0f, 0.0f};
+  if (s.has_rest) ri = {rest[3 * i], rest[3 * i + 1], rest[3 * i + 2]};
+  int buckets[14];
+  int n = 0, held_sum = 0, hits = 0;
+  // The cell itself, then the 13 offsets of {-1, 0, 1}^3 after (0, 0, 0) in lexicographic order.
+  for (int k = -1; k < 27; ++k) {
+    int o[3] = {0, 0, 0};
+    if (k >= 0) {
+      o[0] = k / 9 - 1;
+      o[1] = (k / 3) % 3 - 1;
+      o[2] = k % 3 - 1;
+      if (9 * o[0] + 3 * o[1] + o[2] <= 0) continue;
+    }
+    const int b = bucket_of(ci.c[0] + o[0], ci.c[1] + o[1], ci.c[2] + o[2], s.table_size);
+    bool seen = false;
+    for (int u = 0; u < n; ++u) seen = seen || buckets[u] == b;
+    buckets[n++] = b;
+    if (seen) continue;
+    const int lo = b > 0 ? g.end[b - 1] : 0;
+    const int occupancy = g.end[b] - lo;
+    const int held = occupancy < s.cell_capacity ? occupancy : s.cell_capacity;
+    for (int slot = 0; slot < held && held_sum + slot < s.limit; ++slot) {
+      const float* row = g.table + 4 * (lo + slot);
+      const V3 xj = {row[0], row[1], row[2]};
+      const int j = int_bits(row[3]);
+      const Cell cj = cell_of(xj, g.corner, s.inv_cell);
+      const int r0 = cj.c[0] - ci.c[0], r1 = cj.c[1] - ci.c[1], r2 = cj.c[2] - ci.c[2];
+      if (r0 < -1 || r0 > 1 || r1 < -1 || r1 > 1 || r2 < -1 || r2 > 1) continue;  // a hash collision's cell
+      const int order = 9 * r0 + 3 * r1 + r2;
+      if (!(order > 0 || (order == 0 && j > i))) continue;  // the pair's other end finds it
+      if (!(norm_sq(xj - xi) < s.r2)) continue;
+      if (s.has_rest) {
+        const V3 rj = {rest[3 * j], rest[3 * j + 1], rest[3 * j + 2]};
+        if (norm_sq(rj - ri) < s.excl2) continue;  // mesh neighbours at rest
+      }
+      if (kWrite && hits < keep && first + hits < s.capacity) {
+        pi[first + hits] = i < j ? i : j;
+        pj[first + hits] = i < j ? j : i;
+      }
+      ++hits;
+    }
+    held_sum += held;
+  }
+  *read = held_sum;
+  return hits;
+}
+
+// One scene's search by a block of `step` threads (on the host one thread): x (P, 3), mask (P,),
+// rest (P, 3) or null; writes pi, pj (M,) and stats (4,).
+__host__ __device__ __forceinline__ void search_scene(const Search& s, const SearchScratch& g, const float* x,
+                                                      const int32_t* mask, const float* rest, int32_t* pi, int32_t* pj,
+                                                      int32_t* stats, int tid, int step) {
+  const int P = s.particles, T = s.table_size;
+  for (int b = tid; b < T; b += step) g.end[b] = 0;
+  for (int k = tid; k < 4; k += step) g.stats[k] = 0;
+  block_corner(x, mask, P, g.corner, reinterpret_cast<float*>(g.scan), tid, step);  // ends with a barrier
+  // Counting sort by bucket: occupancies, their running sum (each bucket's first slot), the scatter
+  // (end[b] then one past bucket b's last slot), each bucket's particles in index order.
+  for (int q = tid; q < P; q += step) {
+    if (!mask[q]) continue;
+    const Cell c = cell_of({x[3 * q], x[3 * q + 1], x[3 * q + 2]}, g.corner, s.inv_cell);
+    add_int(g.end + bucket_of(c.c[0], c.c[1], c.c[2], T), 1);
+  }
+  block_sync();
+  for (int b = tid; b < T; b += step) max_int(g.stats + 2, g.end[b]);
+  block_exclusive_scan(g.end, T, g.scan, tid, step);
+  for (int q = tid; q < P; q += step) {
+    if (!mask[q]) continue;
+    const V3 xq = {x[3 * q], x[3 * q + 1], x[3 * q + 2]};
+    const Cell c = cell_of(xq, g.corner, s.inv_cell);
+    float* row = g.table + 4 * add_int(g.end + bucket_of(c.c[0], c.c[1], c.c[2], T), 1);
+    row[0] = xq.x;
+    row[1] = xq.y;
+    row[2] = xq.z;
+    row[3] = float_bits(q);
+  }
+  block_sync();
+  for (int b = tid; b < T; b += step) {  // insertion sort by index: a bucket holds a few particles
+    const int lo = b > 0 ? g.end[b - 1] : 0, hi = g.end[b];
+    for (int u = lo + 1; u < hi; ++u) {
+      float v[4] = {g.table[4 * u], g.table[4 * u + 1], g.table[4 * u + 2], g.table[4 * u + 3]};
+      const int key = int_bits(v[3]);
+      int at = u;
+      for (; at > lo && int_bits(g.table[4 * (at - 1) + 3]) > key; --at) {
+        for (int c = 0; c < 4; ++c) g.table[4 * at + c] = g.table[4 * (at - 1) + c];
+      }
+      for (int c = 0; c < 4; ++c) g.table[4 * at + c] = v[c];
+    }
+  }
+  block_sync();
+  // Pass 1: each particle's pairs counted; the kept ones (at most per_particle) placed by a scan.
+  for (int q = tid; q < P; q += step) {
+    int hits = 0, read = 0;
+    if (mask[q]) {
+      hits = search_one<false>(s, g, rest, q, {x[3 * q], x[3 * q + 1], x[3 * q + 2]}, 0, 0, pi, pj, &read);
+      add_int(g.stats, hits);
+      max_int(g.stats + 1, hits);
+      max_int(g.stats + 3, read);
+    }
+    g.count[q] = hits < s.per_particle ? hits : s.per_particle;
+  }
+  block_sync();
+  const int kept = block_exclusive_scan(g.count, P, g.scan, tid, step);
+  // Pass 2: the kept pairs written where the scan put them, then the sentinel past them.
+  for (int q = tid; q < P; q += step) {
+    const int keep = (q + 1 < P ? g.count[q + 1] : kept) - g.count[q];
+    int read = 0;
+    if (keep > 0) {
+      search_one<true>(s, g, rest, q, {x[3 * q], x[3 * q + 1], x[3 * q + 2]}, g.count[q], keep, pi, pj, &read);
+    }
+  }
+  for (int m = (kept < s.capacity ? kept : s.capacity) + tid; m < s.capacity; m += step) pi[m] = pj[m] = P;
+  block_sync();
+  for (int k = tid; k < 4; k += step) stats[k] = g.stats[k];
+}
+
+// The scratch of a scene's search carved from `base` (16-byte aligned): its size in bytes is
+// search_bytes(P, T, threads).
+__host__ __device__ __forceinline__ int search_scan_slots(int threads) { return threads + 1 > 96 ? threads + 1 : 96; }
+
+__host__ __device__ __forceinline__ size_t search_bytes(int P, int T, int threads) {
+  return sizeof(float) * (5 * static_cast<size_t>(P) + T + search_scan_slots(threads) + 7);
+}
+
+__host__ __device__ __forceinline__ SearchScratch search_scratch(float* base, int P, int T, int threads) {
+  SearchScratch g;
+  g.table = base;
+  g.end = reinterpret_cast<int*>(base + 4 * P);
+  g.count = g.end + T;
+  g.scan = g.count + P;
+  g.corner = reinterpret_cast<float*>(g.scan + search_scan_slots(threads));
+  g.stats = reinterpret_cast<int*>(g.corner + 3);
+  return g;
+}
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -570,6 +919,74 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
   return launch(stream, p, scenes, threads, x0_shared, true, limit);
 }
 
+
+// The pair search: a block a scene, its scratch in dynamic shared memory.
+__global__ void __launch_bounds__(1024) search_kernel(Search s, const float* scalars, int64_t s_scalars, const float* x,
+                                                      const int32_t* mask, int64_t s_mask, const float* rest,
+                                                      int64_t s_rest, int32_t* pi, int32_t* pj, int32_t* stats) {
+  extern __shared__ float4 search_smem[];
+  const int64_t scene = blockIdx.x;
+  const float* sc = scalars + scene * s_scalars;
+  s.inv_cell = sc[0];
+  s.r2 = sc[1];
+  s.excl2 = sc[2];
+  const SearchScratch g = search_scratch(reinterpret_cast<float*>(search_smem), s.particles, s.table_size, blockDim.x);
+  search_scene(s, g, x + scene * 3 * s.particles, mask + scene * s_mask, s.has_rest ? rest + scene * s_rest : nullptr,
+               pi + scene * s.capacity, pj + scene * s.capacity, stats + scene * 4, threadIdx.x, blockDim.x);
+}
+
+// x (P, 3), mask (P,) int32, rest (P, 3) (read where has_rest), scalars (3,): 1 / cell edge,
+// radius^2, exclusion radius^2 (computed by XLA as neighbors computes them); results pi, pj (M,)
+// and stats (4,) int32. Each input may carry the scenes' leading dimensions or size-1 ones.
+ffi::Error search_impl(cudaStream_t stream, F32 x, I32 mask, F32 rest, F32 scalars, ffi::ResultBuffer<ffi::S32> pi,
+                       ffi::ResultBuffer<ffi::S32> pj, ffi::ResultBuffer<ffi::S32> stats, int64_t per_particle,
+                       int64_t cell_capacity, int64_t table_size, int64_t candidate_limit, int64_t has_rest,
+                       int64_t threads) {
+  auto d = x.dimensions();
+  if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
+  const int64_t P = d[d.size() - 2];
+  const int64_t scenes = P ? x.element_count() / (3 * P) : 0;
+  auto d_pi = pi->dimensions();
+  if (d_pi.size() < 1) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "pi must be (..., M)");
+  if (threads < 128 || threads > 1024 || threads % 32) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "threads must be a multiple of 32 in [128, 1024], got " + std::to_string(threads));
+  }
+  if (per_particle < 1 || cell_capacity < 1 || table_size < 1 || candidate_limit < 1) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "per_particle, cell_capacity, table_size and the limit must be >= 1");
+  }
+  if (scenes == 0) return ffi::Error::Success();
+  Search s{static_cast<int>(P), static_cast<int>(d_pi.back()), static_cast<int>(per_particle),
+           static_cast<int>(cell_capacity), static_cast<int>(table_size), static_cast<int>(candidate_limit),
+           0.0f, 0.0f, 0.0f, has_rest != 0};
+  int64_t s_mask = 0, s_rest = 0, s_scalars = 0;
+  ffi::Error e = stride_of(mask.element_count(), P, scenes, "mask", &s_mask);
+  if (e.failure()) return e;
+  if (s.has_rest && (e = stride_of(rest.element_count(), 3 * P, scenes, "rest", &s_rest)).failure()) return e;
+  if ((e = stride_of(scalars.element_count(), 3, scenes, "scalars", &s_scalars)).failure()) return e;
+  if (pi->element_count() != static_cast<size_t>(scenes * s.capacity) ||
+      pj->element_count() != static_cast<size_t>(scenes * s.capacity) || stats->element_count() != static_cast<size_t>(scenes * 4)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "pi, pj must be (scenes, M) and stats (scenes, 4)");
+  }
+  int device = 0, limit = 0;
+  cudaGetDevice(&device);
+  cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+  const size_t bytes = search_bytes(s.particles, s.table_size, static_cast<int>(threads));
+  if (bytes > static_cast<size_t>(limit)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "the pair search of " + std::to_string(P) + " particles and " + std::to_string(table_size) +
+                          " buckets needs " + std::to_string(bytes) + " bytes of shared memory, a block may have " +
+                          std::to_string(limit));
+  }
+  cudaFuncSetAttribute(search_kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
+  search_kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(
+      s, scalars.typed_data(), s_scalars, x.typed_data(), mask.typed_data(), s_mask, rest.typed_data(), s_rest,
+      pi->typed_data(), pj->typed_data(), stats->typed_data());
+  const cudaError_t err = cudaGetLastError();
+  if (err != cudaSuccess) return ffi::Error(ffi::ErrorCode::kInternal, std::string("pair search launch: ") + cudaGetErrorString(err));
+  return ffi::Error::Success();
+}
+
 #endif  // __CUDACC__
 
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
@@ -646,6 +1063,18 @@ extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, i
   return 0;
 }
 
+// The pair search of one scene on the host (one thread): x (P, 3), mask (P,), rest (P, 3) or null,
+// scalars (3,) as the handler's; writes pi, pj (capacity,) and stats (4,).
+extern "C" int VhrPairSearchHost(const float* x, const int32_t* mask, const float* rest, const float* scalars,
+                                 int particles, int capacity, int per_particle, int cell_capacity, int table_size,
+                                 int candidate_limit, int32_t* pi, int32_t* pj, int32_t* stats) {
+  const Search s{particles, capacity, per_particle, cell_capacity, table_size, candidate_limit,
+                 scalars[0], scalars[1], scalars[2], rest != nullptr};
+  std::vector<float> scratch(search_bytes(particles, table_size, 1) / sizeof(float));
+  search_scene(s, search_scratch(scratch.data(), particles, table_size, 1), x, mask, rest, pi, pj, stats, 0, 1);
+  return 0;
+}
+
 #ifdef __CUDACC__
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                               ffi::Ffi::Bind()
@@ -688,4 +1117,21 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Attr<float>("distance")
                                   .Attr<float>("mu_s")
                                   .Attr<float>("mu_k"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrPairSearch, search_impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::PlatformStream<cudaStream_t>>()
+                                  .Arg<F32>()   // x
+                                  .Arg<I32>()   // mask
+                                  .Arg<F32>()   // rest
+                                  .Arg<F32>()   // scalars
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // pi
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // pj
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // stats
+                                  .Attr<int64_t>("per_particle")
+                                  .Attr<int64_t>("cell_capacity")
+                                  .Attr<int64_t>("table_size")
+                                  .Attr<int64_t>("candidate_limit")
+                                  .Attr<int64_t>("has_rest")
+                                  .Attr<int64_t>("threads"));
 #endif  // __CUDACC__

@@ -8,13 +8,15 @@ gather from a scratch buffer), a block of threads here holds its scene's x0 and 
 memory through the whole sweep. ``sweep_pairs`` runs self-collision over the frame's pair list
 after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair list), where
 ``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
+``find_pairs`` is the frame's self-collision pair search (``neighbors.neighbor_pairs``, the same
+list slot for slot) with a scene's grid, sort and half-shell search in one block's shared memory.
 
 The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
 one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
 named by a hash of the source, the architecture and the JAX headers, so it is built once per
 machine. Compiled as plain C++ (``build_host``, any C++ compiler) the same source is the
-projection on the host, rows one after another: ``host_sweep``, which the tests compare with
-the XLA sweep where no GPU is.
+projection on the host, rows one after another: ``host_sweep`` (and ``host_find_pairs``), which
+the tests compare with the XLA forms where no GPU is.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vhr_jax.sim import gs_kernel
+from vhr_jax.sim import gs_kernel, neighbors
 
 SOURCE = pathlib.Path(__file__).resolve().with_suffix(".cu")
 #: Shared memory a block may opt into on an H100 / H200 (227 KB).
@@ -42,6 +44,10 @@ BYTES_PER_PARTICLE = 12
 TARGET = "vhr_xpbd_sweep"
 #: The sweep followed by self-collision over the frame's pair list, in the same kernel.
 PAIRS_TARGET = "vhr_xpbd_sweep_pairs"
+#: The frame's self-collision pair search.
+SEARCH_TARGET = "vhr_pair_search"
+#: Threads of a scene's block in the pair search.
+SEARCH_THREADS = 1024
 _registered: set[str] = set()
 
 
@@ -107,6 +113,7 @@ def ensure_registered() -> None:
     handle = ctypes.cdll.LoadLibrary(str(build()))
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweep), platform="CUDA")
     jax.ffi.register_ffi_target(PAIRS_TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweepPairs), platform="CUDA")
+    jax.ffi.register_ffi_target(SEARCH_TARGET, jax.ffi.pycapsule(handle.VhrPairSearch), platform="CUDA")
     _registered.add(TARGET)
 
 
@@ -236,3 +243,92 @@ def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float
                                  pair_ptrs, ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
                                  ctypes.c_float(mu_k), _floats(out), _floats(shift))
     return out, shift
+
+
+def search_bytes(p: int, table_size: int, threads: int = SEARCH_THREADS) -> int:
+    """Shared memory of a scene's pair search: a 16-byte table row and a count a particle, a bucket
+    end a bucket, the block's scan slots and a few scalars (``search_scratch`` in the source)."""
+    return 4 * (5 * p + table_size + max(threads + 1, 96) + 7)
+
+
+def search_fits(p: int, table_size: int) -> bool:
+    """Whether `find_pairs` holds a scene of `p` particles and `table_size` buckets in a block's shared
+    memory (the gown: 4,638 particles, 16,384 buckets, 162 KB)."""
+    return search_bytes(p, table_size) <= SHARED_MEMORY_BYTES
+
+
+def _search_inputs(x, mask, radius, exclusion_radius, rest_positions):
+    """(x, mask, rest, scalars) as the search kernel reads them; the scalars 1 / cell edge, radius^2 and
+    exclusion radius^2 computed by the operations ``neighbors`` uses, so the float tests are its own."""
+    radius = jnp.asarray(radius, jnp.float32)
+    exclusion = jnp.asarray(exclusion_radius, jnp.float32)
+    scalars = jnp.stack([1.0 / (radius * (1.0 + neighbors.CELL_PAD)), radius * radius, exclusion * exclusion])
+    x = jnp.where(mask[:, None], jax.lax.stop_gradient(x), 0.0).astype(jnp.float32)
+    rest = (jnp.zeros((1, 3), jnp.float32) if rest_positions is None
+            else jax.lax.stop_gradient(rest_positions).astype(jnp.float32))
+    return x, mask.astype(jnp.int32), rest, scalars
+
+
+def _search_attrs(per_particle, cell_capacity, table_size, candidate_capacity) -> tuple[dict, bool]:
+    packed = candidate_capacity is not None and candidate_capacity < 14 * cell_capacity
+    limit = candidate_capacity if packed else 2**31 - 1
+    return dict(per_particle=per_particle, cell_capacity=cell_capacity, table_size=table_size,
+                candidate_limit=limit), packed
+
+
+def _pairs_of(pi, pj, stats, *, capacity, per_particle, cell_capacity, candidate_capacity, packed):
+    """The NeighborPairs of the kernel's results, the overflow as ``neighbors.neighbor_pairs`` sets it."""
+    total, max_pairs, max_cell_count, max_candidates = (stats[..., k] for k in range(4))
+    overflow = (total > capacity) | (max_pairs > per_particle) | (max_cell_count > cell_capacity)
+    if packed:
+        overflow = overflow | (max_candidates > candidate_capacity)
+    return neighbors.NeighborPairs(i=pi, j=pj, count=total, overflow=overflow, max_pairs=max_pairs,
+                                   max_cell_count=max_cell_count, max_candidates=max_candidates)
+
+
+def find_pairs(x: jax.Array, mask: jax.Array, *, radius: float, capacity: int, per_particle: int, cell_capacity: int,
+               table_size: int, rest_positions: jax.Array | None = None, exclusion_radius: float = 0.0,
+               candidate_capacity: int | None = None) -> neighbors.NeighborPairs:
+    """``neighbors.neighbor_pairs`` as one CUDA block a scene: the same pairs in the same slots, the
+    same statistics and overflow (arguments and result as there). Under ``jax.vmap`` the scenes are
+    the kernel's blocks. The scene's table, bucket ends and counts must fit a block's shared memory
+    (``search_fits``); ``xpbd`` uses the XLA search where they do not."""
+    neighbors._check_args(x, mask, per_particle, rest_positions)
+    if capacity < 1 or cell_capacity < 1 or table_size < 1:
+        raise ValueError(f"capacity, cell_capacity and table_size must be >= 1, got {capacity}, {cell_capacity}, "
+                         f"{table_size}")
+    if candidate_capacity is not None and candidate_capacity < 1:
+        raise ValueError(f"candidate_capacity must be >= 1 or None, got {candidate_capacity}")
+    p = x.shape[0]
+    if not search_fits(p, table_size):
+        raise ValueError(f"the CUDA pair search holds a scene in shared memory: {p} particles and {table_size} "
+                         f"buckets need {search_bytes(p, table_size)} bytes, a block has at most "
+                         f"{SHARED_MEMORY_BYTES}; use neighbors.neighbor_pairs")
+    attrs, packed = _search_attrs(per_particle, cell_capacity, table_size, candidate_capacity)
+    ensure_registered()
+    x, mask_i, rest, scalars = _search_inputs(x, mask, radius, exclusion_radius, rest_positions)
+    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
+    call = jax.ffi.ffi_call(SEARCH_TARGET, (i32(capacity), i32(capacity), i32(4)), vmap_method="expand_dims")
+    pi, pj, stats = call(x, mask_i, rest, scalars, **{k: np.int64(v) for k, v in attrs.items()},
+                         has_rest=np.int64(rest_positions is not None), threads=np.int64(SEARCH_THREADS))
+    return _pairs_of(pi, pj, stats, capacity=capacity, per_particle=per_particle, cell_capacity=cell_capacity,
+                     candidate_capacity=candidate_capacity, packed=packed)
+
+
+def host_find_pairs(lib, x, mask, *, radius: float, capacity: int, per_particle: int, cell_capacity: int,
+                    table_size: int, rest_positions=None, exclusion_radius: float = 0.0,
+                    candidate_capacity: int | None = None) -> neighbors.NeighborPairs:
+    """`find_pairs` of one scene by the host library (`build_host`), on NumPy arrays."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    attrs, packed = _search_attrs(per_particle, cell_capacity, table_size, candidate_capacity)
+    xs, mask_i, rest, scalars = (np.ascontiguousarray(np.asarray(a)) for a in _search_inputs(
+        jnp.asarray(x), jnp.asarray(mask, bool), radius, exclusion_radius, rest_positions))
+    pi, pj, stats = np.zeros(capacity, np.int32), np.zeros(capacity, np.int32), np.zeros(4, np.int32)
+    ints = lambda a: a.ctypes.data_as(ctypes.POINTER(ctypes.c_int32))  # noqa: E731
+    handle.VhrPairSearchHost(_floats(xs), ints(mask_i), _floats(rest) if rest_positions is not None else None,
+                             _floats(scalars), ctypes.c_int(xs.shape[0]), ctypes.c_int(capacity),
+                             *(ctypes.c_int(attrs[k]) for k in ("per_particle", "cell_capacity", "table_size",
+                                                                "candidate_limit")),
+                             ints(pi), ints(pj), ints(stats))
+    return _pairs_of(pi, pj, stats, capacity=capacity, per_particle=per_particle, cell_capacity=cell_capacity,
+                     candidate_capacity=candidate_capacity, packed=packed)

@@ -772,9 +772,14 @@ def self_collision_neighbors(model: ClothModel, config: SolverConfig, x: jax.Arr
 def self_collision_pairs(model: ClothModel, config: SolverConfig, x: jax.Array):
     """The distinct self-collision pairs a frame starting at positions x (P, 3) solves when the
     config has a ``pair_capacity`` (``neighbors.neighbor_pairs``: found once each over a half
-    shell of cells, no neighbour table)."""
-    return neighbors_lib.neighbor_pairs(x, model.mask, capacity=config.pair_capacity,
-                                        per_particle=config.neighbor_capacity, **_search_settings(model, config))
+    shell of cells, no neighbour table). With ``color_update="cuda"`` the CUDA search
+    (``cuda_sweep.find_pairs``: the same list, a scene a block) where a scene's grid fits a block's
+    shared memory; the XLA search where it does not."""
+    search = neighbors_lib.neighbor_pairs
+    if config.color_update == "cuda" and cuda_sweep.search_fits(x.shape[0], config.hash_table_size):
+        search = cuda_sweep.find_pairs
+    return search(x, model.mask, capacity=config.pair_capacity, per_particle=config.neighbor_capacity,
+                  **_search_settings(model, config))
 
 
 def pair_list(nl, capacity: int):
