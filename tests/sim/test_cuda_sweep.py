@@ -81,13 +81,30 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
             xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="cuda"))
 
 
+def _host_contact_call(host_lib):
+    """`cuda_sweep.contacts` by its host build, called back from the program scene by scene."""
+    def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, **kw):
+        def call(*arrays):
+            return cuda_sweep.host_contacts(host_lib, *arrays, types, **kw)
+        p = x.shape[0]
+        f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+        shapes = (f32(p, 3), f32(p), f32(p, 3), f32(p, 3), f32(p, 3), jax.ShapeDtypeStruct((p,), jnp.int32),
+                  jax.ShapeDtypeStruct((p,), bool))
+        return jax.pure_callback(call, shapes, x, dx, lam_n, lam_t, w, mask, solved, near, geoms,
+                                 vmap_method="sequential")
+    return contacts
+
+
 def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib):
     """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
     scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
     scatter rollout's state at that frame, end where the scatter frames end, with the same contact
     forces; the gradient of the end positions with respect to the gripper target is the scatter
-    path's. On a CPU the kernel is its host build, called back from the program per scene."""
+    path's. The sphere's contacts run in the contacts kernel (``cuda_sweep.contacts``). On a CPU the
+    kernels are their host builds, called back from the program per scene."""
     if not ON_GPU:
+        monkeypatch.setattr(cuda_sweep, "contacts", _host_contact_call(host_lib))
+
         def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
             def call(packed, x0, dx):
                 return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
@@ -380,3 +397,75 @@ def test_the_cuda_pair_search_says_when_a_scene_does_not_fit():
     model = dataclasses.replace(_gown(), mask=jnp.ones(40_000, bool))  # only its mask and rest are read
     found = jax.eval_shape(lambda a: xpbd.self_collision_pairs(dataclasses.replace(model, rest_positions=None), config, a), big)
     assert found.i.shape == (1024,)  # traced through the XLA search, no FFI call
+
+
+def _contact_worlds():
+    """Worlds for the contacts kernel: the dressing body (an ellipsoid torso, capsules, a sphere), and
+    one geom of every primitive type, rotated at random, beside one another."""
+    from scipy.spatial.transform import Rotation
+    from vhr_jax import tasks
+    from vhr_jax.sim import validation as val
+    from vhr_jax.sim.colliders import GeomType
+    from vhr_jax.tasks import registry
+
+    task = tasks.Task.DRESSING
+    body = registry.make_scene(tasks.scene_keys(task, tasks.Split.TRAIN, 1, 0)[0], task, tasks.Split.TRAIN,
+                               registry.smoke_config(task)).colliders
+    geoms = [(GeomType.PLANE, (0.0, 0.0, -0.3), (1.0, 1.0, 0.1)), (GeomType.SPHERE, (0.3, 0.0, 0.0), (0.1, 0, 0)),
+             (GeomType.CAPSULE, (-0.3, 0.0, 0.0), (0.05, 0.12, 0)), (GeomType.ELLIPSOID, (0.0, 0.3, 0.0), (0.06, 0.15, 0.1)),
+             (GeomType.CYLINDER, (0.0, -0.3, 0.0), (0.07, 0.1, 0)), (GeomType.BOX, (0.0, 0.0, 0.3), (0.1, 0.05, 0.08))]
+    rotations = Rotation.random(len(geoms), random_state=4).as_matrix()
+    rotations[0] = np.eye(3)
+    every = val.colliders_of(geoms, rotations=rotations)
+    every = every.replace(friction=jnp.asarray([0.2, 0.5, 0.8, 0.4, 0.6, 0.3], jnp.float32))
+    return {"dressing body": body, "every primitive": every}
+
+
+@pytest.mark.parametrize("world", ["dressing body", "every primitive"])
+@pytest.mark.parametrize("culled", [False, True])
+def test_the_cuda_contacts_equal_the_xla_contacts(world, culled, host_lib):
+    """``cuda_sweep.contacts`` (a thread a particle: every geom's distance, the closest, the normal
+    projection, friction) against ``xpbd._contacts_xla``: particles around and inside the geoms, a
+    substep's displacement, multipliers from an earlier iteration, pinned and masked particles; with the
+    frame's ellipsoid cull (some particles solved exactly, the rest on the bound, some missed) and
+    without. The same closest geom and miss flags; positions, multipliers, contact points and normals
+    up to float32 rounding. Both sticking and sliding contacts are among them."""
+    colliders = _contact_worlds()[world]
+    rng = np.random.default_rng(7)
+    p = 4000
+    centre = np.asarray(colliders.pos)[rng.integers(0, colliders.geom_count, p)]
+    x = jnp.asarray(centre + rng.normal(scale=0.1, size=(p, 3)), jnp.float32)
+    dx = jnp.asarray(rng.normal(scale=2e-3, size=(p, 3)), jnp.float32)
+    lam_n = jnp.asarray(np.where(rng.uniform(size=p) < 0.5, rng.uniform(0, 2e-3, p), 0.0), jnp.float32)
+    lam_t = jnp.asarray(rng.normal(scale=3e-4, size=(p, 3)), jnp.float32)
+    w = jnp.asarray(np.where(rng.uniform(size=p) < 0.05, 0.0, rng.uniform(50, 200, p)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=p) > 0.05)
+    config = xpbd.SolverConfig(ellipsoid_capacity=100 if culled else None, contact_distance=0.005)
+    cull = xpbd._contact_cull(colliders, config, x, mask & (w > 0)) if culled else None
+    if culled:
+        assert 0 < int(jnp.sum(cull.solved)) < int(jnp.sum(cull.near))  # some solved, some past the capacity
+    want = jax.jit(lambda *a: xpbd._contacts_xla(colliders, config, cull, *a))(x, dx, lam_n, lam_t, w, mask)
+    geoms = cuda_sweep.contact_geoms(colliders.pos, colliders.rot, colliders.size, colliders.friction,
+                                     colliders.friction * config.kinetic_friction_ratio)
+    types = np.asarray(colliders.geom_type)
+    zeros = jnp.zeros(p, bool)
+    args = (x, dx, lam_n, lam_t, w, mask, cull.solved if culled else zeros, cull.near if culled else zeros, geoms)
+    kw = dict(distance=config.contact_distance, slack=xpbd._CULL_SLACK_M, cull=culled)
+    if ON_GPU:
+        got = jax.jit(lambda *a: cuda_sweep.contacts(*a, types, **kw))(*args)
+    else:
+        got = cuda_sweep.host_contacts(host_lib, *args, types, **kw)
+    got, want = [np.asarray(a) for a in got], [np.asarray(a) for a in want]
+    names = ("dx", "lam_n", "lam_t", "surface", "normal", "geom", "miss")
+    np.testing.assert_array_equal(got[5], want[5], err_msg="geom")
+    np.testing.assert_array_equal(got[6], want[6], err_msg="miss")
+    for k, atol in ((0, 2e-7), (1, 2e-9), (2, 2e-9), (3, 2e-7), (4, 2e-6)):
+        np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=atol, err_msg=names[k])
+    touching = want[1] > 0
+    slip = np.linalg.norm(want[2], axis=-1)
+    assert touching.sum() > 100 and len(np.unique(want[5][touching])) >= 3
+    mu_s = np.asarray(colliders.friction)[want[5]]
+    assert np.sum(touching & (slip < 0.999 * mu_s * want[1])) > 10  # sticking
+    assert np.sum(touching & (slip > 0) & np.isclose(slip, 0.8 * mu_s * want[1], rtol=1e-4)) > 10  # sliding
+    if culled:
+        assert want[6].sum() > 0 or world == "every primitive"

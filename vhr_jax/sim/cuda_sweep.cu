@@ -700,6 +700,223 @@ __host__ __device__ __forceinline__ SearchScratch search_scratch(float* base, in
   return g;
 }
 
+// ---- Contacts with the rigid geoms (cuda_sweep.contacts) ----
+//
+// xpbd._contacts_xla for one particle a thread: the signed distance and normal of every geom in
+// its local frame (the analytic kernels of colliders.py: plane, sphere, capsule, cylinder, box,
+// and the ellipsoid by Eberly's secular equation with colliders' 16 clipped Newton steps; with
+// the frame's ellipsoid cull, the exact ellipsoid distance only for the culled particles and
+// colliders.ellipsoid_distance_bound, with a zero normal, for the rest), the first geom of the
+// smallest distance (as jnp.argmin picks it), then the contact's normal projection with its
+// multiplier, static and kinetic friction on the substep's slip, and the contact point on the
+// surface. A geom is 17 floats: pos (3), rot (3 x 3, row-major, columns the local axes), size (3),
+// mu_s, mu_k. Meshes are not here (xpbd keeps the XLA contacts for a world with one).
+
+constexpr int kGeomFloats = 17;
+constexpr int kNewtonSteps = 16;  // colliders.ELLIPSOID_NEWTON_STEPS
+enum GeomKind : int { kPlane = 0, kSphere = 2, kCapsule = 3, kEllipsoid = 4, kCylinder = 5, kBox = 6 };
+
+struct Sdf {
+  float phi;
+  V3 n;
+};
+
+__host__ __device__ __forceinline__ float safe_norm3(V3 v) { return root(dot(v, v)); }
+
+__host__ __device__ __forceinline__ V3 safe_normalize3(V3 v, V3 fallback) {
+  const float sq = dot(v, v);
+  if (!(sq > kTinySq)) return fallback;
+  const float len = std::sqrt(sq);
+  return {v.x / len, v.y / len, v.z / len};
+}
+
+__host__ __device__ __forceinline__ float sign_of(float v) { return v >= 0.0f ? 1.0f : -1.0f; }
+__host__ __device__ __forceinline__ float clip(float v, float lo, float hi) { return min_of(max_of(v, lo), hi); }
+
+__host__ __device__ __forceinline__ Sdf sdf_capsule(V3 x, const float* size) {
+  const V3 off = {x.x, x.y, x.z - clip(x.z, -size[1], size[1])};
+  return {safe_norm3(off) - size[0], safe_normalize3(off, {1.0f, 0.0f, 0.0f})};
+}
+
+__host__ __device__ __forceinline__ Sdf sdf_sphere(V3 x, const float* size) {
+  return {safe_norm3(x) - size[0], safe_normalize3(x, {0.0f, 0.0f, 1.0f})};
+}
+
+__host__ __device__ __forceinline__ Sdf sdf_cylinder(V3 x, const float* size) {
+  const V3 planar = {x.x, x.y, 0.0f};
+  const float rho = safe_norm3(planar);
+  const V3 radial = safe_normalize3(planar, {1.0f, 0.0f, 0.0f});
+  const V3 axial = {0.0f, 0.0f, sign_of(x.z)};
+  const float d_side = rho - size[0], d_cap = std::fabs(x.z) - size[1];
+  if (max_of(d_side, d_cap) > 0.0f) {
+    const float q_side = max_of(d_side, 0.0f), q_cap = max_of(d_cap, 0.0f);
+    return {root(q_side * q_side + q_cap * q_cap), safe_normalize3(radial * q_side + axial * q_cap, {0.0f, 0.0f, 0.0f})};
+  }
+  return d_side > d_cap ? Sdf{d_side, radial} : Sdf{d_cap, axial};
+}
+
+__host__ __device__ __forceinline__ Sdf sdf_box(V3 x, const float* size) {
+  const float s[3] = {sign_of(x.x), sign_of(x.y), sign_of(x.z)};
+  const float xs[3] = {x.x, x.y, x.z};
+  float e[3];
+  int face = 0;
+  for (int i = 0; i < 3; ++i) {
+    e[i] = xs[i] * s[i] - size[i];
+    if (e[i] > e[face]) face = i;  // the first largest, as argmax
+  }
+  if (max_of(max_of(e[0], e[1]), e[2]) > 0.0f) {
+    const V3 pos = {max_of(e[0], 0.0f), max_of(e[1], 0.0f), max_of(e[2], 0.0f)};
+    return {safe_norm3(pos), safe_normalize3({s[0] * pos.x, s[1] * pos.y, s[2] * pos.z}, {0.0f, 0.0f, 0.0f})};
+  }
+  V3 n = {0.0f, 0.0f, 0.0f};
+  if (face == 0) n.x = s[0];
+  if (face == 1) n.y = s[1];
+  if (face == 2) n.z = s[2];
+  return {e[face], n};
+}
+
+// colliders._ellipsoid_secular's w for sigma: w_i = r_i n_i / (sigma + r_i - 1) (0 where 0 / 0).
+__host__ __device__ __forceinline__ void secular_w(float sigma, const float* scaled, const float* rm1, float* w) {
+  for (int i = 0; i < 3; ++i) w[i] = safe_div(scaled[i], sigma + rm1[i]);
+}
+
+__host__ __device__ __forceinline__ Sdf sdf_ellipsoid(V3 x, const float* a) {
+  const float smallest = min_of(min_of(a[0], a[1]), a[2]);
+  const float xs[3] = {x.x, x.y, x.z};
+  float rm1[3], n[3], scaled[3];
+  for (int i = 0; i < 3; ++i) {
+    rm1[i] = (a[i] * a[i] - smallest * smallest) / (smallest * smallest);
+    n[i] = xs[i] / a[i];
+    scaled[i] = (1.0f + rm1[i]) * n[i];
+  }
+  // The bracket and the degenerate case (x on the smallest axis' plane(s) with no root).
+  float small_sq = 0.0f, lo2 = -INFINITY;
+  bool on_plane = true;
+  for (int i = 0; i < 3; ++i) {
+    const bool s = rm1[i] <= 0.0f;
+    if (s) small_sq += n[i] * n[i];
+    if (s && n[i] != 0.0f) on_plane = false;
+    lo2 = max_of(lo2, std::fabs(scaled[i]) - rm1[i]);
+  }
+  float w[3];
+  secular_w(0.0f, scaled, rm1, w);
+  const bool degenerate = on_plane && (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) - 1.0f < 0.0f;
+  const float lo = max_of(root(small_sq), lo2);
+  const float hi = root(scaled[0] * scaled[0] + scaled[1] * scaled[1] + scaled[2] * scaled[2]);
+  float sigma = lo;
+  for (int step = 0; step < kNewtonSteps; ++step) {
+    float den[3], wi[3], wsq[3];
+    for (int i = 0; i < 3; ++i) {
+      den[i] = sigma + rm1[i];
+      wi[i] = safe_div(scaled[i], den[i]);
+      wsq[i] = wi[i] * wi[i];
+    }
+    const float fprime = -2.0f * (safe_div(wsq[0], den[0]) + safe_div(wsq[1], den[1]) + safe_div(wsq[2], den[2]));
+    const float g = wsq[0] + wsq[1] + wsq[2];
+    sigma = clip(sigma + safe_div(2.0f * g * (1.0f - std::sqrt(g)), fprime), lo, hi);
+  }
+  if (degenerate) sigma = 0.0f;
+  secular_w(sigma, scaled, rm1, w);
+  if (degenerate) {
+    const int first = a[0] <= a[1] && a[0] <= a[2] ? 0 : (a[1] <= a[2] ? 1 : 2);  // argmin: the first smallest
+    const float rest = 1.0f - (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    w[first] += rest > 0.0f ? std::sqrt(rest) : 0.0f;
+  }
+  const V3 u = {w[0], w[1], w[2]};
+  const V3 normal = safe_normalize3({u.x / a[0], u.y / a[1], u.z / a[2]}, {0.0f, 0.0f, 1.0f});
+  const V3 closest = {a[0] * u.x, a[1] * u.y, a[2] * u.z};
+  return {dot(x - closest, normal), normal};
+}
+
+// colliders.ellipsoid_distance_bound in the local frame: min(a) (|x / a| - 1).
+__host__ __device__ __forceinline__ float ellipsoid_bound(V3 x, const float* a) {
+  return min_of(min_of(a[0], a[1]), a[2]) * (safe_norm3({x.x / a[0], x.y / a[1], x.z / a[2]}) - 1.0f);
+}
+
+struct ContactIn {
+  const float *x, *dx, *lam_n, *lam_t, *w, *geoms;
+  const int32_t *mask, *solved, *near, *types;
+  int64_t s_w, s_mask, s_solved, s_near, s_geoms;  // per-scene strides (0: shared)
+  int particles, geom_count;
+  float distance, slack;
+  bool cull;
+};
+
+struct ContactOut {
+  float *dx, *lam_n, *lam_t, *surface, *normal;
+  int32_t *geom, *miss;
+};
+
+__host__ __device__ __forceinline__ V3 load3(const float* p) { return {p[0], p[1], p[2]}; }
+__host__ __device__ __forceinline__ void store3(float* p, V3 v) {
+  p[0] = v.x;
+  p[1] = v.y;
+  p[2] = v.z;
+}
+
+// One particle q of scene `scene`: its closest geom, contact projection and friction.
+__host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const ContactOut& out, int64_t scene, int q) {
+  const int64_t at = scene * in.particles + q;
+  const V3 x0 = load3(in.x + 3 * at), dx = load3(in.dx + 3 * at);
+  const V3 p = x0 + dx;
+  const float* geoms = in.geoms + scene * in.s_geoms;
+  const bool solved = !in.cull || in.solved[scene * in.s_solved + q] != 0;
+  float best = 0.0f, min_bound = INFINITY;
+  V3 best_n = {0.0f, 0.0f, 0.0f};
+  int best_g = 0;
+  for (int g = 0; g < in.geom_count; ++g) {
+    const float* G = geoms + kGeomFloats * g;
+    const V3 d = p - load3(G);
+    // x_local = rot^T (p - pos); the normal back with rot.
+    const V3 xl = {G[3] * d.x + G[6] * d.y + G[9] * d.z, G[4] * d.x + G[7] * d.y + G[10] * d.z,
+                   G[5] * d.x + G[8] * d.y + G[11] * d.z};
+    const float* size = G + 12;
+    Sdf s;
+    switch (in.types[g]) {
+      case kPlane: s = {xl.z, {0.0f, 0.0f, 1.0f}}; break;
+      case kSphere: s = sdf_sphere(xl, size); break;
+      case kCapsule: s = sdf_capsule(xl, size); break;
+      case kCylinder: s = sdf_cylinder(xl, size); break;
+      case kBox: s = sdf_box(xl, size); break;
+      default: {  // kEllipsoid
+        const float bound = ellipsoid_bound(xl, size);
+        min_bound = min_of(min_bound, bound);
+        s = solved ? sdf_ellipsoid(xl, size) : Sdf{bound, {0.0f, 0.0f, 0.0f}};
+      }
+    }
+    const V3 n = {G[3] * s.n.x + G[4] * s.n.y + G[5] * s.n.z, G[6] * s.n.x + G[7] * s.n.y + G[8] * s.n.z,
+                  G[9] * s.n.x + G[10] * s.n.y + G[11] * s.n.z};
+    const bool better = g == 0 || s.phi < best || (s.phi != s.phi && best == best);  // the first NaN wins too
+    if (better) {
+      best = s.phi;
+      best_n = n;
+      best_g = g;
+    }
+  }
+  const float phi = best + dot(best_n, (x0 - p) + dx);  // what float32 lost in forming p
+  const V3 surface = p - best_n * phi;
+  const float wq = in.w[scene * in.s_w + q];
+  const bool can = in.mask[scene * in.s_mask + q] != 0 && wq > 0.0f;
+  const float lam0 = in.lam_n[at];
+  const float lam = can ? max_of(lam0 + safe_div(-(phi - in.distance), wq), 0.0f) : 0.0f;
+  V3 moved = dx + best_n * (wq * (lam - lam0));
+  const V3 slip = moved - best_n * dot(moved, best_n);
+  const V3 lt0 = load3(in.lam_t + 3 * at);
+  const V3 cand = lt0 - V3{safe_div(slip.x, wq), safe_div(slip.y, wq), safe_div(slip.z, wq)};
+  const float cand_norm = safe_norm3(cand);
+  const float* G = geoms + kGeomFloats * best_g;
+  const bool stick = cand_norm < G[15] * lam;
+  const V3 lt = lam > 0.0f ? (stick ? cand : cand * safe_div(G[16] * lam, cand_norm)) : V3{0.0f, 0.0f, 0.0f};
+  moved = moved + (lt - lt0) * wq;
+  store3(out.dx + 3 * at, moved);
+  out.lam_n[at] = lam;
+  store3(out.lam_t + 3 * at, lt);
+  store3(out.surface + 3 * at, surface);
+  store3(out.normal + 3 * at, best_n);
+  out.geom[at] = best_g;
+  out.miss[at] = in.cull && in.near[scene * in.s_near + q] == 0 && min_bound < in.distance + in.slack;
+}
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -987,6 +1204,52 @@ ffi::Error search_impl(cudaStream_t stream, F32 x, I32 mask, F32 rest, F32 scala
   return ffi::Error::Success();
 }
 
+// The contacts: a thread a particle, blockIdx.y the scene.
+__global__ void __launch_bounds__(256) contact_kernel(ContactIn in, ContactOut out) {
+  const int q = blockIdx.x * blockDim.x + threadIdx.x;
+  if (q < in.particles) contact_one(in, out, blockIdx.y, q);
+}
+
+// x, dx (P, 3), lam_n (P,), lam_t (P, 3), w (P,), mask, solved, near (P,) int32, geoms (G, 17),
+// types (G,) int32; results dx, lam_n, lam_t, surface, normal, geom, miss. Attributes: the contact
+// distance, the cull's rounding slack, whether the frame has a cull.
+ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
+                         I32 near, F32 geoms, I32 types, ffi::ResultBuffer<ffi::F32> dx_out,
+                         ffi::ResultBuffer<ffi::F32> lam_n_out, ffi::ResultBuffer<ffi::F32> lam_t_out,
+                         ffi::ResultBuffer<ffi::F32> surface, ffi::ResultBuffer<ffi::F32> normal,
+                         ffi::ResultBuffer<ffi::S32> geom, ffi::ResultBuffer<ffi::S32> miss, float distance,
+                         float slack, int64_t cull) {
+  auto d = x.dimensions();
+  if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
+  const int64_t P = d[d.size() - 2];
+  const int64_t scenes = P ? x.element_count() / (3 * P) : 0;
+  const int64_t G = types.element_count();
+  if (G < 1 || geoms.dimensions().back() != kGeomFloats) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "geoms must be (G, 17) with G >= 1 and types (G,)");
+  }
+  if (scenes == 0) return ffi::Error::Success();
+  ContactIn in{x.typed_data(), dx.typed_data(), lam_n.typed_data(), lam_t.typed_data(), w.typed_data(),
+               geoms.typed_data(), mask.typed_data(), solved.typed_data(), near.typed_data(), types.typed_data(),
+               0, 0, 0, 0, 0, static_cast<int>(P), static_cast<int>(G), distance, slack, cull != 0};
+  if (dx.element_count() != x.element_count() || lam_t.element_count() != x.element_count() ||
+      lam_n.element_count() != static_cast<size_t>(scenes * P)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx, lam_t must be x's shape and lam_n (scenes, P)");
+  }
+  ffi::Error e = stride_of(w.element_count(), P, scenes, "w", &in.s_w);
+  if (e.failure()) return e;
+  if ((e = stride_of(mask.element_count(), P, scenes, "mask", &in.s_mask)).failure()) return e;
+  if ((e = stride_of(solved.element_count(), P, scenes, "solved", &in.s_solved)).failure()) return e;
+  if ((e = stride_of(near.element_count(), P, scenes, "near", &in.s_near)).failure()) return e;
+  if ((e = stride_of(geoms.element_count(), kGeomFloats * G, scenes, "geoms", &in.s_geoms)).failure()) return e;
+  ContactOut out{dx_out->typed_data(), lam_n_out->typed_data(), lam_t_out->typed_data(), surface->typed_data(),
+                 normal->typed_data(), geom->typed_data(), miss->typed_data()};
+  const dim3 grid(static_cast<unsigned>((P + 255) / 256), static_cast<unsigned>(scenes));
+  contact_kernel<<<grid, 256, 0, stream>>>(in, out);
+  const cudaError_t err = cudaGetLastError();
+  if (err != cudaSuccess) return ffi::Error(ffi::ErrorCode::kInternal, std::string("contacts launch: ") + cudaGetErrorString(err));
+  return ffi::Error::Success();
+}
+
 #endif  // __CUDACC__
 
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
@@ -1075,6 +1338,19 @@ extern "C" int VhrPairSearchHost(const float* x, const int32_t* mask, const floa
   return 0;
 }
 
+// The contacts of one scene on the host: in (P particles, G geoms, strides 0) -> out.
+extern "C" int VhrContactsHost(const float* x, const float* dx, const float* lam_n, const float* lam_t, const float* w,
+                               const int32_t* mask, const int32_t* solved, const int32_t* near, const float* geoms,
+                               const int32_t* types, int particles, int geom_count, float distance, float slack,
+                               int cull, float* dx_out, float* lam_n_out, float* lam_t_out, float* surface,
+                               float* normal, int32_t* geom, int32_t* miss) {
+  const ContactIn in{x, dx, lam_n, lam_t, w, geoms, mask, solved, near, types, 0, 0, 0, 0, 0,
+                     particles, geom_count, distance, slack, cull != 0};
+  const ContactOut out{dx_out, lam_n_out, lam_t_out, surface, normal, geom, miss};
+  for (int q = 0; q < particles; ++q) contact_one(in, out, 0, q);
+  return 0;
+}
+
 #ifdef __CUDACC__
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                               ffi::Ffi::Bind()
@@ -1134,4 +1410,28 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrPairSearch, search_impl,
                                   .Attr<int64_t>("candidate_limit")
                                   .Attr<int64_t>("has_rest")
                                   .Attr<int64_t>("threads"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContacts, contacts_impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::PlatformStream<cudaStream_t>>()
+                                  .Arg<F32>()   // x
+                                  .Arg<F32>()   // dx
+                                  .Arg<F32>()   // lam_n
+                                  .Arg<F32>()   // lam_t
+                                  .Arg<F32>()   // w
+                                  .Arg<I32>()   // mask
+                                  .Arg<I32>()   // solved
+                                  .Arg<I32>()   // near
+                                  .Arg<F32>()   // geoms
+                                  .Arg<I32>()   // types
+                                  .Ret<F32>()   // dx
+                                  .Ret<F32>()   // lam_n
+                                  .Ret<F32>()   // lam_t
+                                  .Ret<F32>()   // surface
+                                  .Ret<F32>()   // normal
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // geom
+                                  .Ret<ffi::Buffer<ffi::S32>>()   // miss
+                                  .Attr<float>("distance")
+                                  .Attr<float>("slack")
+                                  .Attr<int64_t>("cull"));
 #endif  // __CUDACC__

@@ -114,6 +114,7 @@ def ensure_registered() -> None:
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweep), platform="CUDA")
     jax.ffi.register_ffi_target(PAIRS_TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweepPairs), platform="CUDA")
     jax.ffi.register_ffi_target(SEARCH_TARGET, jax.ffi.pycapsule(handle.VhrPairSearch), platform="CUDA")
+    jax.ffi.register_ffi_target(CONTACTS_TARGET, jax.ffi.pycapsule(handle.VhrContacts), platform="CUDA")
     _registered.add(TARGET)
 
 
@@ -332,3 +333,68 @@ def host_find_pairs(lib, x, mask, *, radius: float, capacity: int, per_particle:
                              ints(pi), ints(pj), ints(stats))
     return _pairs_of(pi, pj, stats, capacity=capacity, per_particle=per_particle, cell_capacity=cell_capacity,
                      candidate_capacity=candidate_capacity, packed=packed)
+
+
+#: The contacts kernel.
+CONTACTS_TARGET = "vhr_contacts"
+#: Floats of a geom in the contacts kernel's table: pos (3), rot (9, row-major), size (3), mu_s, mu_k.
+GEOM_FLOATS = 17
+#: The geom types the contacts kernel knows (``colliders.GeomType``: plane, sphere, capsule,
+#: ellipsoid, cylinder, box); a world with another (a mesh) keeps the XLA contacts.
+CONTACT_TYPES = (0, 2, 3, 4, 5, 6)
+
+
+def contact_geoms(pos, rot, size, mu_s, mu_k) -> jax.Array:
+    """The (G, 17) geom table of `contacts` from the colliders' arrays (pos (G, 3), rot (G, 3, 3),
+    size (G, 3)) and each geom's static and kinetic friction (G,)."""
+    g = pos.shape[0]
+    return jnp.concatenate([pos, rot.reshape(g, 9), size, mu_s[:, None], mu_k[:, None]], axis=1).astype(jnp.float32)
+
+
+def _contact_outputs(p: int):
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
+    return (f32(p, 3), f32(p), f32(p, 3), f32(p, 3), f32(p, 3), i32(p), i32(p))
+
+
+def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distance: float, slack: float, cull: bool):
+    """A substep's contacts with the rigid geoms (``xpbd._contacts_xla``), a CUDA thread a particle.
+
+    Args:
+      x, dx: (P, 3) substep-start positions and displacement; lam_n (P,), lam_t (P, 3): the
+        contact and friction multipliers so far. w: (P,) inverse masses; mask: (P,) valid particles.
+      solved, near: (P,) bool, the frame's ellipsoid cull (the particles whose exact ellipsoid
+        distance is solved; those near an ellipsoid at the frame's start); ignored without `cull`.
+      geoms: (G, 17) from `contact_geoms`; types: static (G,) ``GeomType`` values (``CONTACT_TYPES``).
+      distance: the contact distance [m]; slack: the cull check's rounding slack [m].
+
+    Returns:
+      (dx, lam_n, lam_t, surface (P, 3), normal (P, 3), geom (P,) int32, miss (P,) bool); under
+      ``jax.vmap`` the scenes are the kernel's grid rows.
+    """
+    types = np.asarray(types, np.int32)
+    if not set(types.tolist()) <= set(CONTACT_TYPES):
+        raise ValueError(f"the CUDA contacts know geom types {CONTACT_TYPES}, the world has {sorted(set(types.tolist()))}")
+    ensure_registered()
+    p = x.shape[0]
+    ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
+    call = jax.ffi.ffi_call(CONTACTS_TARGET, _contact_outputs(p), vmap_method="expand_dims")
+    out = call(x.astype(jnp.float32), dx.astype(jnp.float32), lam_n.astype(jnp.float32), lam_t.astype(jnp.float32),
+               w.astype(jnp.float32), ints(mask), ints(solved), ints(near), geoms, jnp.asarray(types),
+               distance=np.float32(distance), slack=np.float32(slack), cull=np.int64(int(cull)))
+    return out[:6] + (out[6] != 0,)
+
+
+def host_contacts(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distance: float, slack: float,
+                  cull: bool):
+    """`contacts` of one scene by the host library (`build_host`), on NumPy arrays."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    floats = [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x, dx, lam_n, lam_t, w, geoms)]
+    ints = [np.ascontiguousarray(np.asarray(a).astype(np.int32)) for a in (mask, solved, near, types)]
+    p, g = floats[0].shape[0], ints[3].shape[0]
+    outs = [np.zeros(s.shape, s.dtype) for s in _contact_outputs(p)]
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    handle.VhrContactsHost(*map(ptr, floats[:5]), *map(ptr, ints[:3]), ptr(floats[5]), ptr(ints[3]), ctypes.c_int(p),
+                           ctypes.c_int(g), ctypes.c_float(distance), ctypes.c_float(slack), ctypes.c_int(int(cull)),
+                           *map(ptr, outs))
+    return tuple(outs[:6]) + (outs[6] != 0,)

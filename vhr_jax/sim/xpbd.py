@@ -852,6 +852,7 @@ class _ContactCull(NamedTuple):
 
     idx: jax.Array  # (E,) int32 particle indices, padded with P
     near: jax.Array  # (P,) bool
+    solved: jax.Array  # (P,) bool, the particles of idx
     overflow: jax.Array  # () bool, more than E particles near
     ellipsoids: np.ndarray  # static geom indices of the ellipsoids
     others: np.ndarray  # static geom indices of the other geoms
@@ -868,7 +869,8 @@ def _contact_cull(colliders, config: SolverConfig, x, can):
     near = can & (jnp.min(bound, axis=-1) < config.contact_distance + config.contact_margin)
     e, p = config.ellipsoid_capacity, x.shape[0]
     idx = jnp.full((e,), p, jnp.int32).at[pack_slots(near, e)].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
-    return _ContactCull(idx=idx, near=near, overflow=jnp.sum(near) > e, ellipsoids=ellipsoids,
+    solved = jnp.zeros(p, bool).at[idx].set(True, mode="drop")
+    return _ContactCull(idx=idx, near=near, solved=solved, overflow=jnp.sum(near) > e, ellipsoids=ellipsoids,
                         others=np.flatnonzero(types != colliders_lib.GeomType.ELLIPSOID))
 
 
@@ -904,6 +906,61 @@ def _contact_geometry(colliders, x0, dx, cull: _ContactCull | None = None, conta
     return phi, normal, geom.astype(jnp.int32), miss
 
 
+def _contacts_xla(colliders, config: SolverConfig, cull: _ContactCull | None, x, dx, lam_n, lam_t, w, mask):
+    """A substep's contacts: each particle's closest geom at x + dx, its normal projection (the
+    multiplier lam_n >= 0 of C = phi - d) and static / kinetic friction on the substep's slip (the
+    world is static). Returns (dx, lam_n, lam_t, surface (P, 3) contact points, normal (P, 3), geom
+    (P,) int32, miss (P,) bool: outside the cull but within reach of an ellipsoid)."""
+    phi, normal, geom, miss = _contact_geometry(colliders, x, dx, cull, config.contact_distance)
+    surface = (x + dx) - phi[:, None] * normal
+    c = phi - config.contact_distance
+    can = mask & (w > 0)
+    lam_new = jnp.where(can, jnp.maximum(lam_n + safe.safe_div(-c, w), 0.0), 0.0)
+    dlam_n = lam_new - lam_n
+    lam_n = lam_new
+    dx = dx + (w * dlam_n)[:, None] * normal
+    # Friction on the slip of this substep (the world is static).
+    slip_t = dx - jnp.sum(dx * normal, -1, keepdims=True) * normal
+    cand = lam_t - safe.safe_div(slip_t, w[:, None])
+    cand_norm = safe.safe_norm(cand)
+    # Strict: with mu_s = 0 nothing sticks, not even a rounding-sized slip.
+    stick = cand_norm < colliders.friction[geom] * lam_n
+    slide = cand * safe.safe_div(colliders.friction[geom] * config.kinetic_friction_ratio * lam_n, cand_norm)[:, None]
+    lam_t_new = jnp.where((lam_n > 0)[:, None], jnp.where(stick[:, None], cand, slide), 0.0)
+    dx = dx + w[:, None] * (lam_t_new - lam_t)
+    if miss is None:
+        miss = jnp.zeros(mask.shape, bool)
+    return dx, lam_n, lam_t_new, surface, normal, geom, miss
+
+
+def _cuda_contacts_apply(colliders) -> bool:
+    """Whether the CUDA contacts kernel knows every geom of the world (no mesh)."""
+    return set(np.asarray(colliders.geom_type).tolist()) <= set(cuda_sweep.CONTACT_TYPES)
+
+
+def _contacts_cuda(colliders, config: SolverConfig, cull: _ContactCull | None, x, dx, lam_n, lam_t, w, mask):
+    """`_contacts_xla` by the CUDA kernel (``cuda_sweep.contacts``), with `_contacts_xla`'s backward
+    pass (gradients to the geoms' poses, sizes and friction too)."""
+    types = np.asarray(colliders.geom_type)
+    p = x.shape[0]
+    idx = cull.idx if cull is not None else jnp.zeros((1,), jnp.int32)
+    near = cull.near if cull is not None else jnp.zeros(p, bool)
+    solved = cull.solved if cull is not None else jnp.zeros(p, bool)
+
+    def reference(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved):
+        world = colliders.replace(pos=pos, rot=rot, size=size, friction=friction)
+        frame_cull = None if cull is None else cull._replace(idx=idx, near=near, solved=solved)
+        return _contacts_xla(world, config, frame_cull, x, dx, lam_n, lam_t, w, mask)
+
+    def kernel(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved):
+        geoms = cuda_sweep.contact_geoms(pos, rot, size, friction, friction * config.kinetic_friction_ratio)
+        return cuda_sweep.contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
+                                   distance=config.contact_distance, slack=_CULL_SLACK_M, cull=cull is not None)
+
+    return _with_backward_of(reference, kernel)(colliders.pos, colliders.rot, colliders.size, colliders.friction, x,
+                                                dx, lam_n, lam_t, w, mask, idx, near, solved)
+
+
 def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState, gripper_target):
     """One frame: `config.substeps` substeps moving the gripper linearly to `gripper_target`."""
     h = config.h
@@ -914,9 +971,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     gravity = jnp.asarray(config.gravity, dtype)
     damp = jnp.exp(-config.damping * h).astype(dtype)
     has_geoms = colliders is not None and colliders.geom_count > 0
-    if has_geoms:
-        mu_s_geom = colliders.friction
-        mu_k_geom = colliders.friction * config.kinetic_friction_ratio
+    solve_contacts = _contacts_xla
+    if has_geoms and config.color_update == "cuda" and _cuda_contacts_apply(colliders):
+        solve_contacts = _contacts_cuda
     counts = blocks = slots = None
     if config.method == "jacobi":
         counts = _constraint_counts(model)
@@ -1026,26 +1083,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     dx = dx + w[:, None] * step_l
             if has_geoms:
                 with jax.named_scope("contacts"):
-                    phi, normal, geom, miss = _contact_geometry(colliders, x, dx, cull, config.contact_distance)
-                    surface = (x + dx) - phi[:, None] * normal
-                    c = phi - config.contact_distance
-                    can = mask & (w > 0)
-                    lam_new = jnp.where(can, jnp.maximum(lam_n + safe.safe_div(-c, w), 0.0), 0.0)
-                    dlam_n = lam_new - lam_n
-                    lam_n = lam_new
-                    dx = dx + (w * dlam_n)[:, None] * normal
-                    # Friction on the slip of this substep (the world is static).
-                    slip_t = dx - jnp.sum(dx * normal, -1, keepdims=True) * normal
-                    cand = lam_t - safe.safe_div(slip_t, w[:, None])
-                    cand_norm = safe.safe_norm(cand)
-                    # Strict: with mu_s = 0 nothing sticks, not even a rounding-sized slip.
-                    stick = cand_norm < mu_s_geom[geom] * lam_n
-                    slide = cand * safe.safe_div(mu_k_geom[geom] * lam_n, cand_norm)[:, None]
-                    lam_t_new = jnp.where(
-                        (lam_n > 0)[:, None], jnp.where(stick[:, None], cand, slide), 0.0
-                    )
-                    dx = dx + w[:, None] * (lam_t_new - lam_t)
-                    lam_t = lam_t_new
+                    dx, lam_n, lam_t, surface, normal, geom, miss = solve_contacts(
+                        colliders, config, cull, x, dx, lam_n, lam_t, w, mask)
         v = dx / h * damp
         x = x + dx
         force, friction, anchor, touching, point, nrm, gidx, missed = acc
