@@ -95,15 +95,37 @@ def _host_contact_call(host_lib):
     return contacts
 
 
+def _host_contact_end_call(host_lib, called):
+    """`cuda_sweep.contacts_end` by its host build, called back from the program scene by scene."""
+    def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, **kw):
+        called.append(x.shape)
+
+        def call(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums):
+            return cuda_sweep.host_contacts_end(host_lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
+                                                sums, **kw)
+        p = x.shape[0]
+        f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+        sums_shape = (f32(p), f32(p, 3), jax.ShapeDtypeStruct((p,), bool), f32(p, 3), f32(p, 3),
+                      jax.ShapeDtypeStruct((p,), jnp.int32))
+        shapes = (f32(p, 3), f32(p, 3), sums_shape, jax.ShapeDtypeStruct((p,), bool))
+        return jax.pure_callback(call, shapes, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums,
+                                 vmap_method="sequential")
+    return contacts_end
+
+
 def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib):
     """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
     scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
     scatter rollout's state at that frame, end where the scatter frames end, with the same contact
     forces; the gradient of the end positions with respect to the gripper target is the scatter
-    path's. The sphere's contacts run in the contacts kernel (``cuda_sweep.contacts``). On a CPU the
-    kernels are their host builds, called back from the program per scene."""
-    if not ON_GPU:
-        monkeypatch.setattr(cuda_sweep, "contacts", _host_contact_call(host_lib))
+    path's. The sphere's contacts and the substep's end run in one kernel (``cuda_sweep.contacts_end``).
+    On a CPU the kernels are their host builds, called back from the program per scene."""
+    ended = []
+    if ON_GPU:
+        real = cuda_sweep.contacts_end
+        monkeypatch.setattr(cuda_sweep, "contacts_end", lambda x, *a, **k: ended.append(x.shape) or real(x, *a, **k))
+    else:
+        monkeypatch.setattr(cuda_sweep, "contacts_end", _host_contact_end_call(host_lib, ended))
 
         def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
             def call(packed, x0, dx):
@@ -127,6 +149,7 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     assert f0[-1].sum() > 0.01
     cuda_frame = jax.jit(jax.vmap(lambda s, t: xpbd.step(model, colliders, s, t, config=configs["cuda"])))
     c_ends, c_contacts = cuda_frame(starts, path[:frames])
+    assert ended == [starts.x.shape[1:]]  # the frame's substeps end in the kernel (traced once, under vmap)
     np.testing.assert_allclose(np.asarray(c_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
     np.testing.assert_allclose(np.asarray(c_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / configs["cuda"].frame_dt)
     np.testing.assert_allclose(np.asarray(c_contacts.force).sum(-1), f0.sum(-1), rtol=1e-3)
@@ -469,3 +492,57 @@ def test_the_cuda_contacts_equal_the_xla_contacts(world, culled, host_lib):
     assert np.sum(touching & (slip > 0) & np.isclose(slip, 0.8 * mu_s * want[1], rtol=1e-4)) > 10  # sliding
     if culled:
         assert want[6].sum() > 0 or world == "every primitive"
+
+
+@pytest.mark.parametrize("culled", [False, True])
+def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib):
+    """``cuda_sweep.contacts_end``: the contacts, then the substep's end (x + dx, v = dx / h damp, the
+    frame's sums: force and friction added, a touching particle's point, normal and geom kept) in one
+    kernel, against ``xpbd._contacts_xla`` then ``xpbd._substep_end``, from sums a frame had so far
+    (some particles touched before, some not)."""
+    colliders = _contact_worlds()["dressing body"]
+    rng = np.random.default_rng(8)
+    p = 3000
+    centre = np.asarray(colliders.pos)[rng.integers(0, colliders.geom_count, p)]
+    x = jnp.asarray(centre + rng.normal(scale=0.1, size=(p, 3)), jnp.float32)
+    dx = jnp.asarray(rng.normal(scale=2e-3, size=(p, 3)), jnp.float32)
+    zeros_p, zeros_3 = jnp.zeros(p, jnp.float32), jnp.zeros((p, 3), jnp.float32)
+    w = jnp.asarray(np.where(rng.uniform(size=p) < 0.05, 0.0, rng.uniform(50, 200, p)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=p) > 0.05)
+    before = rng.uniform(size=p) < 0.3
+    sums = (jnp.asarray(rng.uniform(0, 5, p) * before, jnp.float32), jnp.asarray(rng.normal(size=(p, 3)), jnp.float32),
+            jnp.asarray(before), jnp.asarray(rng.normal(size=(p, 3)), jnp.float32),
+            jnp.asarray(rng.normal(size=(p, 3)), jnp.float32), jnp.asarray(np.where(before, 2, -1), jnp.int32))
+    config = xpbd.SolverConfig(ellipsoid_capacity=100 if culled else None, substeps=40)
+    h, alpha = config.h, 1.0 / config.h**2
+    damp = float(np.exp(-config.damping * h))
+    cull = xpbd._contact_cull(colliders, config, x, mask & (w > 0)) if culled else None
+
+    def xla(x, dx, sums):
+        dx, lam_n, lam_t, surface, normal, geom, miss = xpbd._contacts_xla(colliders, config, cull, x, dx, zeros_p,
+                                                                           zeros_3, w, mask)
+        return xpbd._substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha, surface, normal, geom) + (miss,)
+    want = jax.jit(xla)(x, dx, sums)
+    geoms = cuda_sweep.contact_geoms(colliders.pos, colliders.rot, colliders.size, colliders.friction,
+                                     colliders.friction * config.kinetic_friction_ratio)
+    zeros = jnp.zeros(p, bool)
+    args = (x, dx, zeros_p, zeros_3, w, mask, cull.solved if culled else zeros, cull.near if culled else zeros, geoms,
+            np.asarray(colliders.geom_type), sums)
+    kw = dict(distance=config.contact_distance, slack=xpbd._CULL_SLACK_M, cull=culled, h=h, damp=damp, alpha=alpha)
+    if ON_GPU:
+        got = jax.jit(lambda *a: cuda_sweep.contacts_end(*a[:9], args[9], a[9], **kw))(*args[:9], args[10])
+    else:
+        got = cuda_sweep.host_contacts_end(host_lib, *args, **kw)
+    flat = lambda tree: [np.asarray(a) for a in jax.tree.leaves(tree)]  # noqa: E731
+    got, want = flat(got), flat(want)
+    # x, v, force, friction, touching, point, normal, geom, miss
+    names = ("x", "v", "force", "friction", "touching", "point", "normal", "geom", "miss")
+    for k, name in enumerate(names):
+        if name in ("touching", "geom", "miss"):
+            np.testing.assert_array_equal(got[k], want[k], err_msg=name)
+        else:
+            scale = {"v": 1.0 / h, "force": alpha, "friction": alpha}.get(name, 1.0)
+            np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=2e-7 * scale, err_msg=name)
+    newly = np.asarray(want[4]) & ~before
+    assert newly.sum() > 50 and (np.asarray(want[4]) & before).sum() > 50
+    assert np.all(np.asarray(want[7])[~np.asarray(want[4])] == -1)

@@ -32,8 +32,13 @@
 // pj (M,) int32 and count (1,) int32, extra attributes distance, mu_s and mu_k; results dx, the
 // stale-overlap shift (P, 3) and two scratch buffers.
 //
+// Two more kernels of the solver's CUDA path live here: the frame's self-collision pair search
+// (VhrPairSearch, a block a scene) and a substep's contacts with the rigid geoms followed by the
+// substep's end (VhrContactEnd, a thread a particle; VhrContacts, the contacts alone).
+//
 // Compiled by nvcc for the GPU; compiled as plain C++ (no CUDA) it is the same projection on the
-// host, rows one after another (VhrXpbdSweepHost), which the tests compare with the XLA sweep.
+// host, rows one after another (VhrXpbdSweepHost, and the host entries of the other kernels), which
+// the tests compare with the XLA forms.
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -842,9 +847,31 @@ struct ContactIn {
   bool cull;
 };
 
+// The frame's sums a substep adds to (the solver's acc), read by the substep's end (contact_end).
+struct FrameSums {
+  const float *force, *friction, *point, *normal;
+  const int32_t *touching, *geom;
+  float h, damp, alpha;  // substep [s], velocity damping factor, 1 / h^2
+};
+
 struct ContactOut {
   float *dx, *lam_n, *lam_t, *surface, *normal;
   int32_t *geom, *miss;
+};
+
+// What the substep's end writes: the new positions and velocities and the frame's sums.
+struct EndOut {
+  float *x, *v, *force, *friction, *point, *normal;
+  int32_t *touching, *geom, *miss;
+};
+
+// One particle's contact: the displacement after it, the multipliers, the contact point and normal,
+// the closest geom and whether the cull missed the particle.
+struct Contact {
+  V3 dx, lam_t, surface, normal;
+  float lam_n;
+  int geom;
+  bool miss;
 };
 
 __host__ __device__ __forceinline__ V3 load3(const float* p) { return {p[0], p[1], p[2]}; }
@@ -855,7 +882,7 @@ __host__ __device__ __forceinline__ void store3(float* p, V3 v) {
 }
 
 // One particle q of scene `scene`: its closest geom, contact projection and friction.
-__host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const ContactOut& out, int64_t scene, int q) {
+__host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int64_t scene, int q) {
   const int64_t at = scene * in.particles + q;
   const V3 x0 = load3(in.x + 3 * at), dx = load3(in.dx + 3 * at);
   const V3 p = x0 + dx;
@@ -908,13 +935,39 @@ __host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const 
   const bool stick = cand_norm < G[15] * lam;
   const V3 lt = lam > 0.0f ? (stick ? cand : cand * safe_div(G[16] * lam, cand_norm)) : V3{0.0f, 0.0f, 0.0f};
   moved = moved + (lt - lt0) * wq;
-  store3(out.dx + 3 * at, moved);
-  out.lam_n[at] = lam;
-  store3(out.lam_t + 3 * at, lt);
-  store3(out.surface + 3 * at, surface);
-  store3(out.normal + 3 * at, best_n);
-  out.geom[at] = best_g;
-  out.miss[at] = in.cull && in.near[scene * in.s_near + q] == 0 && min_bound < in.distance + in.slack;
+  return {moved, lt, surface, best_n, lam, best_g,
+          in.cull && in.near[scene * in.s_near + q] == 0 && min_bound < in.distance + in.slack};
+}
+
+__host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const ContactOut& out, int64_t scene, int q) {
+  const int64_t at = scene * in.particles + q;
+  const Contact c = contact_of(in, scene, q);
+  store3(out.dx + 3 * at, c.dx);
+  out.lam_n[at] = c.lam_n;
+  store3(out.lam_t + 3 * at, c.lam_t);
+  store3(out.surface + 3 * at, c.surface);
+  store3(out.normal + 3 * at, c.normal);
+  out.geom[at] = c.geom;
+  out.miss[at] = c.miss;
+}
+
+// The contact, then the substep's end (xpbd._frame): v = dx / h * damp, x + dx, and the frame's
+// sums: force and friction multipliers times 1 / h^2 added, the contact point, normal and geom of a
+// touching particle kept, touching or-ed.
+__host__ __device__ __forceinline__ void contact_end(const ContactIn& in, const FrameSums& sums, const EndOut& out,
+                                                     int64_t scene, int q) {
+  const int64_t at = scene * in.particles + q;
+  const Contact c = contact_of(in, scene, q);
+  const bool touching = c.lam_n > 0.0f;
+  store3(out.x + 3 * at, load3(in.x + 3 * at) + c.dx);
+  store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
+  out.force[at] = sums.force[at] + c.lam_n * sums.alpha;
+  store3(out.friction + 3 * at, load3(sums.friction + 3 * at) + c.lam_t * sums.alpha);
+  store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + 3 * at));
+  store3(out.normal + 3 * at, touching ? c.normal : load3(sums.normal + 3 * at));
+  out.touching[at] = sums.touching[at] != 0 || touching;
+  out.geom[at] = touching ? c.geom : sums.geom[at];
+  out.miss[at] = c.miss;
 }
 
 #ifdef __CUDACC__
@@ -1210,6 +1263,45 @@ __global__ void __launch_bounds__(256) contact_kernel(ContactIn in, ContactOut o
   if (q < in.particles) contact_one(in, out, blockIdx.y, q);
 }
 
+__global__ void __launch_bounds__(256) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out) {
+  const int q = blockIdx.x * blockDim.x + threadIdx.x;
+  if (q < in.particles) contact_end(in, sums, out, blockIdx.y, q);
+}
+
+// The inputs of both contact handlers, checked; `grid` their launch.
+ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
+                          I32 near, F32 geoms, I32 types, float distance, float slack, int64_t cull) {
+  auto d = x.dimensions();
+  if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
+  const int64_t P = d[d.size() - 2];
+  const int64_t scenes = P ? x.element_count() / (3 * P) : 0;
+  const int64_t G = types.element_count();
+  if (G < 1 || geoms.dimensions().back() != kGeomFloats) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "geoms must be (G, 17) with G >= 1 and types (G,)");
+  }
+  *in = ContactIn{x.typed_data(), dx.typed_data(), lam_n.typed_data(), lam_t.typed_data(), w.typed_data(),
+                  geoms.typed_data(), mask.typed_data(), solved.typed_data(), near.typed_data(), types.typed_data(),
+                  0, 0, 0, 0, 0, static_cast<int>(P), static_cast<int>(G), distance, slack, cull != 0};
+  *grid = dim3(static_cast<unsigned>((P + 255) / 256), static_cast<unsigned>(scenes));
+  if (scenes == 0) return ffi::Error::Success();
+  if (dx.element_count() != x.element_count() || lam_t.element_count() != x.element_count() ||
+      lam_n.element_count() != static_cast<size_t>(scenes * P)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx, lam_t must be x's shape and lam_n (scenes, P)");
+  }
+  ffi::Error e = stride_of(w.element_count(), P, scenes, "w", &in->s_w);
+  if (e.failure()) return e;
+  if ((e = stride_of(mask.element_count(), P, scenes, "mask", &in->s_mask)).failure()) return e;
+  if ((e = stride_of(solved.element_count(), P, scenes, "solved", &in->s_solved)).failure()) return e;
+  if ((e = stride_of(near.element_count(), P, scenes, "near", &in->s_near)).failure()) return e;
+  return stride_of(geoms.element_count(), kGeomFloats * G, scenes, "geoms", &in->s_geoms);
+}
+
+ffi::Error launched(const char* what) {
+  const cudaError_t err = cudaGetLastError();
+  if (err != cudaSuccess) return ffi::Error(ffi::ErrorCode::kInternal, std::string(what) + " launch: " + cudaGetErrorString(err));
+  return ffi::Error::Success();
+}
+
 // x, dx (P, 3), lam_n (P,), lam_t (P, 3), w (P,), mask, solved, near (P,) int32, geoms (G, 17),
 // types (G,) int32; results dx, lam_n, lam_t, surface, normal, geom, miss. Attributes: the contact
 // distance, the cull's rounding slack, whether the frame has a cull.
@@ -1219,35 +1311,43 @@ ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_
                          ffi::ResultBuffer<ffi::F32> surface, ffi::ResultBuffer<ffi::F32> normal,
                          ffi::ResultBuffer<ffi::S32> geom, ffi::ResultBuffer<ffi::S32> miss, float distance,
                          float slack, int64_t cull) {
-  auto d = x.dimensions();
-  if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
-  const int64_t P = d[d.size() - 2];
-  const int64_t scenes = P ? x.element_count() / (3 * P) : 0;
-  const int64_t G = types.element_count();
-  if (G < 1 || geoms.dimensions().back() != kGeomFloats) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "geoms must be (G, 17) with G >= 1 and types (G,)");
-  }
-  if (scenes == 0) return ffi::Error::Success();
-  ContactIn in{x.typed_data(), dx.typed_data(), lam_n.typed_data(), lam_t.typed_data(), w.typed_data(),
-               geoms.typed_data(), mask.typed_data(), solved.typed_data(), near.typed_data(), types.typed_data(),
-               0, 0, 0, 0, 0, static_cast<int>(P), static_cast<int>(G), distance, slack, cull != 0};
-  if (dx.element_count() != x.element_count() || lam_t.element_count() != x.element_count() ||
-      lam_n.element_count() != static_cast<size_t>(scenes * P)) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx, lam_t must be x's shape and lam_n (scenes, P)");
-  }
-  ffi::Error e = stride_of(w.element_count(), P, scenes, "w", &in.s_w);
-  if (e.failure()) return e;
-  if ((e = stride_of(mask.element_count(), P, scenes, "mask", &in.s_mask)).failure()) return e;
-  if ((e = stride_of(solved.element_count(), P, scenes, "solved", &in.s_solved)).failure()) return e;
-  if ((e = stride_of(near.element_count(), P, scenes, "near", &in.s_near)).failure()) return e;
-  if ((e = stride_of(geoms.element_count(), kGeomFloats * G, scenes, "geoms", &in.s_geoms)).failure()) return e;
+  ContactIn in;
+  dim3 grid;
+  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack, cull);
+  if (e.failure() || grid.y == 0) return e;
   ContactOut out{dx_out->typed_data(), lam_n_out->typed_data(), lam_t_out->typed_data(), surface->typed_data(),
                  normal->typed_data(), geom->typed_data(), miss->typed_data()};
-  const dim3 grid(static_cast<unsigned>((P + 255) / 256), static_cast<unsigned>(scenes));
   contact_kernel<<<grid, 256, 0, stream>>>(in, out);
-  const cudaError_t err = cudaGetLastError();
-  if (err != cudaSuccess) return ffi::Error(ffi::ErrorCode::kInternal, std::string("contacts launch: ") + cudaGetErrorString(err));
-  return ffi::Error::Success();
+  return launched("contacts");
+}
+
+// The contacts, then the substep's end: inputs as contacts_impl's, then the frame's sums so far
+// (force (P,), friction (P, 3), touching (P,) int32, point, normal (P, 3), geom (P,) int32);
+// results x, v (P, 3) and the sums after the substep, and miss. Attributes: also h, damp, alpha.
+ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
+                            I32 near, F32 geoms, I32 types, F32 force, F32 friction, I32 touching, F32 point,
+                            F32 normal, I32 geom, ffi::ResultBuffer<ffi::F32> x_out, ffi::ResultBuffer<ffi::F32> v_out,
+                            ffi::ResultBuffer<ffi::F32> force_out, ffi::ResultBuffer<ffi::F32> friction_out,
+                            ffi::ResultBuffer<ffi::S32> touching_out, ffi::ResultBuffer<ffi::F32> point_out,
+                            ffi::ResultBuffer<ffi::F32> normal_out, ffi::ResultBuffer<ffi::S32> geom_out,
+                            ffi::ResultBuffer<ffi::S32> miss, float distance, float slack, int64_t cull, float h,
+                            float damp, float alpha) {
+  ContactIn in;
+  dim3 grid;
+  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack, cull);
+  if (e.failure() || grid.y == 0) return e;
+  const size_t p = lam_n.element_count();
+  if (force.element_count() != p || touching.element_count() != p || geom.element_count() != p ||
+      friction.element_count() != 3 * p || point.element_count() != 3 * p || normal.element_count() != 3 * p) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the frame's sums must be the scenes' (P,) and (P, 3) arrays");
+  }
+  const FrameSums sums{force.typed_data(), friction.typed_data(), point.typed_data(), normal.typed_data(),
+                       touching.typed_data(), geom.typed_data(), h, damp, alpha};
+  const EndOut out{x_out->typed_data(), v_out->typed_data(), force_out->typed_data(), friction_out->typed_data(),
+                   point_out->typed_data(), normal_out->typed_data(), touching_out->typed_data(),
+                   geom_out->typed_data(), miss->typed_data()};
+  contact_end_kernel<<<grid, 256, 0, stream>>>(in, sums, out);
+  return launched("contact end");
 }
 
 #endif  // __CUDACC__
@@ -1351,6 +1451,25 @@ extern "C" int VhrContactsHost(const float* x, const float* dx, const float* lam
   return 0;
 }
 
+// The contacts and the substep's end of one scene on the host: sums_in force, friction, point, normal
+// (floats) and touching, geom (int32); out x, v, force, friction, point, normal, then touching, geom,
+// miss (int32).
+extern "C" int VhrContactEndHost(const float* x, const float* dx, const float* lam_n, const float* lam_t,
+                                 const float* w, const int32_t* mask, const int32_t* solved, const int32_t* near,
+                                 const float* geoms, const int32_t* types, int particles, int geom_count,
+                                 float distance, float slack, int cull, const float* force, const float* friction,
+                                 const float* point, const float* normal, const int32_t* touching, const int32_t* geom,
+                                 float h, float damp, float alpha, float* x_out, float* v_out, float* force_out,
+                                 float* friction_out, float* point_out, float* normal_out, int32_t* touching_out,
+                                 int32_t* geom_out, int32_t* miss) {
+  const ContactIn in{x, dx, lam_n, lam_t, w, geoms, mask, solved, near, types, 0, 0, 0, 0, 0,
+                     particles, geom_count, distance, slack, cull != 0};
+  const FrameSums sums{force, friction, point, normal, touching, geom, h, damp, alpha};
+  const EndOut out{x_out, v_out, force_out, friction_out, point_out, normal_out, touching_out, geom_out, miss};
+  for (int q = 0; q < particles; ++q) contact_end(in, sums, out, 0, q);
+  return 0;
+}
+
 #ifdef __CUDACC__
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                               ffi::Ffi::Bind()
@@ -1434,4 +1553,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContacts, contacts_impl,
                                   .Attr<float>("distance")
                                   .Attr<float>("slack")
                                   .Attr<int64_t>("cull"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContactEnd, contact_end_impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::PlatformStream<cudaStream_t>>()
+                                  .Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()   // x, dx, lam_n, lam_t, w
+                                  .Arg<I32>().Arg<I32>().Arg<I32>()                         // mask, solved, near
+                                  .Arg<F32>().Arg<I32>()                                    // geoms, types
+                                  .Arg<F32>().Arg<F32>().Arg<I32>().Arg<F32>().Arg<F32>().Arg<I32>()  // the sums
+                                  .Ret<F32>().Ret<F32>()                                    // x, v
+                                  .Ret<F32>().Ret<F32>().Ret<ffi::Buffer<ffi::S32>>()       // force, friction, touching
+                                  .Ret<F32>().Ret<F32>().Ret<ffi::Buffer<ffi::S32>>()       // point, normal, geom
+                                  .Ret<ffi::Buffer<ffi::S32>>()                             // miss
+                                  .Attr<float>("distance")
+                                  .Attr<float>("slack")
+                                  .Attr<int64_t>("cull")
+                                  .Attr<float>("h")
+                                  .Attr<float>("damp")
+                                  .Attr<float>("alpha"));
 #endif  // __CUDACC__

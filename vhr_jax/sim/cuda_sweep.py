@@ -10,6 +10,10 @@ after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair
 ``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
 ``find_pairs`` is the frame's self-collision pair search (``neighbors.neighbor_pairs``, the same
 list slot for slot) with a scene's grid, sort and half-shell search in one block's shared memory.
+``contacts_end`` is a substep's contacts with the rigid geoms and the substep's end (positions,
+velocities, the frame's force and contact sums; ``xpbd._contacts_xla`` and ``xpbd._substep_end``),
+a thread a particle; ``contacts`` the contact step alone, which the tests compare with XLA's on
+every particle.
 
 The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
 one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
@@ -115,6 +119,7 @@ def ensure_registered() -> None:
     jax.ffi.register_ffi_target(PAIRS_TARGET, jax.ffi.pycapsule(handle.VhrXpbdSweepPairs), platform="CUDA")
     jax.ffi.register_ffi_target(SEARCH_TARGET, jax.ffi.pycapsule(handle.VhrPairSearch), platform="CUDA")
     jax.ffi.register_ffi_target(CONTACTS_TARGET, jax.ffi.pycapsule(handle.VhrContacts), platform="CUDA")
+    jax.ffi.register_ffi_target(CONTACT_END_TARGET, jax.ffi.pycapsule(handle.VhrContactEnd), platform="CUDA")
     _registered.add(TARGET)
 
 
@@ -337,6 +342,8 @@ def host_find_pairs(lib, x, mask, *, radius: float, capacity: int, per_particle:
 
 #: The contacts kernel.
 CONTACTS_TARGET = "vhr_contacts"
+#: The contacts followed by the substep's end (positions, velocities, the frame's sums).
+CONTACT_END_TARGET = "vhr_contact_end"
 #: Floats of a geom in the contacts kernel's table: pos (3), rot (9, row-major), size (3), mu_s, mu_k.
 GEOM_FLOATS = 17
 #: The geom types the contacts kernel knows (``colliders.GeomType``: plane, sphere, capsule,
@@ -398,3 +405,59 @@ def host_contacts(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
                            ctypes.c_int(g), ctypes.c_float(distance), ctypes.c_float(slack), ctypes.c_int(int(cull)),
                            *map(ptr, outs))
     return tuple(outs[:6]) + (outs[6] != 0,)
+
+
+def _end_outputs(p: int):
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
+    return (f32(p, 3), f32(p, 3), f32(p), f32(p, 3), i32(p), f32(p, 3), f32(p, 3), i32(p), i32(p))
+
+
+def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, *, distance: float, slack: float,
+                 cull: bool, h: float, damp: float, alpha: float):
+    """`contacts`, then the substep's end in the same kernel (``xpbd._frame`` with one iteration):
+    v = dx / h * damp, x + dx, and the frame's sums.
+
+    Args (beyond `contacts`'):
+      sums: (force (P,), friction (P, 3), touching (P,) bool, point (P, 3), normal (P, 3), geom (P,)
+        int32), the frame's sums before this substep.
+      h: the substep [s]; damp: the velocity damping factor; alpha: 1 / h^2.
+
+    Returns:
+      (x (P, 3), v (P, 3), the sums after the substep as `sums`, miss (P,) bool).
+    """
+    types = np.asarray(types, np.int32)
+    if not set(types.tolist()) <= set(CONTACT_TYPES):
+        raise ValueError(f"the CUDA contacts know geom types {CONTACT_TYPES}, the world has {sorted(set(types.tolist()))}")
+    ensure_registered()
+    p = x.shape[0]
+    ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
+    f32 = lambda a: jnp.asarray(a).astype(jnp.float32)  # noqa: E731
+    force, friction, touching, point, normal, geom = sums
+    call = jax.ffi.ffi_call(CONTACT_END_TARGET, _end_outputs(p), vmap_method="expand_dims")
+    out = call(f32(x), f32(dx), f32(lam_n), f32(lam_t), f32(w), ints(mask), ints(solved), ints(near), geoms,
+               jnp.asarray(types), f32(force), f32(friction), ints(touching), f32(point), f32(normal), ints(geom),
+               distance=np.float32(distance), slack=np.float32(slack), cull=np.int64(int(cull)), h=np.float32(h),
+               damp=np.float32(damp), alpha=np.float32(alpha))
+    x, v, force, friction, touching, point, normal, geom, miss = out
+    return x, v, (force, friction, touching != 0, point, normal, geom), miss != 0
+
+
+def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, *, distance: float,
+                      slack: float, cull: bool, h: float, damp: float, alpha: float):
+    """`contacts_end` of one scene by the host library (`build_host`), on NumPy arrays."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
+    i = lambda a: np.ascontiguousarray(np.asarray(a).astype(np.int32))  # noqa: E731
+    force, friction, touching, point, normal, geom = sums
+    keep = [f(x), f(dx), f(lam_n), f(lam_t), f(w), i(mask), i(solved), i(near), f(geoms), i(types),
+            f(force), f(friction), f(point), f(normal), i(touching), i(geom)]
+    p, g = keep[0].shape[0], keep[9].shape[0]
+    outs = [np.zeros(s.shape, s.dtype) for s in _end_outputs(p)]  # x, v, force, friction, touching, point, normal, ...
+    order = [outs[0], outs[1], outs[2], outs[3], outs[5], outs[6], outs[4], outs[7], outs[8]]
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    handle.VhrContactEndHost(*map(ptr, keep[:10]), ctypes.c_int(p), ctypes.c_int(g), ctypes.c_float(distance),
+                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(ptr, keep[10:]), ctypes.c_float(h),
+                             ctypes.c_float(damp), ctypes.c_float(alpha), *map(ptr, order))
+    x, v, force, friction, touching, point, normal, geom, miss = outs
+    return x, v, (force, friction, touching != 0, point, normal, geom), miss != 0

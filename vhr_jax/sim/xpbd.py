@@ -938,27 +938,48 @@ def _cuda_contacts_apply(colliders) -> bool:
     return set(np.asarray(colliders.geom_type).tolist()) <= set(cuda_sweep.CONTACT_TYPES)
 
 
-def _contacts_cuda(colliders, config: SolverConfig, cull: _ContactCull | None, x, dx, lam_n, lam_t, w, mask):
-    """`_contacts_xla` by the CUDA kernel (``cuda_sweep.contacts``), with `_contacts_xla`'s backward
-    pass (gradients to the geoms' poses, sizes and friction too)."""
+def _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface=None, normal=None, geom=None):
+    """The substep's new positions and velocities and the frame's sums after it: force and friction
+    multipliers times 1 / h^2 added; where a particle touches (lam_n > 0), its contact point, normal
+    and geom kept and `touching` set (with geoms: `surface` given). sums: (force, friction, touching,
+    point, normal, geom)."""
+    force, friction, touching, point, nrm, gidx = sums
+    if surface is not None:
+        in_contact = lam_n > 0
+        touching = touching | in_contact
+        point = jnp.where(in_contact[:, None], surface, point)
+        nrm = jnp.where(in_contact[:, None], normal, nrm)
+        gidx = jnp.where(in_contact, geom, gidx)
+    sums = (force + lam_n * alpha_scale, friction + lam_t * alpha_scale, touching, point, nrm, gidx)
+    return x + dx, dx / h * damp, sums
+
+
+def _contacts_end_cuda(colliders, config: SolverConfig, cull: _ContactCull | None, x, dx, lam_n, lam_t, w, mask, sums,
+                       h, alpha_scale):
+    """`_contacts_xla` and `_substep_end` in one CUDA kernel (``cuda_sweep.contacts_end``), with their
+    XLA forms' backward pass. Returns (x, v, sums, miss)."""
     types = np.asarray(colliders.geom_type)
     p = x.shape[0]
     idx = cull.idx if cull is not None else jnp.zeros((1,), jnp.int32)
     near = cull.near if cull is not None else jnp.zeros(p, bool)
     solved = cull.solved if cull is not None else jnp.zeros(p, bool)
+    damp = float(np.exp(-config.damping * h))  # a constant of the config (the XLA path's, to float32 rounding)
 
-    def reference(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved):
+    def reference(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums):
         world = colliders.replace(pos=pos, rot=rot, size=size, friction=friction)
         frame_cull = None if cull is None else cull._replace(idx=idx, near=near, solved=solved)
-        return _contacts_xla(world, config, frame_cull, x, dx, lam_n, lam_t, w, mask)
+        dx, lam_n, lam_t, surface, normal, geom, miss = _contacts_xla(world, config, frame_cull, x, dx, lam_n, lam_t,
+                                                                       w, mask)
+        return _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface, normal, geom) + (miss,)
 
-    def kernel(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved):
+    def kernel(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums):
         geoms = cuda_sweep.contact_geoms(pos, rot, size, friction, friction * config.kinetic_friction_ratio)
-        return cuda_sweep.contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
-                                   distance=config.contact_distance, slack=_CULL_SLACK_M, cull=cull is not None)
+        return cuda_sweep.contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums,
+                                       distance=config.contact_distance, slack=_CULL_SLACK_M, cull=cull is not None,
+                                       h=h, damp=damp, alpha=alpha_scale)
 
     return _with_backward_of(reference, kernel)(colliders.pos, colliders.rot, colliders.size, colliders.friction, x,
-                                                dx, lam_n, lam_t, w, mask, idx, near, solved)
+                                                dx, lam_n, lam_t, w, mask, idx, near, solved, tuple(sums))
 
 
 def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState, gripper_target):
@@ -971,9 +992,9 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     gravity = jnp.asarray(config.gravity, dtype)
     damp = jnp.exp(-config.damping * h).astype(dtype)
     has_geoms = colliders is not None and colliders.geom_count > 0
-    solve_contacts = _contacts_xla
-    if has_geoms and config.color_update == "cuda" and _cuda_contacts_apply(colliders):
-        solve_contacts = _contacts_cuda
+    # The CUDA path (one iteration a substep: the contacts are its last projection) runs the contacts
+    # and the substep's end in one kernel where it knows every geom.
+    fused_end = has_geoms and config.color_update == "cuda" and _cuda_contacts_apply(colliders)
     counts = blocks = slots = None
     if config.method == "jacobi":
         counts = _constraint_counts(model)
@@ -1081,32 +1102,24 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     lam_l = lam_new
                     lam_lv = lam_lv + step_l
                     dx = dx + w[:, None] * step_l
-            if has_geoms:
+            if has_geoms and not fused_end:
                 with jax.named_scope("contacts"):
-                    dx, lam_n, lam_t, surface, normal, geom, miss = solve_contacts(
+                    dx, lam_n, lam_t, surface, normal, geom, miss = _contacts_xla(
                         colliders, config, cull, x, dx, lam_n, lam_t, w, mask)
-        v = dx / h * damp
-        x = x + dx
         force, friction, anchor, touching, point, nrm, gidx, missed = acc
+        sums = (force, friction, touching, point, nrm, gidx)
+        if fused_end:
+            with jax.named_scope("contacts"):
+                x, v, sums, miss = _contacts_end_cuda(colliders, config, cull, x, dx, lam_n, lam_t, w, mask, sums, h,
+                                                      alpha_scale)
+        else:
+            x, v, sums = _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface, normal, geom)
         if cull is not None:
             missed = missed | jnp.any(miss & mask & (w > 0))
-        if has_geoms:
-            in_contact = lam_n > 0
-            touching = touching | in_contact
-            point = jnp.where(in_contact[:, None], surface, point)
-            nrm = jnp.where(in_contact[:, None], normal, nrm)
-            gidx = jnp.where(in_contact, geom, gidx)
-        acc = (
-            force + lam_n * alpha_scale,
-            friction + lam_t * alpha_scale,
-            anchor + (jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0)
-                      + jnp.sum(lam_lv, axis=0)) * alpha_scale,
-            touching,
-            point,
-            nrm,
-            gidx,
-            missed,
-        )
+        force, friction, touching, point, nrm, gidx = sums
+        anchor = anchor + (jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0)
+                           + jnp.sum(lam_lv, axis=0)) * alpha_scale
+        acc = (force, friction, anchor, touching, point, nrm, gidx, missed)
         return (x, v, acc), None
 
     acc0 = (
