@@ -217,6 +217,9 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
+# The cuda row with the contacts and the substep's end as one CUDA kernel (SolverConfig.cuda_contacts, off by
+# default until a GPU has run it), beside the cuda row without (gen_updates with GEN_UPDATES=cuda).
+has gen_contacts && step gen_contacts ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).
 has gen_components && step gen_components ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components

@@ -124,3 +124,9 @@ def test_auto_colour_update_is_the_fastest_sweep_on_a_gpu_and_the_tasks_elsewher
     assert config_lib.task_config(data, tasks.Task.BATHING).solver_config.color_update == "kernel"
     with pytest.raises(ValueError, match="data.color_update must be auto, scatter"):
         config_lib.DataConfig(color_update="fast")
+    # The cuda path's options reach the solver (the contacts kernel is off unless asked for).
+    data = config_lib.DataConfig(task=config_lib.TaskChoice.DRESSING, color_update="cuda")
+    assert not config_lib.task_config(data, tasks.Task.DRESSING).solver_config.cuda_contacts
+    on = config_lib.task_config(dataclasses.replace(data, cuda_contacts=True, cuda_x0="global"), tasks.Task.DRESSING)
+    assert on.solver_config.cuda_contacts and on.solver_config.cuda_x0 == "global"
+    assert cli.apply_overrides(config_lib.preset("paper", "dressing"), ["data.cuda_contacts=true"]).data.cuda_contacts

@@ -86,6 +86,8 @@ class DataConfig:
         None: the task's).
       cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared`` or ``global``
         (``xpbd.SolverConfig.cuda_x0``; None: the task's).
+      cuda_contacts: the ``cuda`` path's contacts and substep end as one CUDA kernel
+        (``xpbd.SolverConfig.cuda_contacts``; None: the task's).
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -119,6 +121,7 @@ class DataConfig:
     kernel_layout: str | None = None
     cuda_threads: int | None = None
     cuda_x0: str | None = None
+    cuda_contacts: bool | None = None
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -444,7 +447,8 @@ def task_config(data: DataConfig, task: tasks.Task):
     else:
         base, max_frames = tasks.default_config(task), None
     max_frames = data.max_frames if data.max_frames is not None else max_frames
-    solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0")}
+    solver = {name: getattr(data, name) for name in ("color_update", "kernel_layout", "cuda_threads", "cuda_x0",
+                                                     "cuda_contacts")}
     solver["color_update"] = resolve_color_update(data.color_update, base.solver_config)
     if data.spacing_scale == 1.0 and max_frames is None and data.substeps is None and all(
             v is None for v in solver.values()):

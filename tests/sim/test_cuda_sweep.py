@@ -135,7 +135,8 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
         monkeypatch.setattr(cuda_sweep, "sweep", host)
     model, colliders, path = _grasped_drape()
     frames = 10
-    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32) for u in ("scatter", "cuda")}
+    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32, cuda_contacts=u == "cuda")
+               for u in ("scatter", "cuda")}
 
     def scatter_frames(state, targets):
         def body(s, target):
@@ -546,3 +547,47 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib)
     newly = np.asarray(want[4]) & ~before
     assert newly.sum() > 50 and (np.asarray(want[4]) & before).sum() > 50
     assert np.all(np.asarray(want[7])[~np.asarray(want[4])] == -1)
+
+
+def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
+    """The contacts' custom calls lowered for CUDA without a GPU (as the sweep's are above): under vmap
+    over 3 scenes the particles' arrays enter with the scenes' axis, inverse masses, mask, the geom table
+    and the static geom types shared (a size-1 axis); the results' shapes and dtypes and the
+    attributes are those the handlers bind (VhrContacts, VhrContactEnd)."""
+    monkeypatch.setattr(cuda_sweep, "ensure_registered", lambda: None)
+    colliders = _contact_worlds()["dressing body"]
+    g, p = colliders.geom_count, 50
+    geoms = cuda_sweep.contact_geoms(colliders.pos, colliders.rot, colliders.size, colliders.friction,
+                                     colliders.friction * 0.8)
+    types = np.asarray(colliders.geom_type)
+    w, mask = jnp.ones(p), jnp.ones(p, bool)
+    x = jnp.zeros((3, p, 3))
+    kw = dict(distance=0.005, slack=1e-6, cull=True)
+    one = jax.vmap(lambda x, dx, ln, lt, s, n: cuda_sweep.contacts(x, dx, ln, lt, w, mask, s, n, geoms, types, **kw))
+    text = jax.jit(one).trace(x, x, x[..., 0], x, x[..., 0] > 0, x[..., 0] > 0).lower(
+        lowering_platforms=("cuda",)).as_text()
+    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_contacts(" in line]
+    assert len(call) == 1
+    operands, results = call[0].split("-> (")
+    assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, "
+            f"tensor<1x{p}xi32>, tensor<3x{p}xi32>, tensor<3x{p}xi32>, tensor<1x{g}x17xf32>, tensor<1x{g}xi32>)") in operands
+    assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, "
+                              f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}xi32>)")
+    assert "cull = 1 : i64" in call[0] and "distance = 5.000000e-03 : f32" in call[0]
+
+    sums = (x[..., 0], x, x[..., 0] > 0, x, x, x[..., 0].astype(jnp.int32))
+    end = jax.vmap(lambda x, dx, s: cuda_sweep.contacts_end(x, dx, jnp.zeros(p), jnp.zeros((p, 3)), w, mask, mask,
+                                                            mask, geoms, types, s, h=1e-3, damp=0.99, alpha=1e6, **kw))
+    text = jax.jit(end).trace(x, x, sums).lower(lowering_platforms=("cuda",)).as_text()
+    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_contact_end(" in line]
+    assert len(call) == 1
+    operands, results = call[0].split("-> (")
+    assert call[0].split("@vhr_contact_end(")[1].split(")")[0].count("%") == 16
+    assert (f"tensor<1x{g}x17xf32>, tensor<1x{g}xi32>, tensor<3x{p}xf32>, "
+                                                f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}x3xf32>, "
+                                                f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>)") in operands
+    assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, "
+                              f"tensor<3x{p}xi32>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, "
+                              f"tensor<3x{p}xi32>)")
+    for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"), ("alpha", "1.000000e+06 : f32")):
+        assert f"{name} = {value}" in call[0], name

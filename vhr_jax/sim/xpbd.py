@@ -165,6 +165,10 @@ class SolverConfig:
       cuda_x0: where the ``"cuda"`` sweep reads x0: ``"shared"`` (copied into shared memory beside
         dx), ``"global"`` (where it lies, through the read-only cache; half the shared memory a
         scene, so more scenes to an SM), ``"auto"`` (shared where both fit a block).
+      cuda_contacts: the ``"cuda"`` path also runs each substep's contacts with the rigid geoms and
+        the substep's end in one CUDA kernel (``cuda_sweep.contacts_end``; every primitive type, not
+        meshes); tested equal to the XLA contacts through its host build, not yet run on a GPU, so
+        off by default.
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -198,6 +202,7 @@ class SolverConfig:
     kernel_layout: Literal["components", "vec4"] = "vec4"
     cuda_threads: int | None = None
     cuda_x0: Literal["auto", "shared", "global"] = "auto"
+    cuda_contacts: bool = False
 
     def __post_init__(self):
         errors = []
@@ -994,7 +999,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     has_geoms = colliders is not None and colliders.geom_count > 0
     # The CUDA path (one iteration a substep: the contacts are its last projection) runs the contacts
     # and the substep's end in one kernel where it knows every geom.
-    fused_end = has_geoms and config.color_update == "cuda" and _cuda_contacts_apply(colliders)
+    fused_end = (has_geoms and config.color_update == "cuda" and config.cuda_contacts
+                 and _cuda_contacts_apply(colliders))
     counts = blocks = slots = None
     if config.method == "jacobi":
         counts = _constraint_counts(model)

@@ -89,7 +89,7 @@ def solver_config(task: Task, config: TaskConfig | None = None) -> xpbd.SolverCo
 def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames: int | None = None,
                   substeps: int | None = None, color_update: str | None = None,
                   kernel_layout: str | None = None, cuda_threads: int | None = None,
-                  cuda_x0: str | None = None) -> TaskConfig:
+                  cuda_x0: str | None = None, cuda_contacts: bool | None = None) -> TaskConfig:
     """A task config with coarser or finer cloth, shorter trajectories and/or other substeps.
 
     Args:
@@ -103,6 +103,7 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
       kernel_layout: the kernel sweep's particle layout (``xpbd.SolverConfig.kernel_layout``).
       cuda_threads, cuda_x0: the CUDA sweep's block size and where it reads x0
         (``xpbd.SolverConfig.cuda_threads``, ``cuda_x0``).
+      cuda_contacts: the CUDA path's contacts kernel (``xpbd.SolverConfig.cuda_contacts``).
 
     Returns:
       The new config (validated).
@@ -112,7 +113,8 @@ def scaled_config(config: TaskConfig, *, spacing_scale: float = 1.0, max_frames:
         solver = dataclasses.replace(solver, substeps=substeps)
     if color_update is not None:
         solver = dataclasses.replace(solver, color_update=color_update)
-    for name, value in (("kernel_layout", kernel_layout), ("cuda_threads", cuda_threads), ("cuda_x0", cuda_x0)):
+    for name, value in (("kernel_layout", kernel_layout), ("cuda_threads", cuda_threads), ("cuda_x0", cuda_x0),
+                        ("cuda_contacts", cuda_contacts)):
         if value is not None:
             solver = dataclasses.replace(solver, **{name: value})
     trajectory = config.trajectory if max_frames is None else config.trajectory.compressed(max_frames)
