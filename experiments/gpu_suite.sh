@@ -219,6 +219,8 @@ if has gen_updates; then
 fi
 # The cuda row with the contacts and the substep's end as one CUDA kernel (SolverConfig.cuda_contacts, off by
 # default until a GPU has run it), beside the cuda row without (gen_updates with GEN_UPDATES=cuda).
+# The same with the force labels as one CUDA block a frame too (LabelConfig.kernel, off by default likewise).
+has gen_cuda_all && step gen_cuda_all ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true --override data.label_kernel=cuda
 has gen_contacts && step gen_contacts ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).

@@ -130,3 +130,7 @@ def test_auto_colour_update_is_the_fastest_sweep_on_a_gpu_and_the_tasks_elsewher
     on = config_lib.task_config(dataclasses.replace(data, cuda_contacts=True, cuda_x0="global"), tasks.Task.DRESSING)
     assert on.solver_config.cuda_contacts and on.solver_config.cuda_x0 == "global"
     assert cli.apply_overrides(config_lib.preset("paper", "dressing"), ["data.cuda_contacts=true"]).data.cuda_contacts
+    assert config_lib.label_config(config_lib.DataConfig()).kernel == "xla"
+    assert config_lib.label_config(config_lib.DataConfig(label_kernel="cuda")).kernel == "cuda"
+    with pytest.raises(ValueError, match="data.label_kernel must be xla, cuda or none"):
+        config_lib.DataConfig(label_kernel="triton")

@@ -38,6 +38,7 @@ from flax import struct
 from vhr_jax import safe
 from vhr_jax.packing import pack_slots
 from vhr_jax.sense.observation import Observation, PointKind
+from vhr_jax.sim import cuda_sweep
 
 #: The VHR paper's label radius eps [m] and distance exponent xi.
 PAPER_LABEL_RADIUS_M = 0.0312
@@ -54,11 +55,16 @@ class LabelConfig:
       contact_capacity: None (every particle is tested against the object points) or M, the
         contacts packed per frame before the test; a frame with more is flagged
         (``Labels.contact_overflow``) and not valid. The same labels up to float32 rounding.
+      kernel: how the forces are spread: ``"xla"``, or ``"cuda"``, one CUDA block a frame
+        (``cuda_sweep.label_forces``: the same labels up to float32 rounding; a CUDA GPU and nvcc;
+        tested through its host build, not yet run on a GPU). Frames too large for a block's shared
+        memory keep the XLA form.
     """
 
     radius_m: float = PAPER_LABEL_RADIUS_M
     exponent: float = PAPER_LABEL_EXPONENT
     contact_capacity: int | None = None
+    kernel: str = "xla"
 
     def __post_init__(self):
         errors = []
@@ -69,6 +75,8 @@ class LabelConfig:
             errors.append(f"exponent must be >= 0, got {self.exponent}")
         if self.contact_capacity is not None and int(self.contact_capacity) < 1:
             errors.append(f"contact_capacity must be >= 1 or None, got {self.contact_capacity}")
+        if self.kernel not in ("xla", "cuda"):
+            errors.append(f"kernel must be 'xla' or 'cuda', got {self.kernel!r}")
         if errors:
             raise ValueError("invalid LabelConfig: " + "; ".join(errors))
 
@@ -145,7 +153,7 @@ def _recompute_weights() -> bool:
 
 
 def distribute_forces(points, point_mask, contact_points, contact_forces, contact_mask,
-                      *, radius: float, exponent: float, recompute: bool | None = None):
+                      *, radius: float, exponent: float, recompute: bool | None = None, kernel: str = "xla"):
     """Spreads contact forces over points with inverse-distance weights inside a radius.
 
     Args:
@@ -156,10 +164,14 @@ def distribute_forces(points, point_mask, contact_points, contact_forces, contac
       recompute: compute the (P, N) weights again for the sum over contacts instead of keeping
         them from the sum over points (the same bits either way). None: on an accelerator, where
         keeping them wrote and read 3.2 GB a generation step for 256 dressing frames.
+      kernel: ``LabelConfig.kernel``; ``"cuda"`` where the frame fits a block (``cuda_sweep.label_fits``).
 
     Returns:
       force: (N,) [N]; unassigned: () force that reached no point [N].
     """
+    if kernel == "cuda" and cuda_sweep.label_fits(points.shape[0], contact_points.shape[0]):
+        return cuda_sweep.label_forces(points, point_mask, contact_points, contact_forces, contact_mask,
+                                       radius=radius, exponent=exponent)
     recompute = _recompute_weights() if recompute is None else recompute
     contact_forces = jnp.where(contact_mask, contact_forces, 0.0)
     weight, within = _weights(points, point_mask, contact_points, radius, exponent)
@@ -209,7 +221,7 @@ def make_labels(obs: Observation, contacts, config: LabelConfig = LabelConfig(),
         points, tested, tested_mask, overflow = pack_contacts(points, forces, contact_mask, int(config.contact_capacity))
     force, unassigned = distribute_forces(
         obs.points[:slots], on_object[:slots], points, tested, tested_mask,
-        radius=config.radius_m, exponent=config.exponent,
+        radius=config.radius_m, exponent=config.exponent, kernel=config.kernel,
     )
     force = jnp.where(on_object, jnp.pad(force, (0, n - slots)), 0.0)
     return Labels(

@@ -591,3 +591,41 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
                               f"tensor<3x{p}xi32>)")
     for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"), ("alpha", "1.000000e+06 : f32")):
         assert f"{name} = {value}" in call[0], name
+
+
+@pytest.mark.parametrize("exponent", [0.5, 1.3])
+def test_the_cuda_labels_equal_the_xla_labels(exponent, host_lib):
+    """``cuda_sweep.label_forces`` (one block a frame: each contact's weight sum, then each point's share
+    of every contact) spreads the forces as ``labels.distribute_forces`` does, for the paper's exponent
+    (rsqrt of sqrt) and another (pow): 2,048 object points with holes in their mask, 1,536 contact slots of
+    which 400 are real, some lying exactly on points (all their force to those), some reaching no point
+    (their force unassigned); under vmap over 2 frames on a GPU."""
+    from vhr_jax import labels
+
+    rng = np.random.default_rng(9)
+    n, m = 2048, 1536
+    points = rng.uniform(0, 0.3, (2, n, 3)).astype(np.float32)
+    point_mask = rng.uniform(size=(2, n)) > 0.1
+    contacts = rng.uniform(0, 0.3, (2, m, 3)).astype(np.float32)
+    contacts[:, :5] = points[:, :5]  # on points
+    contacts[:, 5:10] += 1.0  # far from every point
+    forces = rng.uniform(0, 2, (2, m)).astype(np.float32)
+    contact_mask = np.broadcast_to(np.arange(m) < 400, (2, m))
+    kw = dict(radius=labels.PAPER_LABEL_RADIUS_M, exponent=exponent)
+    want = jax.jit(jax.vmap(lambda *a: labels.distribute_forces(*a, **kw)))(points, point_mask, contacts, forces,
+                                                                           contact_mask)
+    if ON_GPU:
+        got = jax.jit(jax.vmap(lambda *a: cuda_sweep.label_forces(*a, **kw)))(points, point_mask, contacts, forces,
+                                                                             contact_mask)
+    else:
+        scenes = [cuda_sweep.host_label_forces(host_lib, points[b], point_mask[b], contacts[b], forces[b],
+                                               contact_mask[b], **kw) for b in range(2)]
+        got = (np.stack([s[0] for s in scenes]), np.stack([s[1] for s in scenes]))
+    force, unassigned = (np.asarray(a) for a in want)
+    np.testing.assert_allclose(np.asarray(got[0]), force, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got[1]), unassigned, rtol=1e-5)
+    assert np.all(unassigned >= forces[:, 5:10].sum(-1) - 1e-5) and np.all((force > 0).sum(-1) > 500)
+    np.testing.assert_allclose(force.sum(-1) + unassigned, forces[:, :400].sum(-1), rtol=1e-4)  # no force lost
+    with pytest.raises(ValueError, match="20000 points and 1536 contacts need"):
+        cuda_sweep.label_forces(np.zeros((20000, 3)), np.ones(20000, bool), contacts[0], forces[0], contact_mask[0],
+                                **kw)

@@ -970,6 +970,108 @@ __host__ __device__ __forceinline__ void contact_end(const ContactIn& in, const 
   out.miss[at] = c.miss;
 }
 
+// ---- Force labels (cuda_sweep.label_forces) ----
+//
+// labels.distribute_forces for one scene in one block: the frame's contacts spread their forces
+// over the object points within eps with inverse-distance weights d^-xi (a contact lying on points
+// puts all its weight on those). Pass 1, a thread a contact: its weights' sum over the points (or
+// the count of points it lies on) and whether it reaches any point (the force of one that reaches
+// none is unassigned); pass 2, a thread a point: the sum over the contacts of weight / sum x
+// force. Points (x, y, z, valid) and contacts (x, y, z, force; 0 where masked) are read from shared
+// memory; d^2 = (dx dx + dy dy) + dz dz, unfused, as labels._weights forms it.
+
+struct LabelIn {
+  const float *points, *contacts, *forces;
+  const int32_t *point_mask, *contact_mask;
+  int64_t s_points, s_point_mask, s_contacts, s_forces, s_contact_mask;  // per-scene strides (0: shared)
+  int n, m;             // points, contacts
+  float r2, exponent;   // eps^2, xi
+  bool paper;           // xi = 0.5: d^-xi = rsqrt(sqrt(d^2))
+};
+
+__host__ __device__ __forceinline__ float label_weight(float d2, const LabelIn& in) {
+#ifdef __CUDA_ARCH__
+  return in.paper ? rsqrtf(sqrtf(d2)) : powf(d2, -0.5f * in.exponent);
+#else
+  return in.paper ? 1.0f / std::sqrt(std::sqrt(d2)) : std::pow(d2, -0.5f * in.exponent);
+#endif
+}
+
+__host__ __device__ __forceinline__ void accumulate_float(float* at, float v) {
+#ifdef __CUDA_ARCH__
+  atomicAdd(at, v);
+#else
+  *at += v;
+#endif
+}
+
+__host__ __device__ __forceinline__ size_t label_bytes(int n, int m) {
+  return sizeof(float) * (4 * static_cast<size_t>(n) + 6 * static_cast<size_t>(m) + 4);
+}
+
+// One scene: smem holds label_bytes(n, m); writes force (n,) and unassigned (1,).
+__host__ __device__ __forceinline__ void label_scene(const LabelIn& in, int64_t scene, float* smem, float* force,
+                                                     float* unassigned, int tid, int step) {
+  float* P = smem;                 // (n, 4): x, y, z, valid
+  float* C = P + 4 * in.n;         // (m, 4): x, y, z, force (0 where masked)
+  float* total = C + 4 * in.m;     // (m,): the weights' sum, or the points a contact lies on
+  float* exact = total + in.m;     // (m,): 1 where a contact lies on a point
+  float* sum = exact + in.m;       // the unassigned force
+  const float* points = in.points + scene * in.s_points;
+  const int32_t* pmask = in.point_mask + scene * in.s_point_mask;
+  const float* contacts = in.contacts + scene * in.s_contacts;
+  const float* forces = in.forces + scene * in.s_forces;
+  const int32_t* cmask = in.contact_mask + scene * in.s_contact_mask;
+  for (int k = tid; k < in.n; k += step) {
+    for (int c = 0; c < 3; ++c) P[4 * k + c] = points[3 * k + c];
+    P[4 * k + 3] = pmask[k] != 0 ? 1.0f : 0.0f;
+  }
+  for (int k = tid; k < in.m; k += step) {
+    for (int c = 0; c < 3; ++c) C[4 * k + c] = contacts[3 * k + c];
+    C[4 * k + 3] = cmask[k] != 0 ? forces[k] : 0.0f;
+  }
+  if (tid == 0) sum[0] = 0.0f;
+  block_sync();
+  for (int k = tid; k < in.m; k += step) {
+    total[k] = 0.0f;
+    exact[k] = 0.0f;
+    if (cmask[k] == 0) continue;
+    const V3 c = load3(C + 4 * k);
+    float inverse = 0.0f;
+    int on = 0;
+    bool reached = false;
+    for (int j = 0; j < in.n; ++j) {
+      if (P[4 * j + 3] == 0.0f) continue;
+      const float d2 = norm_sq(c - load3(P + 4 * j));
+      if (!(d2 < in.r2)) continue;
+      reached = true;
+      if (d2 == 0.0f) ++on;
+      else inverse += label_weight(d2, in);
+    }
+    total[k] = on > 0 ? static_cast<float>(on) : inverse;
+    exact[k] = on > 0 ? 1.0f : 0.0f;
+    if (!reached) accumulate_float(sum, C[4 * k + 3]);
+  }
+  block_sync();
+  for (int j = tid; j < in.n; j += step) {
+    float f = 0.0f;
+    if (P[4 * j + 3] != 0.0f) {
+      const V3 pj = load3(P + 4 * j);
+      for (int k = 0; k < in.m; ++k) {
+        const float fk = C[4 * k + 3];
+        if (fk == 0.0f) continue;  // masked, or no force to spread
+        const float d2 = norm_sq(load3(C + 4 * k) - pj);
+        if (!(d2 < in.r2)) continue;
+        const float w = exact[k] != 0.0f ? (d2 == 0.0f ? 1.0f : 0.0f) : (d2 > 0.0f ? label_weight(d2, in) : 0.0f);
+        f += safe_div(w, total[k]) * fk;
+      }
+    }
+    force[j] = f;
+  }
+  block_sync();
+  if (tid == 0) unassigned[0] = sum[0];
+}
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -1350,6 +1452,50 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
   return launched("contact end");
 }
 
+// The labels: a block a scene.
+__global__ void __launch_bounds__(512) label_kernel(LabelIn in, float* force, float* unassigned) {
+  extern __shared__ float4 label_smem[];
+  const int64_t scene = blockIdx.x;
+  label_scene(in, scene, reinterpret_cast<float*>(label_smem), force + scene * in.n, unassigned + scene, threadIdx.x,
+              blockDim.x);
+}
+
+// points (N, 3), point_mask (N,) int32, contacts (M, 3), forces (M,), contact_mask (M,) int32;
+// results force (N,) and unassigned (1,). Attributes: eps^2, xi, whether xi is the paper's 0.5.
+ffi::Error labels_impl(cudaStream_t stream, F32 points, I32 point_mask, F32 contacts, F32 forces, I32 contact_mask,
+                       ffi::ResultBuffer<ffi::F32> force, ffi::ResultBuffer<ffi::F32> unassigned, float r2,
+                       float exponent, int64_t paper) {
+  auto dp = points.dimensions(), dc = contacts.dimensions();
+  if (dp.size() < 2 || dp.back() != 3 || dc.size() < 2 || dc.back() != 3) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "points and contacts must be (..., N, 3) and (..., M, 3)");
+  }
+  const int64_t n = dp[dp.size() - 2], m = dc[dc.size() - 2];
+  const int64_t scenes = static_cast<int64_t>(unassigned->element_count());
+  if (scenes == 0 || n == 0) return ffi::Error::Success();
+  LabelIn in{points.typed_data(), contacts.typed_data(), forces.typed_data(), point_mask.typed_data(),
+             contact_mask.typed_data(), 0, 0, 0, 0, 0, static_cast<int>(n), static_cast<int>(m), r2, exponent, paper != 0};
+  ffi::Error e = stride_of(points.element_count(), 3 * n, scenes, "points", &in.s_points);
+  if (e.failure()) return e;
+  if ((e = stride_of(point_mask.element_count(), n, scenes, "point_mask", &in.s_point_mask)).failure()) return e;
+  if (m > 0) {
+    if ((e = stride_of(contacts.element_count(), 3 * m, scenes, "contacts", &in.s_contacts)).failure()) return e;
+    if ((e = stride_of(forces.element_count(), m, scenes, "forces", &in.s_forces)).failure()) return e;
+    if ((e = stride_of(contact_mask.element_count(), m, scenes, "contact_mask", &in.s_contact_mask)).failure()) return e;
+  }
+  int device = 0, limit = 0;
+  cudaGetDevice(&device);
+  cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+  const size_t bytes = label_bytes(in.n, in.m);
+  if (bytes > static_cast<size_t>(limit)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the labels of " + std::to_string(n) + " points and " +
+                                                            std::to_string(m) + " contacts need " + std::to_string(bytes) +
+                                                            " bytes of shared memory, a block may have " + std::to_string(limit));
+  }
+  cudaFuncSetAttribute(label_kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
+  label_kernel<<<static_cast<unsigned>(scenes), 512, bytes, stream>>>(in, force->typed_data(), unassigned->typed_data());
+  return launched("labels");
+}
+
 #endif  // __CUDACC__
 
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
@@ -1470,6 +1616,16 @@ extern "C" int VhrContactEndHost(const float* x, const float* dx, const float* l
   return 0;
 }
 
+// The labels of one scene on the host.
+extern "C" int VhrLabelForcesHost(const float* points, const int32_t* point_mask, const float* contacts,
+                                  const float* forces, const int32_t* contact_mask, int n, int m, float r2,
+                                  float exponent, int paper, float* force, float* unassigned) {
+  const LabelIn in{points, contacts, forces, point_mask, contact_mask, 0, 0, 0, 0, 0, n, m, r2, exponent, paper != 0};
+  std::vector<float> scratch(label_bytes(n, m) / sizeof(float));
+  label_scene(in, 0, scratch.data(), force, unassigned, 0, 1);
+  return 0;
+}
+
 #ifdef __CUDACC__
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                               ffi::Ffi::Bind()
@@ -1571,4 +1727,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContactEnd, contact_end_impl,
                                   .Attr<float>("h")
                                   .Attr<float>("damp")
                                   .Attr<float>("alpha"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrLabelForces, labels_impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::PlatformStream<cudaStream_t>>()
+                                  .Arg<F32>()   // points
+                                  .Arg<I32>()   // point_mask
+                                  .Arg<F32>()   // contacts
+                                  .Arg<F32>()   // forces
+                                  .Arg<I32>()   // contact_mask
+                                  .Ret<F32>()   // force
+                                  .Ret<F32>()   // unassigned
+                                  .Attr<float>("r2")
+                                  .Attr<float>("exponent")
+                                  .Attr<int64_t>("paper"));
 #endif  // __CUDACC__

@@ -120,6 +120,7 @@ def ensure_registered() -> None:
     jax.ffi.register_ffi_target(SEARCH_TARGET, jax.ffi.pycapsule(handle.VhrPairSearch), platform="CUDA")
     jax.ffi.register_ffi_target(CONTACTS_TARGET, jax.ffi.pycapsule(handle.VhrContacts), platform="CUDA")
     jax.ffi.register_ffi_target(CONTACT_END_TARGET, jax.ffi.pycapsule(handle.VhrContactEnd), platform="CUDA")
+    jax.ffi.register_ffi_target(LABELS_TARGET, jax.ffi.pycapsule(handle.VhrLabelForces), platform="CUDA")
     _registered.add(TARGET)
 
 
@@ -461,3 +462,58 @@ def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, ty
                              ctypes.c_float(damp), ctypes.c_float(alpha), *map(ptr, order))
     x, v, force, friction, touching, point, normal, geom, miss = outs
     return x, v, (force, friction, touching != 0, point, normal, geom), miss != 0
+
+
+#: The force labels kernel.
+LABELS_TARGET = "vhr_label_forces"
+
+
+def label_bytes(n: int, m: int) -> int:
+    """Shared memory of a scene's labels: 16 bytes a point, 24 a contact and a few scalars."""
+    return 4 * (4 * n + 6 * m + 4)
+
+
+def label_fits(n: int, m: int) -> bool:
+    """Whether `label_forces` holds a scene of `n` points and `m` contacts in a block's shared memory."""
+    return label_bytes(n, m) <= SHARED_MEMORY_BYTES
+
+
+def _label_attrs(radius: float, exponent: float) -> dict:
+    # The threshold as labels._weights compares: the Python product, rounded to float32.
+    return dict(r2=np.float32(radius * radius), exponent=np.float32(exponent),
+                paper=np.int64(exponent == 0.5))
+
+
+def label_forces(points, point_mask, contact_points, contact_forces, contact_mask, *, radius: float, exponent: float):
+    """``labels.distribute_forces`` as one CUDA block a scene (arguments and results as there: force
+    (N,), unassigned ()). Not differentiable (labels are targets): the inputs are stop_gradient-ed.
+    Under ``jax.vmap`` the scenes are the kernel's blocks."""
+    n, m = points.shape[0], contact_points.shape[0]
+    if not label_fits(n, m):
+        raise ValueError(f"the CUDA labels hold a scene in shared memory: {n} points and {m} contacts need "
+                         f"{label_bytes(n, m)} bytes, a block has at most {SHARED_MEMORY_BYTES}; use the XLA labels")
+    ensure_registered()
+    f32 = lambda a: jax.lax.stop_gradient(jnp.asarray(a)).astype(jnp.float32)  # noqa: E731
+    ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
+    out = (jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((1,), jnp.float32))
+    call = jax.ffi.ffi_call(LABELS_TARGET, out, vmap_method="expand_dims")
+    force, unassigned = call(f32(points), ints(point_mask), f32(contact_points), f32(contact_forces),
+                             ints(contact_mask), **_label_attrs(radius, exponent))
+    return force, unassigned[0]
+
+
+def host_label_forces(lib, points, point_mask, contact_points, contact_forces, contact_mask, *, radius: float,
+                      exponent: float):
+    """`label_forces` of one scene by the host library (`build_host`), on NumPy arrays."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
+    i = lambda a: np.ascontiguousarray(np.asarray(a).astype(np.int32))  # noqa: E731
+    keep = [f(points), i(point_mask), f(contact_points), f(contact_forces), i(contact_mask)]
+    n, m = keep[0].shape[0], keep[2].shape[0]
+    force, unassigned = np.zeros(n, np.float32), np.zeros(1, np.float32)
+    attrs = _label_attrs(radius, exponent)
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    handle.VhrLabelForcesHost(*map(ptr, keep), ctypes.c_int(n), ctypes.c_int(m), ctypes.c_float(attrs["r2"]),
+                              ctypes.c_float(attrs["exponent"]), ctypes.c_int(int(attrs["paper"])), ptr(force),
+                              ptr(unassigned))
+    return force, unassigned[0]
