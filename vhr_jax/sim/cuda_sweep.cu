@@ -32,9 +32,10 @@
 // pj (M,) int32 and count (1,) int32, extra attributes distance, mu_s and mu_k; results dx, the
 // stale-overlap shift (P, 3) and two scratch buffers.
 //
-// Two more kernels of the solver's CUDA path live here: the frame's self-collision pair search
-// (VhrPairSearch, a block a scene) and a substep's contacts with the rigid geoms followed by the
-// substep's end (VhrContactEnd, a thread a particle; VhrContacts, the contacts alone).
+// More kernels of the CUDA path live here: the frame's self-collision pair search (VhrPairSearch, a
+// block a scene), a substep's contacts with the rigid geoms followed by the substep's end
+// (VhrContactEnd, a thread a particle; VhrContacts, the contacts alone) and the frame's force labels
+// (VhrLabelForces, a block a frame).
 //
 // Compiled by nvcc for the GPU; compiled as plain C++ (no CUDA) it is the same projection on the
 // host, rows one after another (VhrXpbdSweepHost, and the host entries of the other kernels), which

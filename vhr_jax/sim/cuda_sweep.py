@@ -14,13 +14,17 @@ list slot for slot) with a scene's grid, sort and half-shell search in one block
 velocities, the frame's force and contact sums; ``xpbd._contacts_xla`` and ``xpbd._substep_end``),
 a thread a particle; ``contacts`` the contact step alone, which the tests compare with XLA's on
 every particle.
+``label_forces`` spreads a frame's contact forces over its object points (``labels.distribute_forces``)
+as one block a frame. The search runs wherever the solver runs ``"cuda"``; the contacts and the labels
+only where asked for (``SolverConfig.cuda_contacts``, ``LabelConfig.kernel``) until a GPU has run them.
 
 The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
 one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
 named by a hash of the source, the architecture and the JAX headers, so it is built once per
 machine. Compiled as plain C++ (``build_host``, any C++ compiler) the same source is the
-projection on the host, rows one after another: ``host_sweep`` (and ``host_find_pairs``), which
-the tests compare with the XLA forms where no GPU is.
+projection on the host, rows one after another: ``host_sweep`` (and ``host_find_pairs``,
+``host_contacts``, ``host_contacts_end``, ``host_label_forces``), which the tests compare with the XLA
+forms where no GPU is.
 """
 
 from __future__ import annotations

@@ -1050,7 +1050,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         lam_t = jnp.zeros_like(x)
         lam_l = zeros_p  # tether multipliers (<= 0) and their force directions summed
         lam_lv = jnp.zeros_like(x)
-        phi = normal = geom = surface = None
+        normal = geom = surface = None
         # The CUDA sweep projects the frame's self-collision pairs too, in the same kernel.
         fused_pairs = config.color_update == "cuda" and config.self_collision and pairs is not None
         for _ in range(config.iterations):
