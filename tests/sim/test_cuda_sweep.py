@@ -591,6 +591,8 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
                               f"tensor<3x{p}xi32>)")
     for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"), ("alpha", "1.000000e+06 : f32")):
         assert f"{name} = {value}" in call[0], name
+    with pytest.raises(ValueError, match=r"know geom types \(0, 2, 3, 4, 5, 6\), the world has \[2, 3, 4, 7\]"):
+        cuda_sweep.contacts(x[0], x[0], x[0, :, 0], x[0], w, mask, mask, mask, geoms, np.append(types, 7), **kw)
 
 
 @pytest.mark.parametrize("exponent", [0.5, 1.3])

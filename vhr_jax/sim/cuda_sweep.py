@@ -363,6 +363,14 @@ def contact_geoms(pos, rot, size, mu_s, mu_k) -> jax.Array:
     return jnp.concatenate([pos, rot.reshape(g, 9), size, mu_s[:, None], mu_k[:, None]], axis=1).astype(jnp.float32)
 
 
+def _contact_types(types) -> np.ndarray:
+    """The static geom types as the kernels take them, (G,) int32; raises on a type they do not know."""
+    types = np.asarray(types, np.int32)
+    if not set(types.tolist()) <= set(CONTACT_TYPES):
+        raise ValueError(f"the CUDA contacts know geom types {CONTACT_TYPES}, the world has {sorted(set(types.tolist()))}")
+    return types
+
+
 def _contact_outputs(p: int):
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
@@ -384,9 +392,7 @@ def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distan
       (dx, lam_n, lam_t, surface (P, 3), normal (P, 3), geom (P,) int32, miss (P,) bool); under
       ``jax.vmap`` the scenes are the kernel's grid rows.
     """
-    types = np.asarray(types, np.int32)
-    if not set(types.tolist()) <= set(CONTACT_TYPES):
-        raise ValueError(f"the CUDA contacts know geom types {CONTACT_TYPES}, the world has {sorted(set(types.tolist()))}")
+    types = _contact_types(types)
     ensure_registered()
     p = x.shape[0]
     ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
@@ -431,9 +437,7 @@ def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums,
     Returns:
       (x (P, 3), v (P, 3), the sums after the substep as `sums`, miss (P,) bool).
     """
-    types = np.asarray(types, np.int32)
-    if not set(types.tolist()) <= set(CONTACT_TYPES):
-        raise ValueError(f"the CUDA contacts know geom types {CONTACT_TYPES}, the world has {sorted(set(types.tolist()))}")
+    types = _contact_types(types)
     ensure_registered()
     p = x.shape[0]
     ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
