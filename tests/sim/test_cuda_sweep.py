@@ -551,8 +551,9 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib)
 
 def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     """The contacts' custom calls lowered for CUDA without a GPU (as the sweep's are above): under vmap
-    over 3 scenes the particles' arrays enter with the scenes' axis, inverse masses, mask, the geom table
-    and the static geom types shared (a size-1 axis); the results' shapes and dtypes and the
+    over 3 scenes the particles' arrays enter with the scenes' axis, inverse masses, mask, the geom table,
+    the static geom types and (for the substep's end) the fresh multipliers shared (a size-1 axis: the
+    handlers read each input with its own per-scene stride, 0 for these); the results' shapes and dtypes and the
     attributes are those the handlers bind (VhrContacts, VhrContactEnd)."""
     monkeypatch.setattr(cuda_sweep, "ensure_registered", lambda: None)
     colliders = _contact_worlds()["dressing body"]
@@ -583,6 +584,9 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
     assert len(call) == 1
     operands, results = call[0].split("-> (")
     assert call[0].split("@vhr_contact_end(")[1].split(")")[0].count("%") == 16
+    # The substep's fresh multipliers are constants shared by the scenes (a size-1 axis), as the solver passes them.
+    assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, tensor<1x{p}x3xf32>, tensor<1x{p}xf32>, "
+            f"tensor<1x{p}xi32>") in operands
     assert (f"tensor<1x{g}x17xf32>, tensor<1x{g}xi32>, tensor<3x{p}xf32>, "
                                                 f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}x3xf32>, "
                                                 f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>)") in operands

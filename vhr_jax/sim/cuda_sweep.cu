@@ -846,6 +846,7 @@ struct ContactIn {
   int particles, geom_count;
   float distance, slack;
   bool cull;
+  int64_t s_x = 0, s_dx = 0, s_lam_n = 0, s_lam_t = 0;  // per-scene strides of the particles' inputs (0: shared)
 };
 
 // The frame's sums a substep adds to (the solver's acc), read by the substep's end (contact_end).
@@ -853,6 +854,7 @@ struct FrameSums {
   const float *force, *friction, *point, *normal;
   const int32_t *touching, *geom;
   float h, damp, alpha;  // substep [s], velocity damping factor, 1 / h^2
+  int64_t s_force = 0, s_friction = 0, s_point = 0, s_normal = 0, s_touching = 0, s_geom = 0;  // (0: shared)
 };
 
 struct ContactOut {
@@ -884,8 +886,7 @@ __host__ __device__ __forceinline__ void store3(float* p, V3 v) {
 
 // One particle q of scene `scene`: its closest geom, contact projection and friction.
 __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int64_t scene, int q) {
-  const int64_t at = scene * in.particles + q;
-  const V3 x0 = load3(in.x + 3 * at), dx = load3(in.dx + 3 * at);
+  const V3 x0 = load3(in.x + scene * in.s_x + 3 * q), dx = load3(in.dx + scene * in.s_dx + 3 * q);
   const V3 p = x0 + dx;
   const float* geoms = in.geoms + scene * in.s_geoms;
   const bool solved = !in.cull || in.solved[scene * in.s_solved + q] != 0;
@@ -925,11 +926,11 @@ __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int6
   const V3 surface = p - best_n * phi;
   const float wq = in.w[scene * in.s_w + q];
   const bool can = in.mask[scene * in.s_mask + q] != 0 && wq > 0.0f;
-  const float lam0 = in.lam_n[at];
+  const float lam0 = in.lam_n[scene * in.s_lam_n + q];
   const float lam = can ? max_of(lam0 + safe_div(-(phi - in.distance), wq), 0.0f) : 0.0f;
   V3 moved = dx + best_n * (wq * (lam - lam0));
   const V3 slip = moved - best_n * dot(moved, best_n);
-  const V3 lt0 = load3(in.lam_t + 3 * at);
+  const V3 lt0 = load3(in.lam_t + scene * in.s_lam_t + 3 * q);
   const V3 cand = lt0 - V3{safe_div(slip.x, wq), safe_div(slip.y, wq), safe_div(slip.z, wq)};
   const float cand_norm = safe_norm3(cand);
   const float* G = geoms + kGeomFloats * best_g;
@@ -960,14 +961,14 @@ __host__ __device__ __forceinline__ void contact_end(const ContactIn& in, const 
   const int64_t at = scene * in.particles + q;
   const Contact c = contact_of(in, scene, q);
   const bool touching = c.lam_n > 0.0f;
-  store3(out.x + 3 * at, load3(in.x + 3 * at) + c.dx);
+  store3(out.x + 3 * at, load3(in.x + scene * in.s_x + 3 * q) + c.dx);
   store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
-  out.force[at] = sums.force[at] + c.lam_n * sums.alpha;
-  store3(out.friction + 3 * at, load3(sums.friction + 3 * at) + c.lam_t * sums.alpha);
-  store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + 3 * at));
-  store3(out.normal + 3 * at, touching ? c.normal : load3(sums.normal + 3 * at));
-  out.touching[at] = sums.touching[at] != 0 || touching;
-  out.geom[at] = touching ? c.geom : sums.geom[at];
+  out.force[at] = sums.force[scene * sums.s_force + q] + c.lam_n * sums.alpha;
+  store3(out.friction + 3 * at, load3(sums.friction + scene * sums.s_friction + 3 * q) + c.lam_t * sums.alpha);
+  store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + scene * sums.s_point + 3 * q));
+  store3(out.normal + 3 * at, touching ? c.normal : load3(sums.normal + scene * sums.s_normal + 3 * q));
+  out.touching[at] = sums.touching[scene * sums.s_touching + q] != 0 || touching;
+  out.geom[at] = touching ? c.geom : sums.geom[scene * sums.s_geom + q];
   out.miss[at] = c.miss;
 }
 
@@ -1371,13 +1372,14 @@ __global__ void __launch_bounds__(256) contact_end_kernel(ContactIn in, FrameSum
   if (q < in.particles) contact_end(in, sums, out, blockIdx.y, q);
 }
 
-// The inputs of both contact handlers, checked; `grid` their launch.
+// The inputs of both contact handlers, checked; `grid` their launch. `out_count`: the elements of a
+// (scenes, P, 3) result, which sets the scenes (each input may be the scenes' or shared by them).
 ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
-                          I32 near, F32 geoms, I32 types, float distance, float slack, int64_t cull) {
+                          I32 near, F32 geoms, I32 types, float distance, float slack, int64_t cull, size_t out_count) {
   auto d = x.dimensions();
   if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
   const int64_t P = d[d.size() - 2];
-  const int64_t scenes = P ? x.element_count() / (3 * P) : 0;
+  const int64_t scenes = P ? static_cast<int64_t>(out_count) / (3 * P) : 0;
   const int64_t G = types.element_count();
   if (G < 1 || geoms.dimensions().back() != kGeomFloats) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "geoms must be (G, 17) with G >= 1 and types (G,)");
@@ -1387,12 +1389,12 @@ ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F
                   0, 0, 0, 0, 0, static_cast<int>(P), static_cast<int>(G), distance, slack, cull != 0};
   *grid = dim3(static_cast<unsigned>((P + 255) / 256), static_cast<unsigned>(scenes));
   if (scenes == 0) return ffi::Error::Success();
-  if (dx.element_count() != x.element_count() || lam_t.element_count() != x.element_count() ||
-      lam_n.element_count() != static_cast<size_t>(scenes * P)) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx, lam_t must be x's shape and lam_n (scenes, P)");
-  }
-  ffi::Error e = stride_of(w.element_count(), P, scenes, "w", &in->s_w);
+  ffi::Error e = stride_of(x.element_count(), 3 * P, scenes, "x", &in->s_x);
   if (e.failure()) return e;
+  if ((e = stride_of(dx.element_count(), 3 * P, scenes, "dx", &in->s_dx)).failure()) return e;
+  if ((e = stride_of(lam_n.element_count(), P, scenes, "lam_n", &in->s_lam_n)).failure()) return e;
+  if ((e = stride_of(lam_t.element_count(), 3 * P, scenes, "lam_t", &in->s_lam_t)).failure()) return e;
+  if ((e = stride_of(w.element_count(), P, scenes, "w", &in->s_w)).failure()) return e;
   if ((e = stride_of(mask.element_count(), P, scenes, "mask", &in->s_mask)).failure()) return e;
   if ((e = stride_of(solved.element_count(), P, scenes, "solved", &in->s_solved)).failure()) return e;
   if ((e = stride_of(near.element_count(), P, scenes, "near", &in->s_near)).failure()) return e;
@@ -1416,7 +1418,8 @@ ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_
                          float slack, int64_t cull) {
   ContactIn in;
   dim3 grid;
-  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack, cull);
+  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack,
+                                cull, dx_out->element_count());
   if (e.failure() || grid.y == 0) return e;
   ContactOut out{dx_out->typed_data(), lam_n_out->typed_data(), lam_t_out->typed_data(), surface->typed_data(),
                  normal->typed_data(), geom->typed_data(), miss->typed_data()};
@@ -1437,15 +1440,18 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
                             float damp, float alpha) {
   ContactIn in;
   dim3 grid;
-  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack, cull);
+  ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack,
+                                cull, x_out->element_count());
   if (e.failure() || grid.y == 0) return e;
-  const size_t p = lam_n.element_count();
-  if (force.element_count() != p || touching.element_count() != p || geom.element_count() != p ||
-      friction.element_count() != 3 * p || point.element_count() != 3 * p || normal.element_count() != 3 * p) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the frame's sums must be the scenes' (P,) and (P, 3) arrays");
-  }
-  const FrameSums sums{force.typed_data(), friction.typed_data(), point.typed_data(), normal.typed_data(),
-                       touching.typed_data(), geom.typed_data(), h, damp, alpha};
+  FrameSums sums{force.typed_data(), friction.typed_data(), point.typed_data(), normal.typed_data(),
+                 touching.typed_data(), geom.typed_data(), h, damp, alpha};
+  const int64_t P = in.particles, scenes = grid.y;
+  if ((e = stride_of(force.element_count(), P, scenes, "force", &sums.s_force)).failure()) return e;
+  if ((e = stride_of(friction.element_count(), 3 * P, scenes, "friction", &sums.s_friction)).failure()) return e;
+  if ((e = stride_of(point.element_count(), 3 * P, scenes, "point", &sums.s_point)).failure()) return e;
+  if ((e = stride_of(normal.element_count(), 3 * P, scenes, "normal", &sums.s_normal)).failure()) return e;
+  if ((e = stride_of(touching.element_count(), P, scenes, "touching", &sums.s_touching)).failure()) return e;
+  if ((e = stride_of(geom.element_count(), P, scenes, "geom", &sums.s_geom)).failure()) return e;
   const EndOut out{x_out->typed_data(), v_out->typed_data(), force_out->typed_data(), friction_out->typed_data(),
                    point_out->typed_data(), normal_out->typed_data(), touching_out->typed_data(),
                    geom_out->typed_data(), miss->typed_data()};
