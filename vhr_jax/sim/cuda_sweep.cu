@@ -1478,7 +1478,7 @@ ffi::Error labels_impl(cudaStream_t stream, F32 points, I32 point_mask, F32 cont
   }
   const int64_t n = dp[dp.size() - 2], m = dc[dc.size() - 2];
   const int64_t scenes = static_cast<int64_t>(unassigned->element_count());
-  if (scenes == 0 || n == 0) return ffi::Error::Success();
+  if (scenes == 0) return ffi::Error::Success();  // no points: every contact's force is unassigned
   LabelIn in{points.typed_data(), contacts.typed_data(), forces.typed_data(), point_mask.typed_data(),
              contact_mask.typed_data(), 0, 0, 0, 0, 0, static_cast<int>(n), static_cast<int>(m), r2, exponent, paper != 0};
   ffi::Error e = stride_of(points.element_count(), 3 * n, scenes, "points", &in.s_points);
