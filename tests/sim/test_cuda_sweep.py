@@ -81,25 +81,16 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
             xpbd.step(model, None, state, jnp.zeros(3), config=xpbd.SolverConfig(color_update="cuda"))
 
 
-def _host_contact_call(host_lib):
-    """`cuda_sweep.contacts` by its host build, called back from the program scene by scene."""
-    def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, **kw):
-        def call(*arrays):
-            return cuda_sweep.host_contacts(host_lib, *arrays, types, **kw)
-        p = x.shape[0]
-        f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-        shapes = (f32(p, 3), f32(p), f32(p, 3), f32(p, 3), f32(p, 3), jax.ShapeDtypeStruct((p,), jnp.int32),
-                  jax.ShapeDtypeStruct((p,), bool))
-        return jax.pure_callback(call, shapes, x, dx, lam_n, lam_t, w, mask, solved, near, geoms,
-                                 vmap_method="sequential")
-    return contacts
+def _spy(monkeypatch, name: str, calls: list, host):
+    """Replaces ``cuda_sweep.<name>`` by a wrapper that records the shape of its first argument in
+    `calls` (once per trace) and runs the kernel: on a GPU the real one, elsewhere `host`."""
+    run = getattr(cuda_sweep, name) if ON_GPU else host
+    monkeypatch.setattr(cuda_sweep, name, lambda x, *a, **k: calls.append(x.shape) or run(x, *a, **k))
 
 
-def _host_contact_end_call(host_lib, called):
+def _host_contact_end_call(host_lib):
     """`cuda_sweep.contacts_end` by its host build, called back from the program scene by scene."""
     def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, **kw):
-        called.append(x.shape)
-
         def call(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums):
             return cuda_sweep.host_contacts_end(host_lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
                                                 sums, **kw)
@@ -121,12 +112,8 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     path's. The sphere's contacts and the substep's end run in one kernel (``cuda_sweep.contacts_end``).
     On a CPU the kernels are their host builds, called back from the program per scene."""
     ended = []
-    if ON_GPU:
-        real = cuda_sweep.contacts_end
-        monkeypatch.setattr(cuda_sweep, "contacts_end", lambda x, *a, **k: ended.append(x.shape) or real(x, *a, **k))
-    else:
-        monkeypatch.setattr(cuda_sweep, "contacts_end", _host_contact_end_call(host_lib, ended))
-
+    _spy(monkeypatch, "contacts_end", ended, _host_contact_end_call(host_lib))
+    if not ON_GPU:
         def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
             def call(packed, x0, dx):
                 return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
@@ -234,13 +221,11 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
 
 
-def _host_search(host_lib, searched):
+def _host_search(host_lib):
     """`cuda_sweep.find_pairs` by its host build, called back from the program scene by scene."""
     from vhr_jax.sim import neighbors
 
     def search(x, mask, *, rest_positions=None, capacity, **settings):
-        searched.append(x.shape)
-
         def call(x, mask, rest):
             found = cuda_sweep.host_find_pairs(host_lib, x, mask, rest_positions=rest, capacity=capacity, **settings)
             return tuple(np.asarray(getattr(found, f)) for f in FIELDS)
@@ -259,11 +244,8 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     the gradient of the end positions with respect to the start positions is the "kernel" path's
     (both take the XLA forms' backward passes). On a CPU the kernels are their host builds."""
     searched = []
-    if ON_GPU:
-        real = cuda_sweep.find_pairs
-        monkeypatch.setattr(cuda_sweep, "find_pairs", lambda x, *a, **k: searched.append(x.shape) or real(x, *a, **k))
-    else:
-        monkeypatch.setattr(cuda_sweep, "find_pairs", _host_search(host_lib, searched))
+    _spy(monkeypatch, "find_pairs", searched, _host_search(host_lib))
+    if not ON_GPU:
         def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
             def call(packed, x0, dx, w, pi, pj, count):
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
