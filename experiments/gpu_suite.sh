@@ -217,19 +217,20 @@ if has gen_updates; then
     step "gen_$update" ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=$update
   done
 fi
-# The cuda row with the contacts and the substep's end as one CUDA kernel (SolverConfig.cuda_contacts, off by
-# default until a GPU has run it), beside the cuda row without (gen_updates with GEN_UPDATES=cuda).
-# The same with the force labels as one CUDA block a frame too (LabelConfig.kernel, off by default likewise).
+# The cuda row with its tethers, contacts and substep end as one CUDA kernel and the labels as one CUDA block a
+# frame, named (both are on by default: gen_updates with GEN_UPDATES=cuda runs the same), and without either
+# (the XLA forms: SolverConfig.cuda_contacts=False, LabelConfig.kernel="xla").
 has gen_cuda_all && step gen_cuda_all ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true --override data.label_kernel=cuda
-has gen_contacts && step gen_contacts ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true
+has gen_xla_contacts && step gen_xla_contacts ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=false --override data.label_kernel=xla
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).
 has gen_components && step gen_components ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=kernel --override data.kernel_layout=components
 # The kernel row with an older package (BASE: a folder holding an exported vhr_jax/, e.g.
-# `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call.
+# `git archive 928b900 vhr_jax | tar -x -C .peers/base`, carried), the baseline of the same call (GEN_BASE_ARGS:
+# more arguments, e.g. "--override data.cuda_contacts=true").
 if has gen_base; then
   if [ -n "${BASE:-}" ] && [ -d "$BASE/vhr_jax" ]; then
-    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=${GEN_UPDATE:-kernel}
+    PYTHONPATH="$BASE:${PYTHONPATH:-}" step gen_base ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=${GEN_UPDATE:-kernel} ${GEN_BASE_ARGS:-}
   else
     echo "== gen_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
   fi
@@ -245,8 +246,9 @@ if has hlo_gns; then
   for f in "$OUT"/hlo_gns/*.hlo.txt.gz; do [ -f "$f" ] && $PY experiments/hlo_fusions.py "$f" --top 40 --scopes encode,process,decode,radius_graph,compact_batch_edges > "${f%.hlo.txt.gz}.kernels.jsonl" 2> "${f%.hlo.txt.gz}.kernels.txt"; done
 fi
 # Where a generation step's time goes (op time per named scope: solver parts, neighbour list,
-# observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep.
-has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=${GEN_UPDATE:-kernel} --profile
+# observation), then its cost at half the substeps and at twice the scenes, all with the kernel sweep
+# (GEN_PROFILE_ARGS: more arguments, e.g. "--override data.cuda_contacts=true").
+has gen_profile && XLA_FLAGS=$NOCB step gen_profile ${GEN_PROFILE_LIMIT:-130} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 1 --override data.color_update=${GEN_UPDATE:-kernel} ${GEN_PROFILE_ARGS:-} --profile
 # The self-collision neighbour list on real full-size gown states: occupancy, and its time reading all
 # 27 C slots against the task's candidate_capacity and smaller ones, each with both selections (same lists checked bit for bit).
 has neighbors && step neighbors ${NEIGHBORS_LIMIT:-150} $PY experiments/bench_neighbors.py --trajectories ${NEIGHBORS_SCENES:-8} --frames ${NEIGHBORS_FRAMES:-0} --stride 4 --candidates ${NEIGHBORS_L:-none,task,320,256} --selections ${NEIGHBORS_SELECTIONS:-compact,sort}

@@ -124,13 +124,25 @@ def test_auto_colour_update_is_the_fastest_sweep_on_a_gpu_and_the_tasks_elsewher
     assert config_lib.task_config(data, tasks.Task.BATHING).solver_config.color_update == "kernel"
     with pytest.raises(ValueError, match="data.color_update must be auto, scatter"):
         config_lib.DataConfig(color_update="fast")
-    # The cuda path's options reach the solver (the contacts kernel is off unless asked for).
+    # The cuda path's options reach the solver (the contacts kernel is on unless turned off).
     data = config_lib.DataConfig(task=config_lib.TaskChoice.DRESSING, color_update="cuda")
-    assert not config_lib.task_config(data, tasks.Task.DRESSING).solver_config.cuda_contacts
-    on = config_lib.task_config(dataclasses.replace(data, cuda_contacts=True, cuda_x0="global"), tasks.Task.DRESSING)
-    assert on.solver_config.cuda_contacts and on.solver_config.cuda_x0 == "global"
-    assert cli.apply_overrides(config_lib.preset("paper", "dressing"), ["data.cuda_contacts=true"]).data.cuda_contacts
+    assert config_lib.task_config(data, tasks.Task.DRESSING).solver_config.cuda_contacts
+    off = config_lib.task_config(dataclasses.replace(data, cuda_contacts=False, cuda_x0="global"), tasks.Task.DRESSING)
+    assert not off.solver_config.cuda_contacts and off.solver_config.cuda_x0 == "global"
+    assert not cli.apply_overrides(config_lib.preset("paper", "dressing"),
+                                   ["data.cuda_contacts=false"]).data.cuda_contacts
+    # The labels kernel: auto (the default) is the CUDA one on a GPU where its kernels build, XLA's elsewhere.
+    assert config_lib.DataConfig().label_kernel == "auto"
+    assert config_lib.resolve_label_kernel("auto", "gpu", lambda: True) == "cuda"
+    assert config_lib.resolve_label_kernel(None, "gpu", lambda: True) == "cuda"
+    assert config_lib.resolve_label_kernel("auto", "gpu", lambda: False) == "xla"
+    assert config_lib.resolve_label_kernel("auto", "cpu", lambda: True) == "xla"
+    for choice in ("xla", "cuda"):
+        assert config_lib.resolve_label_kernel(choice, "cpu", lambda: False) == choice
+    monkeypatch.setattr(cuda_sweep, "available", lambda: True)  # on the "gpu" backend above
+    assert config_lib.label_config(config_lib.DataConfig()).kernel == "cuda"
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     assert config_lib.label_config(config_lib.DataConfig()).kernel == "xla"
     assert config_lib.label_config(config_lib.DataConfig(label_kernel="cuda")).kernel == "cuda"
-    with pytest.raises(ValueError, match="data.label_kernel must be xla, cuda or none"):
+    with pytest.raises(ValueError, match="data.label_kernel must be auto, xla, cuda or none"):
         config_lib.DataConfig(label_kernel="triton")

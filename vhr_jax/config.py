@@ -86,10 +86,11 @@ class DataConfig:
         None: the task's).
       cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared`` or ``global``
         (``xpbd.SolverConfig.cuda_x0``; None: the task's).
-      cuda_contacts: the ``cuda`` path's contacts and substep end as one CUDA kernel
-        (``xpbd.SolverConfig.cuda_contacts``; None: the task's).
-      label_kernel: how the force labels are spread, ``xla`` or ``cuda`` (``labels.LabelConfig.kernel``;
-        None: ``xla``).
+      cuda_contacts: the ``cuda`` path's tethers, contacts and substep end as one CUDA kernel
+        (``xpbd.SolverConfig.cuda_contacts``, on by default; None: the task's).
+      label_kernel: how the force labels are spread (``labels.LabelConfig.kernel``): ``auto`` (the
+        default, also None): ``cuda`` on a GPU where nvcc builds the CUDA kernels, else ``xla``
+        (``resolve_label_kernel``); or ``xla`` or ``cuda``.
       particles: the paper's "-particle" variant: ground-truth cloth particles replace the cloth cloud.
       noise_m: standard deviation of Gaussian noise on the observed points, training and evaluation [m].
       capacity: observation points N (0: the preset's).
@@ -124,7 +125,7 @@ class DataConfig:
     cuda_threads: int | None = None
     cuda_x0: str | None = None
     cuda_contacts: bool | None = None
-    label_kernel: str | None = None
+    label_kernel: str | None = "auto"
     particles: bool = False
     noise_m: float = 0.0
     capacity: int = 0
@@ -171,8 +172,8 @@ class DataConfig:
             errors.append(f"data.kernel_layout must be components, vec4 or none, got {self.kernel_layout!r}")
         if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
             errors.append(f"data.cuda_threads must be a multiple of 32 in [32, 1024] or none, got {self.cuda_threads}")
-        if self.label_kernel not in (None, "xla", "cuda"):
-            errors.append(f"data.label_kernel must be xla, cuda or none, got {self.label_kernel!r}")
+        if self.label_kernel not in (None, "auto", "xla", "cuda"):
+            errors.append(f"data.label_kernel must be auto, xla, cuda or none, got {self.label_kernel!r}")
         if self.cuda_x0 not in (None, "auto", "shared", "global"):
             errors.append(f"data.cuda_x0 must be auto, shared, global or none, got {self.cuda_x0!r}")
         if not self.spacing_scale > 0:
@@ -522,7 +523,19 @@ def label_config(data: DataConfig) -> labels_lib.LabelConfig:
     capacity = None if data.preset is Preset.SMOKE else PAPER_LABEL_CONTACT_CAPACITY
     if data.label_contact_capacity != 0:
         capacity = data.label_contact_capacity
-    return labels_lib.LabelConfig(contact_capacity=capacity, kernel=data.label_kernel or "xla")
+    return labels_lib.LabelConfig(contact_capacity=capacity, kernel=resolve_label_kernel(data.label_kernel))
+
+
+def resolve_label_kernel(choice: str | None, backend: str | None = None, cuda_available=None) -> str:
+    """The labels kernel ``data.label_kernel`` stands for: ``auto`` (or None) is ``cuda`` on a GPU where
+    ``cuda_sweep.available()`` (nvcc builds the kernels), else ``xla``; on an H100 the CUDA labels took
+    0.6 ms of a 1,024-frame dressing chunk where XLA's took 14 (``experiments/RESULTS.md``). `backend`
+    (default ``jax.default_backend()``) and `cuda_available` (default ``cuda_sweep.available``) are for tests."""
+    if choice not in (None, "auto"):
+        return choice
+    if (backend or jax.default_backend()) == "gpu" and (cuda_available or cuda_sweep.available)():
+        return "cuda"
+    return "xla"
 
 
 def eval_trajectories(data: DataConfig, task: tasks.Task, split: tasks.Split) -> int:

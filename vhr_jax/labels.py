@@ -57,8 +57,8 @@ class LabelConfig:
         (``Labels.contact_overflow``) and not valid. The same labels up to float32 rounding.
       kernel: how the forces are spread: ``"xla"``, or ``"cuda"``, one CUDA block a frame
         (``cuda_sweep.label_forces``: the same labels up to float32 rounding; a CUDA GPU and nvcc;
-        tested through its host build, not yet run on a GPU). Frames too large for a block's shared
-        memory keep the XLA form.
+        training's ``data.label_kernel=auto`` picks it on a GPU). Frames too large for a block's
+        shared memory keep the XLA form.
     """
 
     radius_m: float = PAPER_LABEL_RADIUS_M

@@ -6,12 +6,14 @@ projection's arithmetic, rows one after another, which within a colour is the ke
 """
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vhr_jax.sim import cloth as cloth_lib
 from vhr_jax.sim import cuda_sweep, gs_kernel, xpbd
 
 from test_gs_kernel import ONE_FRAME_ATOL_M, H, _grasped_drape, _grid_sheet, _irregular_sheet, _larger_grid_sheet
@@ -90,26 +92,29 @@ def _spy(monkeypatch, name: str, calls: list, host):
 
 def _host_contact_end_call(host_lib):
     """`cuda_sweep.contacts_end` by its host build, called back from the program scene by scene."""
-    def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, **kw):
-        def call(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums):
+    def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, tethers=None, **kw):
+        def call(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums, tethers):
             return cuda_sweep.host_contacts_end(host_lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types,
-                                                sums, **kw)
+                                                sums, tethers=tethers, **kw)
         p = x.shape[0]
         f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
         sums_shape = (f32(p), f32(p, 3), jax.ShapeDtypeStruct((p,), bool), f32(p, 3), f32(p, 3),
                       jax.ShapeDtypeStruct((p,), jnp.int32))
-        shapes = (f32(p, 3), f32(p, 3), sums_shape, jax.ShapeDtypeStruct((p,), bool))
-        return jax.pure_callback(call, shapes, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums,
+        reaction = None if tethers is None else f32(cuda_sweep.reaction_slots(p), 3)
+        shapes = (f32(p, 3), f32(p, 3), sums_shape, jax.ShapeDtypeStruct((p,), bool), reaction)
+        return jax.pure_callback(call, shapes, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, sums, tethers,
                                  vmap_method="sequential")
     return contacts_end
 
 
-def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib):
+@pytest.mark.parametrize("tethers", [False, True])
+def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib, tethers):
     """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
     scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
     scatter rollout's state at that frame, end where the scatter frames end, with the same contact
-    forces; the gradient of the end positions with respect to the gripper target is the scatter
-    path's. The sphere's contacts and the substep's end run in one kernel (``cuda_sweep.contacts_end``).
+    forces and gripper reaction; the gradient of the end positions with respect to the gripper target
+    is the scatter path's. The sphere's contacts and the substep's end run in one kernel
+    (``cuda_sweep.contacts_end``), with the tethers (taut ones among them) where the cloth has them.
     On a CPU the kernels are their host builds, called back from the program per scene."""
     ended = []
     _spy(monkeypatch, "contacts_end", ended, _host_contact_end_call(host_lib))
@@ -120,7 +125,7 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
-    model, colliders, path = _grasped_drape()
+    model, colliders, path = _grasped_drape(tethers=tethers)
     frames = 10
     configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32, cuda_contacts=u == "cuda")
                for u in ("scatter", "cuda")}
@@ -141,6 +146,14 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     np.testing.assert_allclose(np.asarray(c_ends.x), np.asarray(ends.x), atol=ONE_FRAME_ATOL_M)
     np.testing.assert_allclose(np.asarray(c_ends.v), np.asarray(ends.v), atol=ONE_FRAME_ATOL_M / configs["cuda"].frame_dt)
     np.testing.assert_allclose(np.asarray(c_contacts.force).sum(-1), f0.sum(-1), rtol=1e-3)
+    anchor = np.asarray(contacts.anchor_force)
+    np.testing.assert_allclose(np.asarray(c_contacts.anchor_force), anchor, rtol=1e-3, atol=1e-4 * np.abs(anchor).max())
+    if tethers:  # some tethers taut: at their length, where the projection holds them
+        t = model.tethers
+        reach = np.linalg.norm(np.asarray(ends.x) - (np.asarray(path[:frames])[:, None]
+                                                       + np.asarray(model.grasp.offset)[np.asarray(t.anchor)]), axis=-1)
+        taut = np.asarray(t.mask) & (reach > np.asarray(t.length) * (1 - 1e-4))
+        assert taut.sum() >= 5, taut.sum()
     start = jax.tree.map(lambda a: a[3], starts)
     grads = {u: np.asarray(jax.jit(jax.grad(lambda t, c=c: jnp.sum(xpbd.step(model, colliders, start, t, config=c)[0].x[:, 2])))(path[3]))
              for u, c in configs.items()}
@@ -477,12 +490,15 @@ def test_the_cuda_contacts_equal_the_xla_contacts(world, culled, host_lib):
         assert want[6].sum() > 0 or world == "every primitive"
 
 
+@pytest.mark.parametrize("tethered", [False, True])
 @pytest.mark.parametrize("culled", [False, True])
-def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib):
-    """``cuda_sweep.contacts_end``: the contacts, then the substep's end (x + dx, v = dx / h damp, the
-    frame's sums: force and friction added, a touching particle's point, normal and geom kept) in one
-    kernel, against ``xpbd._contacts_xla`` then ``xpbd._substep_end``, from sums a frame had so far
-    (some particles touched before, some not)."""
+def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered, host_lib):
+    """``cuda_sweep.contacts_end``: the tethers (where given), the contacts, then the substep's end
+    (x + dx, v = dx / h damp, the frame's sums: force and friction added, a touching particle's point,
+    normal and geom kept; the tether steps summed a block of particles into the frame's reaction) in
+    one kernel, against ``xpbd._tether_step``, ``xpbd._contacts_xla``, ``xpbd._substep_end`` and
+    ``cuda_sweep.block_sums``, from sums a frame had so far (some particles touched before, some not;
+    some tethers taut, some slack, some masked)."""
     colliders = _contact_worlds()["dressing body"]
     rng = np.random.default_rng(8)
     p = 3000
@@ -500,12 +516,29 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib)
     h, alpha = config.h, 1.0 / config.h**2
     damp = float(np.exp(-config.damping * h))
     cull = xpbd._contact_cull(colliders, config, x, mask & (w > 0)) if culled else None
+    tethers = tether_in = None
+    if tethered:
+        points = jnp.asarray(rng.normal(scale=0.3, size=(3, 3)), jnp.float32)
+        anchor = rng.integers(0, 3, p)
+        reach = np.linalg.norm(np.asarray(x + dx) - np.asarray(points)[anchor], axis=-1)
+        tethers = cloth_lib.Tethers(anchor=jnp.asarray(anchor, jnp.int32),
+                                    length=jnp.asarray(reach * rng.uniform(0.97, 1.03, p), jnp.float32),
+                                    mask=jnp.asarray(rng.uniform(size=p) > 0.1))
+        reaction = jnp.asarray(rng.normal(size=(cuda_sweep.reaction_slots(p), 3)), jnp.float32)
+        tether_in = (tethers.anchor, tethers.length, tethers.mask, points, reaction)
 
     def xla(x, dx, sums):
+        reaction = None
+        if tethered:
+            dx, _, step = xpbd._tether_step(tethers, points, x, dx, w, zeros_p)
+            reaction = tether_in[4] + cuda_sweep.block_sums(step)
         dx, lam_n, lam_t, surface, normal, geom, miss = xpbd._contacts_xla(colliders, config, cull, x, dx, zeros_p,
                                                                            zeros_3, w, mask)
-        return xpbd._substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha, surface, normal, geom) + (miss,)
+        return xpbd._substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha, surface, normal, geom) + (miss, reaction)
     want = jax.jit(xla)(x, dx, sums)
+    if tethered:
+        steps = np.asarray(want[4]) - np.asarray(reaction)
+        assert np.abs(steps).max() > 1e-4  # taut tethers pulled their particles
     geoms = cuda_sweep.contact_geoms(colliders.pos, colliders.rot, colliders.size, colliders.friction,
                                      colliders.friction * config.kinetic_friction_ratio)
     zeros = jnp.zeros(p, bool)
@@ -513,19 +546,28 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, host_lib)
             np.asarray(colliders.geom_type), sums)
     kw = dict(distance=config.contact_distance, slack=xpbd._CULL_SLACK_M, cull=culled, h=h, damp=damp, alpha=alpha)
     if ON_GPU:
-        got = jax.jit(lambda *a: cuda_sweep.contacts_end(*a[:9], args[9], a[9], **kw))(*args[:9], args[10])
+        got = jax.jit(lambda *a: cuda_sweep.contacts_end(*a[:9], args[9], a[9], tethers=a[10], **kw))(
+            *args[:9], args[10], tether_in)
     else:
-        got = cuda_sweep.host_contacts_end(host_lib, *args, **kw)
+        got = cuda_sweep.host_contacts_end(host_lib, *args, tethers=tether_in, **kw)
     flat = lambda tree: [np.asarray(a) for a in jax.tree.leaves(tree)]  # noqa: E731
     got, want = flat(got), flat(want)
-    # x, v, force, friction, touching, point, normal, geom, miss
-    names = ("x", "v", "force", "friction", "touching", "point", "normal", "geom", "miss")
+    # x, v, force, friction, touching, point, normal, geom, miss (and the reaction)
+    names = ("x", "v", "force", "friction", "touching", "point", "normal", "geom", "miss", "reaction")[:len(want)]
+    assert len(got) == len(want)
     for k, name in enumerate(names):
         if name in ("touching", "geom", "miss"):
             np.testing.assert_array_equal(got[k], want[k], err_msg=name)
         else:
             scale = {"v": 1.0 / h, "force": alpha, "friction": alpha}.get(name, 1.0)
-            np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=2e-7 * scale, err_msg=name)
+            atol = 2e-7
+            if tethered:
+                # A tether's step is |d| - length rounded at |d|'s magnitude (XLA and the kernel may round |d| an
+                # ulp or two apart): positions agree to a few ulps of the longest tether; a contact normal turns
+                # by that over the surface's curvature radius (down to ~2 cm on the torso), the contact point
+                # moves by it times the distance.
+                atol = max(atol, 4 * np.finfo(np.float32).eps * reach.max()) * {"normal": 50, "point": 5}.get(name, 1)
+            np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=atol * scale, err_msg=name)
     newly = np.asarray(want[4]) & ~before
     assert newly.sum() > 50 and (np.asarray(want[4]) & before).sum() > 50
     assert np.all(np.asarray(want[7])[~np.asarray(want[4])] == -1)
@@ -553,30 +595,51 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
     assert len(call) == 1
     operands, results = call[0].split("-> (")
     assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, "
-            f"tensor<1x{p}xi32>, tensor<3x{p}xi32>, tensor<3x{p}xi32>, tensor<1x{g}x17xf32>, tensor<1x{g}xi32>)") in operands
+            f"tensor<1x{p}xi1>, tensor<3x{p}xi1>, tensor<3x{p}xi1>, tensor<1x{g}x17xf32>, tensor<1x{g}xi32>)") in operands
     assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, "
-                              f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}xi32>)")
+                              f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}xi1>)")
+    assert "output_operand_alias" not in call[0]
     assert "cull = 1 : i64" in call[0] and "distance = 5.000000e-03 : f32" in call[0]
 
     sums = (x[..., 0], x, x[..., 0] > 0, x, x, x[..., 0].astype(jnp.int32))
-    end = jax.vmap(lambda x, dx, s: cuda_sweep.contacts_end(x, dx, jnp.zeros(p), jnp.zeros((p, 3)), w, mask, mask,
-                                                            mask, geoms, types, s, h=1e-3, damp=0.99, alpha=1e6, **kw))
-    text = jax.jit(end).trace(x, x, sums).lower(lowering_platforms=("cuda",)).as_text()
-    call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_contact_end(" in line]
-    assert len(call) == 1
-    operands, results = call[0].split("-> (")
-    assert call[0].split("@vhr_contact_end(")[1].split(")")[0].count("%") == 16
-    # The substep's fresh multipliers are constants shared by the scenes (a size-1 axis), as the solver passes them.
-    assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, tensor<1x{p}x3xf32>, tensor<1x{p}xf32>, "
-            f"tensor<1x{p}xi32>") in operands
-    assert (f"tensor<1x{g}x17xf32>, tensor<1x{g}xi32>, tensor<3x{p}xf32>, "
-                                                f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}x3xf32>, "
-                                                f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>)") in operands
-    assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, "
-                              f"tensor<3x{p}xi32>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, "
-                              f"tensor<3x{p}xi32>)")
-    for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"), ("alpha", "1.000000e+06 : f32")):
-        assert f"{name} = {value}" in call[0], name
+    slots = cuda_sweep.reaction_slots(p)
+    tether_shared = (jnp.zeros(p, jnp.int32), jnp.ones(p), mask)  # the cloth's: shared by the scenes
+    for tethered in (False, True):
+        def end(x, dx, s, points, reaction):
+            tethers = tether_shared + (points, reaction) if tethered else None
+            return cuda_sweep.contacts_end(x, dx, jnp.zeros(p), jnp.zeros((p, 3)), w, mask, mask, mask, geoms, types, s,
+                                           h=1e-3, damp=0.99, alpha=1e6, tethers=tethers, **kw)
+        text = jax.jit(jax.vmap(end)).trace(x, x, sums, jnp.zeros((3, 2, 3)), jnp.zeros((3, slots, 3))).lower(
+            lowering_platforms=("cuda",)).as_text()
+        call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_contact_end(" in line]
+        assert len(call) == 1
+        operands, results = call[0].split("-> (")
+        assert call[0].split("@vhr_contact_end(")[1].split(")")[0].count("%") == 21
+        # The substep's fresh multipliers are constants shared by the scenes (a size-1 axis), as the solver passes them.
+        assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, tensor<1x{p}x3xf32>, tensor<1x{p}xf32>, "
+                f"tensor<1x{p}xi1>") in operands
+        assert (f"tensor<1x{g}x17xf32>, tensor<1x{g}xi32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi1>, "
+                f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, ") in operands
+        # The tethers: the cloth's shared, the anchor points and the reaction the scenes'; placeholders without.
+        assert operands.rstrip().endswith(
+            f"tensor<1x{p}xi32>, tensor<1x{p}xf32>, tensor<1x{p}xi1>, tensor<3x2x3xf32>, tensor<3x{slots}x3xf32>)"
+            if tethered else f"tensor<1x1xi32>, tensor<1x1xf32>, tensor<1x1xi1>, tensor<1x1x3xf32>, tensor<1x{slots}x3xf32>)")
+        assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, "
+                                  f"tensor<3x{p}xi1>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, "
+                                  f"tensor<3x{p}xi1>, tensor<3x{slots}x3xf32>)")
+        # x, the six sums and (with tethers) the reaction are updated in place (a loop carries them without a
+        # copy): each aliased operand is the result of the same name, in the handler's binding order.
+        operand_names = ("x", "dx", "lam_n", "lam_t", "w", "mask", "solved", "near", "geoms", "types", "force",
+                         "friction", "touching", "point", "normal", "geom", "anchor", "length", "tether_mask", "points",
+                         "reaction")
+        result_names = ("x", "v", "force", "friction", "touching", "point", "normal", "geom", "miss", "reaction")
+        aliases = re.findall(r"output_tuple_indices = \[(\d+)\], operand_index = (\d+)", call[0])
+        named = sorted((operand_names[int(operand)], result_names[int(out)]) for out, operand in aliases)
+        in_place = ("x", "force", "friction", "touching", "point", "normal", "geom") + (("reaction",) if tethered else ())
+        assert named == sorted((n, n) for n in in_place)
+        for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"),
+                            ("alpha", "1.000000e+06 : f32"), ("tethers", f"{int(tethered)} : i64")):
+            assert f"{name} = {value}" in call[0], name
     with pytest.raises(ValueError, match=r"know geom types \(0, 2, 3, 4, 5, 6\), the world has \[2, 3, 4, 7\]"):
         cuda_sweep.contacts(x[0], x[0], x[0, :, 0], x[0], w, mask, mask, mask, geoms, np.append(types, 7), **kw)
 

@@ -129,10 +129,10 @@ def test_a_sweep_from_zero_multipliers_needs_none():
         assert float(jnp.abs(got_dx - dx).max()) > 1e-3
 
 
-def _grasped_drape():
+def _grasped_drape(tethers: bool = False):
     colliders = val.colliders_of([(GeomType.SPHERE, (0.0, 0.0, 0.3), (0.15, 0.0, 0.0))])
     mesh = cloth_lib.grid_mesh(0.4, 0.4, 9, 9, z=0.47)
-    model = cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=np.asarray(mesh.vertices)[0])
+    model = cloth_lib.make_cloth(mesh, grasp_particles=[0], grasp_point=np.asarray(mesh.vertices)[0], tethers=tethers)
     path = jnp.linspace(jnp.asarray(mesh.vertices[0], jnp.float32), jnp.array([-0.1, -0.1, 0.3]), 30)
     return model, colliders, path
 

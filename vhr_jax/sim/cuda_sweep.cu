@@ -841,7 +841,8 @@ __host__ __device__ __forceinline__ float ellipsoid_bound(V3 x, const float* a) 
 
 struct ContactIn {
   const float *x, *dx, *lam_n, *lam_t, *w, *geoms;
-  const int32_t *mask, *solved, *near, *types;
+  const bool *mask, *solved, *near;
+  const int32_t* types;
   int64_t s_w, s_mask, s_solved, s_near, s_geoms;  // per-scene strides (0: shared)
   int particles, geom_count;
   float distance, slack;
@@ -852,20 +853,24 @@ struct ContactIn {
 // The frame's sums a substep adds to (the solver's acc), read by the substep's end (contact_end).
 struct FrameSums {
   const float *force, *friction, *point, *normal;
-  const int32_t *touching, *geom;
+  const bool* touching;
+  const int32_t* geom;
   float h, damp, alpha;  // substep [s], velocity damping factor, 1 / h^2
   int64_t s_force = 0, s_friction = 0, s_point = 0, s_normal = 0, s_touching = 0, s_geom = 0;  // (0: shared)
 };
 
 struct ContactOut {
   float *dx, *lam_n, *lam_t, *surface, *normal;
-  int32_t *geom, *miss;
+  int32_t* geom;
+  bool* miss;
 };
 
 // What the substep's end writes: the new positions and velocities and the frame's sums.
 struct EndOut {
   float *x, *v, *force, *friction, *point, *normal;
-  int32_t *touching, *geom, *miss;
+  bool* touching;
+  int32_t* geom;
+  bool* miss;
 };
 
 // One particle's contact: the displacement after it, the multipliers, the contact point and normal,
@@ -885,11 +890,11 @@ __host__ __device__ __forceinline__ void store3(float* p, V3 v) {
 }
 
 // One particle q of scene `scene`: its closest geom, contact projection and friction.
-__host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int64_t scene, int q) {
-  const V3 x0 = load3(in.x + scene * in.s_x + 3 * q), dx = load3(in.dx + scene * in.s_dx + 3 * q);
+// x0, dx: its substep-start position and displacement so far.
+__host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int64_t scene, int q, V3 x0, V3 dx) {
   const V3 p = x0 + dx;
   const float* geoms = in.geoms + scene * in.s_geoms;
-  const bool solved = !in.cull || in.solved[scene * in.s_solved + q] != 0;
+  const bool solved = !in.cull || in.solved[scene * in.s_solved + q];
   float best = 0.0f, min_bound = INFINITY;
   V3 best_n = {0.0f, 0.0f, 0.0f};
   int best_g = 0;
@@ -925,7 +930,7 @@ __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int6
   const float phi = best + dot(best_n, (x0 - p) + dx);  // what float32 lost in forming p
   const V3 surface = p - best_n * phi;
   const float wq = in.w[scene * in.s_w + q];
-  const bool can = in.mask[scene * in.s_mask + q] != 0 && wq > 0.0f;
+  const bool can = in.mask[scene * in.s_mask + q] && wq > 0.0f;
   const float lam0 = in.lam_n[scene * in.s_lam_n + q];
   const float lam = can ? max_of(lam0 + safe_div(-(phi - in.distance), wq), 0.0f) : 0.0f;
   V3 moved = dx + best_n * (wq * (lam - lam0));
@@ -938,12 +943,12 @@ __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int6
   const V3 lt = lam > 0.0f ? (stick ? cand : cand * safe_div(G[16] * lam, cand_norm)) : V3{0.0f, 0.0f, 0.0f};
   moved = moved + (lt - lt0) * wq;
   return {moved, lt, surface, best_n, lam, best_g,
-          in.cull && in.near[scene * in.s_near + q] == 0 && min_bound < in.distance + in.slack};
+          in.cull && !in.near[scene * in.s_near + q] && min_bound < in.distance + in.slack};
 }
 
 __host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const ContactOut& out, int64_t scene, int q) {
   const int64_t at = scene * in.particles + q;
-  const Contact c = contact_of(in, scene, q);
+  const Contact c = contact_of(in, scene, q, load3(in.x + scene * in.s_x + 3 * q), load3(in.dx + scene * in.s_dx + 3 * q));
   store3(out.dx + 3 * at, c.dx);
   out.lam_n[at] = c.lam_n;
   store3(out.lam_t + 3 * at, c.lam_t);
@@ -953,23 +958,54 @@ __host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const 
   out.miss[at] = c.miss;
 }
 
-// The contact, then the substep's end (xpbd._frame): v = dx / h * damp, x + dx, and the frame's
-// sums: force and friction multipliers times 1 / h^2 added, the contact point, normal and geom of a
-// touching particle kept, touching or-ed.
-__host__ __device__ __forceinline__ void contact_end(const ContactIn& in, const FrameSums& sums, const EndOut& out,
-                                                     int64_t scene, int q) {
+// Threads of a contact block: a thread a particle (cuda_sweep.CONTACT_THREADS).
+constexpr int kContactThreads = 256;
+
+// The tethers a substep projects before its contacts (xpbd._frame, one iteration): particle q stays
+// within length[q] of anchor point points[anchor[q]] (the gripper point plus a grasp offset). The
+// reaction's sum over a block's particles is added to the block's slot of `reaction` (A: anchors).
+struct TetherIn {
+  const int32_t* anchor;
+  const float *length, *points, *reaction;
+  const bool* mask;
+  int64_t s_anchor = 0, s_length = 0, s_points = 0, s_reaction = 0, s_mask = 0;  // per-scene strides (0: shared)
+  int anchors = 0;
+  bool on = false;
+};
+
+// Particle q's tether step (lam n, lam <= 0: zero where it is slack, masked or pinned); dx moves by w step.
+__host__ __device__ __forceinline__ V3 tether_step(const TetherIn& t, float wq, int64_t scene, int q, V3 x0, V3* dx) {
+  if (!t.on || !t.mask[scene * t.s_mask + q] || !(wq > 0.0f)) return {0.0f, 0.0f, 0.0f};
+  const int raw = t.anchor[scene * t.s_anchor + q];
+  const int a = raw < 0 ? 0 : (raw < t.anchors ? raw : t.anchors - 1);
+  const V3 d = (x0 - load3(t.points + scene * t.s_points + 3 * a)) + *dx;
+  const float c = safe_norm3(d) - t.length[scene * t.s_length + q];
+  const V3 step = safe_normalize3(d, {0.0f, 0.0f, 0.0f}) * min_of(safe_div(-c, wq), 0.0f);
+  *dx = *dx + step * wq;
+  return step;
+}
+
+// The tethers (where t.on), the contact, then the substep's end (xpbd._frame): v = dx / h * damp, x + dx,
+// and the frame's sums: force and friction multipliers times 1 / h^2 added, the contact point, normal
+// and geom of a touching particle kept, touching or-ed. Returns the tether step (the reaction's share).
+__host__ __device__ __forceinline__ V3 contact_end(const ContactIn& in, const FrameSums& sums, const EndOut& out,
+                                                   const TetherIn& t, int64_t scene, int q) {
   const int64_t at = scene * in.particles + q;
-  const Contact c = contact_of(in, scene, q);
+  const V3 x0 = load3(in.x + scene * in.s_x + 3 * q);
+  V3 dx = load3(in.dx + scene * in.s_dx + 3 * q);
+  const V3 step = tether_step(t, in.w[scene * in.s_w + q], scene, q, x0, &dx);
+  const Contact c = contact_of(in, scene, q, x0, dx);
   const bool touching = c.lam_n > 0.0f;
-  store3(out.x + 3 * at, load3(in.x + scene * in.s_x + 3 * q) + c.dx);
+  store3(out.x + 3 * at, x0 + c.dx);
   store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
   out.force[at] = sums.force[scene * sums.s_force + q] + c.lam_n * sums.alpha;
   store3(out.friction + 3 * at, load3(sums.friction + scene * sums.s_friction + 3 * q) + c.lam_t * sums.alpha);
   store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + scene * sums.s_point + 3 * q));
   store3(out.normal + 3 * at, touching ? c.normal : load3(sums.normal + scene * sums.s_normal + 3 * q));
-  out.touching[at] = sums.touching[scene * sums.s_touching + q] != 0 || touching;
+  out.touching[at] = sums.touching[scene * sums.s_touching + q] || touching;
   out.geom[at] = touching ? c.geom : sums.geom[scene * sums.s_geom + q];
   out.miss[at] = c.miss;
+  return step;
 }
 
 // ---- Force labels (cuda_sweep.label_forces) ----
@@ -1145,6 +1181,7 @@ ffi::Error stride_of(size_t count, int64_t core, int64_t scenes, const char* nam
 
 using I32 = ffi::Buffer<ffi::S32>;
 using F32 = ffi::Buffer<ffi::F32>;
+using B8 = ffi::Buffer<ffi::PRED>;  // bool, a byte an element
 
 ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 comp, F32 aux, I32 mask,
                      int64_t colors, int64_t scenes) {
@@ -1362,20 +1399,39 @@ ffi::Error search_impl(cudaStream_t stream, F32 x, I32 mask, F32 rest, F32 scala
 }
 
 // The contacts: a thread a particle, blockIdx.y the scene.
-__global__ void __launch_bounds__(256) contact_kernel(ContactIn in, ContactOut out) {
+__global__ void __launch_bounds__(kContactThreads) contact_kernel(ContactIn in, ContactOut out) {
   const int q = blockIdx.x * blockDim.x + threadIdx.x;
   if (q < in.particles) contact_one(in, out, blockIdx.y, q);
 }
 
-__global__ void __launch_bounds__(256) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out) {
+// The substep's end; with tethers, each block adds its particles' tether steps (warps by shuffles, then
+// the warps' sums in order: the same bits every run) to its slot of the scene's reaction.
+__global__ void __launch_bounds__(kContactThreads) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out,
+                                                                      TetherIn t, float* reaction) {
   const int q = blockIdx.x * blockDim.x + threadIdx.x;
-  if (q < in.particles) contact_end(in, sums, out, blockIdx.y, q);
+  V3 step = {0.0f, 0.0f, 0.0f};
+  if (q < in.particles) step = contact_end(in, sums, out, t, blockIdx.y, q);
+  if (!t.on) return;  // the same for the whole block
+  for (int o = 16; o > 0; o >>= 1) {
+    step.x += __shfl_down_sync(0xffffffffu, step.x, o);
+    step.y += __shfl_down_sync(0xffffffffu, step.y, o);
+    step.z += __shfl_down_sync(0xffffffffu, step.z, o);
+  }
+  __shared__ float warp_sums[3 * (kContactThreads / 32)];
+  if ((threadIdx.x & 31) == 0) store3(warp_sums + 3 * (threadIdx.x >> 5), step);
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    V3 sum = {0.0f, 0.0f, 0.0f};
+    for (int k = 0; k < kContactThreads / 32; ++k) sum = sum + load3(warp_sums + 3 * k);
+    const int64_t scene = blockIdx.y;
+    store3(reaction + 3 * (scene * gridDim.x + blockIdx.x), load3(t.reaction + scene * t.s_reaction + 3 * blockIdx.x) + sum);
+  }
 }
 
 // The inputs of both contact handlers, checked; `grid` their launch. `out_count`: the elements of a
 // (scenes, P, 3) result, which sets the scenes (each input may be the scenes' or shared by them).
-ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
-                          I32 near, F32 geoms, I32 types, float distance, float slack, int64_t cull, size_t out_count) {
+ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, B8 mask, B8 solved,
+                          B8 near, F32 geoms, I32 types, float distance, float slack, int64_t cull, size_t out_count) {
   auto d = x.dimensions();
   if (d.size() < 2 || d.back() != 3) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "x must be (..., P, 3)");
   const int64_t P = d[d.size() - 2];
@@ -1387,7 +1443,7 @@ ffi::Error contact_inputs(ContactIn* in, dim3* grid, F32 x, F32 dx, F32 lam_n, F
   *in = ContactIn{x.typed_data(), dx.typed_data(), lam_n.typed_data(), lam_t.typed_data(), w.typed_data(),
                   geoms.typed_data(), mask.typed_data(), solved.typed_data(), near.typed_data(), types.typed_data(),
                   0, 0, 0, 0, 0, static_cast<int>(P), static_cast<int>(G), distance, slack, cull != 0};
-  *grid = dim3(static_cast<unsigned>((P + 255) / 256), static_cast<unsigned>(scenes));
+  *grid = dim3(static_cast<unsigned>((P + kContactThreads - 1) / kContactThreads), static_cast<unsigned>(scenes));
   if (scenes == 0) return ffi::Error::Success();
   ffi::Error e = stride_of(x.element_count(), 3 * P, scenes, "x", &in->s_x);
   if (e.failure()) return e;
@@ -1407,14 +1463,14 @@ ffi::Error launched(const char* what) {
   return ffi::Error::Success();
 }
 
-// x, dx (P, 3), lam_n (P,), lam_t (P, 3), w (P,), mask, solved, near (P,) int32, geoms (G, 17),
-// types (G,) int32; results dx, lam_n, lam_t, surface, normal, geom, miss. Attributes: the contact
+// x, dx (P, 3), lam_n (P,), lam_t (P, 3), w (P,), mask, solved, near (P,) bool, geoms (G, 17),
+// types (G,) int32; results dx, lam_n, lam_t, surface, normal, geom, miss (bool). Attributes: the contact
 // distance, the cull's rounding slack, whether the frame has a cull.
-ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
-                         I32 near, F32 geoms, I32 types, ffi::ResultBuffer<ffi::F32> dx_out,
+ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, B8 mask, B8 solved,
+                         B8 near, F32 geoms, I32 types, ffi::ResultBuffer<ffi::F32> dx_out,
                          ffi::ResultBuffer<ffi::F32> lam_n_out, ffi::ResultBuffer<ffi::F32> lam_t_out,
                          ffi::ResultBuffer<ffi::F32> surface, ffi::ResultBuffer<ffi::F32> normal,
-                         ffi::ResultBuffer<ffi::S32> geom, ffi::ResultBuffer<ffi::S32> miss, float distance,
+                         ffi::ResultBuffer<ffi::S32> geom, ffi::ResultBuffer<ffi::PRED> miss, float distance,
                          float slack, int64_t cull) {
   ContactIn in;
   dim3 grid;
@@ -1423,21 +1479,27 @@ ffi::Error contacts_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_
   if (e.failure() || grid.y == 0) return e;
   ContactOut out{dx_out->typed_data(), lam_n_out->typed_data(), lam_t_out->typed_data(), surface->typed_data(),
                  normal->typed_data(), geom->typed_data(), miss->typed_data()};
-  contact_kernel<<<grid, 256, 0, stream>>>(in, out);
+  contact_kernel<<<grid, kContactThreads, 0, stream>>>(in, out);
   return launched("contacts");
 }
 
 // The contacts, then the substep's end: inputs as contacts_impl's, then the frame's sums so far
-// (force (P,), friction (P, 3), touching (P,) int32, point, normal (P, 3), geom (P,) int32);
-// results x, v (P, 3) and the sums after the substep, and miss. Attributes: also h, damp, alpha.
-ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, I32 mask, I32 solved,
-                            I32 near, F32 geoms, I32 types, F32 force, F32 friction, I32 touching, F32 point,
-                            F32 normal, I32 geom, ffi::ResultBuffer<ffi::F32> x_out, ffi::ResultBuffer<ffi::F32> v_out,
+// (force (P,), friction (P, 3), touching (P,) bool, point, normal (P, 3), geom (P,) int32), then the
+// tethers (anchor (P,) int32, length (P,), mask (P,) bool, the anchor points (A, 3), the frame's
+// reaction so far (NB, 3): a slot a block of kContactThreads particles; read where `tethers`);
+// results x, v (P, 3), the sums after the substep, miss, and the reaction after it (written where
+// `tethers`). Attributes: also h, damp, alpha, tethers. x, the sums and the reaction may share their
+// results' buffers (the solver aliases them): each element is read by the thread that writes it, first.
+ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 lam_t, F32 w, B8 mask, B8 solved,
+                            B8 near, F32 geoms, I32 types, F32 force, F32 friction, B8 touching, F32 point,
+                            F32 normal, I32 geom, I32 anchor, F32 length, B8 tether_mask, F32 points, F32 reaction,
+                            ffi::ResultBuffer<ffi::F32> x_out, ffi::ResultBuffer<ffi::F32> v_out,
                             ffi::ResultBuffer<ffi::F32> force_out, ffi::ResultBuffer<ffi::F32> friction_out,
-                            ffi::ResultBuffer<ffi::S32> touching_out, ffi::ResultBuffer<ffi::F32> point_out,
+                            ffi::ResultBuffer<ffi::PRED> touching_out, ffi::ResultBuffer<ffi::F32> point_out,
                             ffi::ResultBuffer<ffi::F32> normal_out, ffi::ResultBuffer<ffi::S32> geom_out,
-                            ffi::ResultBuffer<ffi::S32> miss, float distance, float slack, int64_t cull, float h,
-                            float damp, float alpha) {
+                            ffi::ResultBuffer<ffi::PRED> miss, ffi::ResultBuffer<ffi::F32> reaction_out,
+                            float distance, float slack, int64_t cull, float h, float damp, float alpha,
+                            int64_t tethers) {
   ContactIn in;
   dim3 grid;
   ffi::Error e = contact_inputs(&in, &grid, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, distance, slack,
@@ -1452,10 +1514,30 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
   if ((e = stride_of(normal.element_count(), 3 * P, scenes, "normal", &sums.s_normal)).failure()) return e;
   if ((e = stride_of(touching.element_count(), P, scenes, "touching", &sums.s_touching)).failure()) return e;
   if ((e = stride_of(geom.element_count(), P, scenes, "geom", &sums.s_geom)).failure()) return e;
+  const int64_t blocks = grid.x;
+  if (reaction_out->element_count() != static_cast<size_t>(3 * blocks * scenes)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the reaction must be (" + std::to_string(blocks) +
+                                                            ", 3) a scene, a slot a block of particles");
+  }
+  TetherIn t{anchor.typed_data(), length.typed_data(), points.typed_data(), reaction.typed_data(),
+             tether_mask.typed_data()};
+  t.on = tethers != 0;
+  if (t.on) {
+    auto pd = points.dimensions();
+    if (pd.size() < 2 || pd.back() != 3 || pd[pd.size() - 2] < 1) {
+      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the tethers' anchor points must be (..., A, 3), A >= 1");
+    }
+    t.anchors = static_cast<int>(pd[pd.size() - 2]);
+    if ((e = stride_of(anchor.element_count(), P, scenes, "tether anchor", &t.s_anchor)).failure()) return e;
+    if ((e = stride_of(length.element_count(), P, scenes, "tether length", &t.s_length)).failure()) return e;
+    if ((e = stride_of(tether_mask.element_count(), P, scenes, "tether mask", &t.s_mask)).failure()) return e;
+    if ((e = stride_of(points.element_count(), 3 * t.anchors, scenes, "anchor points", &t.s_points)).failure()) return e;
+    if ((e = stride_of(reaction.element_count(), 3 * blocks, scenes, "reaction", &t.s_reaction)).failure()) return e;
+  }
   const EndOut out{x_out->typed_data(), v_out->typed_data(), force_out->typed_data(), friction_out->typed_data(),
                    point_out->typed_data(), normal_out->typed_data(), touching_out->typed_data(),
                    geom_out->typed_data(), miss->typed_data()};
-  contact_end_kernel<<<grid, 256, 0, stream>>>(in, sums, out);
+  contact_end_kernel<<<grid, kContactThreads, 0, stream>>>(in, sums, out, t, reaction_out->typed_data());
   return launched("contact end");
 }
 
@@ -1593,10 +1675,10 @@ extern "C" int VhrPairSearchHost(const float* x, const int32_t* mask, const floa
 
 // The contacts of one scene on the host: in (P particles, G geoms, strides 0) -> out.
 extern "C" int VhrContactsHost(const float* x, const float* dx, const float* lam_n, const float* lam_t, const float* w,
-                               const int32_t* mask, const int32_t* solved, const int32_t* near, const float* geoms,
+                               const bool* mask, const bool* solved, const bool* near, const float* geoms,
                                const int32_t* types, int particles, int geom_count, float distance, float slack,
                                int cull, float* dx_out, float* lam_n_out, float* lam_t_out, float* surface,
-                               float* normal, int32_t* geom, int32_t* miss) {
+                               float* normal, int32_t* geom, bool* miss) {
   const ContactIn in{x, dx, lam_n, lam_t, w, geoms, mask, solved, near, types, 0, 0, 0, 0, 0,
                      particles, geom_count, distance, slack, cull != 0};
   const ContactOut out{dx_out, lam_n_out, lam_t_out, surface, normal, geom, miss};
@@ -1605,21 +1687,34 @@ extern "C" int VhrContactsHost(const float* x, const float* dx, const float* lam
 }
 
 // The contacts and the substep's end of one scene on the host: sums_in force, friction, point, normal
-// (floats) and touching, geom (int32); out x, v, force, friction, point, normal, then touching, geom,
-// miss (int32).
+// (floats), touching (bool) and geom (int32); the tethers (where `tethers`: anchor, length, mask, the
+// anchor points (anchors, 3), the reaction so far (a slot a block of kContactThreads particles)); out x,
+// v, force, friction, point, normal, then touching (bool), geom (int32), miss (bool), the reaction.
 extern "C" int VhrContactEndHost(const float* x, const float* dx, const float* lam_n, const float* lam_t,
-                                 const float* w, const int32_t* mask, const int32_t* solved, const int32_t* near,
+                                 const float* w, const bool* mask, const bool* solved, const bool* near,
                                  const float* geoms, const int32_t* types, int particles, int geom_count,
                                  float distance, float slack, int cull, const float* force, const float* friction,
-                                 const float* point, const float* normal, const int32_t* touching, const int32_t* geom,
-                                 float h, float damp, float alpha, float* x_out, float* v_out, float* force_out,
-                                 float* friction_out, float* point_out, float* normal_out, int32_t* touching_out,
-                                 int32_t* geom_out, int32_t* miss) {
+                                 const float* point, const float* normal, const bool* touching, const int32_t* geom,
+                                 float h, float damp, float alpha, const int32_t* anchor, const float* length,
+                                 const bool* tether_mask, const float* points, int anchors, const float* reaction,
+                                 int tethers, float* x_out, float* v_out, float* force_out, float* friction_out,
+                                 float* point_out, float* normal_out, bool* touching_out, int32_t* geom_out,
+                                 bool* miss, float* reaction_out) {
   const ContactIn in{x, dx, lam_n, lam_t, w, geoms, mask, solved, near, types, 0, 0, 0, 0, 0,
                      particles, geom_count, distance, slack, cull != 0};
   const FrameSums sums{force, friction, point, normal, touching, geom, h, damp, alpha};
   const EndOut out{x_out, v_out, force_out, friction_out, point_out, normal_out, touching_out, geom_out, miss};
-  for (int q = 0; q < particles; ++q) contact_end(in, sums, out, 0, q);
+  TetherIn t{anchor, length, points, reaction, tether_mask};
+  t.anchors = anchors;
+  t.on = tethers != 0;
+  const int blocks = (particles + kContactThreads - 1) / kContactThreads;
+  for (int b = 0; b < blocks; ++b) {
+    V3 sum = {0.0f, 0.0f, 0.0f};
+    for (int q = b * kContactThreads; q < particles && q < (b + 1) * kContactThreads; ++q) {
+      sum = sum + contact_end(in, sums, out, t, 0, q);
+    }
+    if (t.on) store3(reaction_out + 3 * b, load3(reaction + 3 * b) + sum);
+  }
   return 0;
 }
 
@@ -1701,9 +1796,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContacts, contacts_impl,
                                   .Arg<F32>()   // lam_n
                                   .Arg<F32>()   // lam_t
                                   .Arg<F32>()   // w
-                                  .Arg<I32>()   // mask
-                                  .Arg<I32>()   // solved
-                                  .Arg<I32>()   // near
+                                  .Arg<B8>()    // mask
+                                  .Arg<B8>()    // solved
+                                  .Arg<B8>()    // near
                                   .Arg<F32>()   // geoms
                                   .Arg<I32>()   // types
                                   .Ret<F32>()   // dx
@@ -1712,7 +1807,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContacts, contacts_impl,
                                   .Ret<F32>()   // surface
                                   .Ret<F32>()   // normal
                                   .Ret<ffi::Buffer<ffi::S32>>()   // geom
-                                  .Ret<ffi::Buffer<ffi::S32>>()   // miss
+                                  .Ret<B8>()    // miss
                                   .Attr<float>("distance")
                                   .Attr<float>("slack")
                                   .Attr<int64_t>("cull"));
@@ -1721,19 +1816,21 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrContactEnd, contact_end_impl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::PlatformStream<cudaStream_t>>()
                                   .Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>()   // x, dx, lam_n, lam_t, w
-                                  .Arg<I32>().Arg<I32>().Arg<I32>()                         // mask, solved, near
+                                  .Arg<B8>().Arg<B8>().Arg<B8>()                            // mask, solved, near
                                   .Arg<F32>().Arg<I32>()                                    // geoms, types
-                                  .Arg<F32>().Arg<F32>().Arg<I32>().Arg<F32>().Arg<F32>().Arg<I32>()  // the sums
+                                  .Arg<F32>().Arg<F32>().Arg<B8>().Arg<F32>().Arg<F32>().Arg<I32>()  // the sums
+                                  .Arg<I32>().Arg<F32>().Arg<B8>().Arg<F32>().Arg<F32>()    // the tethers, reaction
                                   .Ret<F32>().Ret<F32>()                                    // x, v
-                                  .Ret<F32>().Ret<F32>().Ret<ffi::Buffer<ffi::S32>>()       // force, friction, touching
+                                  .Ret<F32>().Ret<F32>().Ret<B8>()                          // force, friction, touching
                                   .Ret<F32>().Ret<F32>().Ret<ffi::Buffer<ffi::S32>>()       // point, normal, geom
-                                  .Ret<ffi::Buffer<ffi::S32>>()                             // miss
+                                  .Ret<B8>().Ret<F32>()                                     // miss, reaction
                                   .Attr<float>("distance")
                                   .Attr<float>("slack")
                                   .Attr<int64_t>("cull")
                                   .Attr<float>("h")
                                   .Attr<float>("damp")
-                                  .Attr<float>("alpha"));
+                                  .Attr<float>("alpha")
+                                  .Attr<int64_t>("tethers"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrLabelForces, labels_impl,
                               ffi::Ffi::Bind()

@@ -10,13 +10,13 @@ after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair
 ``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
 ``find_pairs`` is the frame's self-collision pair search (``neighbors.neighbor_pairs``, the same
 list slot for slot) with a scene's grid, sort and half-shell search in one block's shared memory.
-``contacts_end`` is a substep's contacts with the rigid geoms and the substep's end (positions,
-velocities, the frame's force and contact sums; ``xpbd._contacts_xla`` and ``xpbd._substep_end``),
-a thread a particle; ``contacts`` the contact step alone, which the tests compare with XLA's on
-every particle.
+``contacts_end`` is a substep's tethers, contacts with the rigid geoms and end (positions, velocities,
+the frame's force and contact sums updated in place, the tether reaction a block of particles;
+``xpbd._tether_step``, ``xpbd._contacts_xla`` and ``xpbd._substep_end``), a thread a particle;
+``contacts`` the contact step alone, which the tests compare with XLA's on every particle.
 ``label_forces`` spreads a frame's contact forces over its object points (``labels.distribute_forces``)
-as one block a frame. The search runs wherever the solver runs ``"cuda"``; the contacts and the labels
-only where asked for (``SolverConfig.cuda_contacts``, ``LabelConfig.kernel``) until a GPU has run them.
+as one block a frame. The search and the contacts run wherever the solver runs ``"cuda"``
+(``SolverConfig.cuda_contacts`` turns the contacts off), the labels where ``LabelConfig.kernel`` asks.
 
 The kernel is compiled on first use with the CUDA toolkit's ``nvcc`` (``$VHR_JAX_NVCC`` or the
 one on ``PATH``) into a cache directory (``$VHR_JAX_CACHE_DIR``, default ``~/.cache/vhr_jax``),
@@ -57,6 +57,35 @@ SEARCH_TARGET = "vhr_pair_search"
 #: Threads of a scene's block in the pair search.
 SEARCH_THREADS = 1024
 _registered: set[str] = set()
+
+
+def _as_f32(a):
+    return jnp.asarray(a).astype(jnp.float32)
+
+
+def _as_bool(a):
+    return jnp.asarray(a).astype(jnp.bool_)
+
+
+def _host(a, dtype):
+    """A C-contiguous NumPy copy for the host library."""
+    return np.ascontiguousarray(np.asarray(a).astype(dtype))
+
+
+def _ptr(a: np.ndarray):
+    return a.ctypes.data_as(ctypes.c_void_p)
+
+
+def _f32(*shape):
+    return jax.ShapeDtypeStruct(shape, jnp.float32)
+
+
+def _i32(*shape):
+    return jax.ShapeDtypeStruct(shape, jnp.int32)
+
+
+def _b8(*shape):
+    return jax.ShapeDtypeStruct(shape, jnp.bool_)
 
 
 def cache_dir() -> pathlib.Path:
@@ -205,8 +234,7 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     args = _sweep_args(packed, x0, dx)
     args += [w.astype(jnp.float32), pi.astype(jnp.int32), pj.astype(jnp.int32),
              jnp.reshape(count, (1,)).astype(jnp.int32)]
-    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-    call = jax.ffi.ffi_call(PAIRS_TARGET, (f32(p, 3), f32(p, 3), f32(p), f32(p, 3)), vmap_method="expand_dims",
+    call = jax.ffi.ffi_call(PAIRS_TARGET, (_f32(p, 3), _f32(p, 3), _f32(p), _f32(p, 3)), vmap_method="expand_dims",
                             input_output_aliases={19: 0})
     out, shift, _, _ = call(*args, **attrs, distance=np.float32(distance),
                             mu_s=np.float32(mu_s), mu_k=np.float32(mu_k))
@@ -318,8 +346,7 @@ def find_pairs(x: jax.Array, mask: jax.Array, *, radius: float, capacity: int, p
     attrs, packed = _search_attrs(per_particle, cell_capacity, table_size, candidate_capacity)
     ensure_registered()
     x, mask_i, rest, scalars = _search_inputs(x, mask, radius, exclusion_radius, rest_positions)
-    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
-    call = jax.ffi.ffi_call(SEARCH_TARGET, (i32(capacity), i32(capacity), i32(4)), vmap_method="expand_dims")
+    call = jax.ffi.ffi_call(SEARCH_TARGET, (_i32(capacity), _i32(capacity), _i32(4)), vmap_method="expand_dims")
     pi, pj, stats = call(x, mask_i, rest, scalars, **{k: np.int64(v) for k, v in attrs.items()},
                          has_rest=np.int64(rest_positions is not None), threads=np.int64(SEARCH_THREADS))
     return _pairs_of(pi, pj, stats, capacity=capacity, per_particle=per_particle, cell_capacity=cell_capacity,
@@ -372,9 +399,7 @@ def _contact_types(types) -> np.ndarray:
 
 
 def _contact_outputs(p: int):
-    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
-    return (f32(p, 3), f32(p), f32(p, 3), f32(p, 3), f32(p, 3), i32(p), i32(p))
+    return (_f32(p, 3), _f32(p), _f32(p, 3), _f32(p, 3), _f32(p, 3), _i32(p), _b8(p))
 
 
 def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distance: float, slack: float, cull: bool):
@@ -395,81 +420,125 @@ def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distan
     types = _contact_types(types)
     ensure_registered()
     p = x.shape[0]
-    ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
     call = jax.ffi.ffi_call(CONTACTS_TARGET, _contact_outputs(p), vmap_method="expand_dims")
-    out = call(x.astype(jnp.float32), dx.astype(jnp.float32), lam_n.astype(jnp.float32), lam_t.astype(jnp.float32),
-               w.astype(jnp.float32), ints(mask), ints(solved), ints(near), geoms, jnp.asarray(types),
-               distance=np.float32(distance), slack=np.float32(slack), cull=np.int64(int(cull)))
-    return out[:6] + (out[6] != 0,)
+    return tuple(call(*map(_as_f32, (x, dx, lam_n, lam_t, w)), *map(_as_bool, (mask, solved, near)), geoms,
+                      jnp.asarray(types), distance=np.float32(distance), slack=np.float32(slack),
+                      cull=np.int64(int(cull))))
 
 
 def host_contacts(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distance: float, slack: float,
                   cull: bool):
     """`contacts` of one scene by the host library (`build_host`), on NumPy arrays."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    floats = [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x, dx, lam_n, lam_t, w, geoms)]
-    ints = [np.ascontiguousarray(np.asarray(a).astype(np.int32)) for a in (mask, solved, near, types)]
-    p, g = floats[0].shape[0], ints[3].shape[0]
+    floats = [_host(a, np.float32) for a in (x, dx, lam_n, lam_t, w, geoms)]
+    bools = [_host(a, np.bool_) for a in (mask, solved, near)]
+    types = _host(types, np.int32)
+    p, g = floats[0].shape[0], types.shape[0]
     outs = [np.zeros(s.shape, s.dtype) for s in _contact_outputs(p)]
-    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
-    handle.VhrContactsHost(*map(ptr, floats[:5]), *map(ptr, ints[:3]), ptr(floats[5]), ptr(ints[3]), ctypes.c_int(p),
+    handle.VhrContactsHost(*map(_ptr, floats[:5]), *map(_ptr, bools), _ptr(floats[5]), _ptr(types), ctypes.c_int(p),
                            ctypes.c_int(g), ctypes.c_float(distance), ctypes.c_float(slack), ctypes.c_int(int(cull)),
-                           *map(ptr, outs))
-    return tuple(outs[:6]) + (outs[6] != 0,)
+                           *map(_ptr, outs))
+    return tuple(outs)
+
+
+#: Threads of a contacts block, a thread a particle; with tethers, the substep's end sums each block's
+#: tether reaction into one slot (``reaction_slots``) of the frame's reaction.
+CONTACT_THREADS = 256
+
+
+def reaction_slots(p: int) -> int:
+    """The slots of `contacts_end`'s tether reaction for P particles: one a block of ``CONTACT_THREADS``."""
+    return -(-p // CONTACT_THREADS)
+
+
+def block_sums(v: jax.Array) -> jax.Array:
+    """(P, 3) -> (reaction_slots(P), 3): the sums over each block of ``CONTACT_THREADS`` particles, as
+    `contacts_end` adds a substep's tether steps to the frame's reaction."""
+    slots = reaction_slots(v.shape[0])
+    v = jnp.pad(v, ((0, slots * CONTACT_THREADS - v.shape[0]), (0, 0)))
+    return jnp.sum(v.reshape(slots, CONTACT_THREADS, 3), axis=1)
 
 
 def _end_outputs(p: int):
-    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-    i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
-    return (f32(p, 3), f32(p, 3), f32(p), f32(p, 3), i32(p), f32(p, 3), f32(p, 3), i32(p), i32(p))
+    return (_f32(p, 3), _f32(p, 3), _f32(p), _f32(p, 3), _b8(p), _f32(p, 3), _f32(p, 3), _i32(p), _b8(p),
+            _f32(reaction_slots(p), 3))
+
+
+#: contacts_end's inputs that share their results' buffers (input index: result index): x, the frame's
+#: sums and (with tethers) its reaction are updated in place, so a solver's loop carries them without a
+#: copy a substep.
+END_ALIASES = {0: 0, 10: 2, 11: 3, 12: 4, 13: 5, 14: 6, 15: 7}
+TETHER_ALIAS = {20: 9}
 
 
 def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, *, distance: float, slack: float,
-                 cull: bool, h: float, damp: float, alpha: float):
-    """`contacts`, then the substep's end in the same kernel (``xpbd._frame`` with one iteration):
-    v = dx / h * damp, x + dx, and the frame's sums.
+                 cull: bool, h: float, damp: float, alpha: float, tethers=None):
+    """The tethers (if given), `contacts`, then the substep's end in the same kernel (``xpbd._frame``
+    with one iteration): v = dx / h * damp, x + dx, and the frame's sums.
 
     Args (beyond `contacts`'):
       sums: (force (P,), friction (P, 3), touching (P,) bool, point (P, 3), normal (P, 3), geom (P,)
         int32), the frame's sums before this substep.
       h: the substep [s]; damp: the velocity damping factor; alpha: 1 / h^2.
+      tethers: None, or (anchor (P,) int32, length (P,), mask (P,) bool, points (A, 3), reaction
+        (reaction_slots(P), 3)): each particle's tether to anchor point points[anchor] projected first
+        (``xpbd._tether_step`` from zero multipliers), and the frame's tether reaction so far, to which
+        each block of particles adds its tether steps' sum (``block_sums``).
 
     Returns:
-      (x (P, 3), v (P, 3), the sums after the substep as `sums`, miss (P,) bool).
+      (x (P, 3), v (P, 3), the sums after the substep as `sums`, miss (P,) bool, the reaction after the
+      substep (None without tethers)). x, the sums and the reaction are updated in place
+      (``END_ALIASES``, ``TETHER_ALIAS``): under ``jax.vmap`` they must carry the scenes' axis as the
+      results do (a loop's carry does), where the other inputs may be shared.
     """
     types = _contact_types(types)
     ensure_registered()
     p = x.shape[0]
-    ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
-    f32 = lambda a: jnp.asarray(a).astype(jnp.float32)  # noqa: E731
     force, friction, touching, point, normal, geom = sums
-    call = jax.ffi.ffi_call(CONTACT_END_TARGET, _end_outputs(p), vmap_method="expand_dims")
-    out = call(f32(x), f32(dx), f32(lam_n), f32(lam_t), f32(w), ints(mask), ints(solved), ints(near), geoms,
-               jnp.asarray(types), f32(force), f32(friction), ints(touching), f32(point), f32(normal), ints(geom),
-               distance=np.float32(distance), slack=np.float32(slack), cull=np.int64(int(cull)), h=np.float32(h),
-               damp=np.float32(damp), alpha=np.float32(alpha))
-    x, v, force, friction, touching, point, normal, geom, miss = out
-    return x, v, (force, friction, touching != 0, point, normal, geom), miss != 0
+    if tethers is None:
+        # Placeholders the kernel does not read (its reaction result is left unwritten and dropped).
+        tether_args = (jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.float32), jnp.zeros(1, bool),
+                       jnp.zeros((1, 3), jnp.float32), jnp.zeros((reaction_slots(p), 3), jnp.float32))
+    else:
+        anchor, length, tether_mask, points, reaction = tethers
+        tether_args = (jnp.asarray(anchor).astype(jnp.int32), _as_f32(length), _as_bool(tether_mask), _as_f32(points),
+                       _as_f32(reaction))
+    call = jax.ffi.ffi_call(CONTACT_END_TARGET, _end_outputs(p), vmap_method="expand_dims",
+                            input_output_aliases=END_ALIASES | (TETHER_ALIAS if tethers is not None else {}))
+    out = call(*map(_as_f32, (x, dx, lam_n, lam_t, w)), *map(_as_bool, (mask, solved, near)), geoms,
+               jnp.asarray(types), _as_f32(force), _as_f32(friction), _as_bool(touching), _as_f32(point),
+               _as_f32(normal), jnp.asarray(geom).astype(jnp.int32), *tether_args, distance=np.float32(distance),
+               slack=np.float32(slack), cull=np.int64(int(cull)), h=np.float32(h), damp=np.float32(damp),
+               alpha=np.float32(alpha), tethers=np.int64(tethers is not None))
+    x, v, force, friction, touching, point, normal, geom, miss, reaction = out
+    return x, v, (force, friction, touching, point, normal, geom), miss, reaction if tethers is not None else None
 
 
 def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, *, distance: float,
-                      slack: float, cull: bool, h: float, damp: float, alpha: float):
+                      slack: float, cull: bool, h: float, damp: float, alpha: float, tethers=None):
     """`contacts_end` of one scene by the host library (`build_host`), on NumPy arrays."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
-    i = lambda a: np.ascontiguousarray(np.asarray(a).astype(np.int32))  # noqa: E731
+    f = lambda a: _host(a, np.float32)  # noqa: E731
+    b = lambda a: _host(a, np.bool_)  # noqa: E731
     force, friction, touching, point, normal, geom = sums
-    keep = [f(x), f(dx), f(lam_n), f(lam_t), f(w), i(mask), i(solved), i(near), f(geoms), i(types),
-            f(force), f(friction), f(point), f(normal), i(touching), i(geom)]
+    keep = [f(x), f(dx), f(lam_n), f(lam_t), f(w), b(mask), b(solved), b(near), f(geoms), _host(types, np.int32),
+            f(force), f(friction), f(point), f(normal), b(touching), _host(geom, np.int32)]
     p, g = keep[0].shape[0], keep[9].shape[0]
+    if tethers is None:
+        tkeep = [np.zeros(1, np.int32), np.zeros(1, np.float32), np.zeros(1, bool), np.zeros((1, 3), np.float32),
+                 np.zeros((reaction_slots(p), 3), np.float32)]
+    else:
+        anchor, length, tether_mask, points, reaction = tethers
+        tkeep = [_host(anchor, np.int32), f(length), b(tether_mask), f(points), f(reaction)]
     outs = [np.zeros(s.shape, s.dtype) for s in _end_outputs(p)]  # x, v, force, friction, touching, point, normal, ...
-    order = [outs[0], outs[1], outs[2], outs[3], outs[5], outs[6], outs[4], outs[7], outs[8]]
-    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
-    handle.VhrContactEndHost(*map(ptr, keep[:10]), ctypes.c_int(p), ctypes.c_int(g), ctypes.c_float(distance),
-                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(ptr, keep[10:]), ctypes.c_float(h),
-                             ctypes.c_float(damp), ctypes.c_float(alpha), *map(ptr, order))
-    x, v, force, friction, touching, point, normal, geom, miss = outs
-    return x, v, (force, friction, touching != 0, point, normal, geom), miss != 0
+    order = [outs[0], outs[1], outs[2], outs[3], outs[5], outs[6], outs[4], outs[7], outs[8], outs[9]]
+    handle.VhrContactEndHost(*map(_ptr, keep[:10]), ctypes.c_int(p), ctypes.c_int(g), ctypes.c_float(distance),
+                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(_ptr, keep[10:]), ctypes.c_float(h),
+                             ctypes.c_float(damp), ctypes.c_float(alpha), *map(_ptr, tkeep[:4]),
+                             ctypes.c_int(tkeep[3].shape[0]), _ptr(tkeep[4]), ctypes.c_int(int(tethers is not None)),
+                             *map(_ptr, order))
+    x, v, force, friction, touching, point, normal, geom, miss, reaction = outs
+    return x, v, (force, friction, touching, point, normal, geom), miss, reaction if tethers is not None else None
 
 
 #: The force labels kernel.
@@ -501,10 +570,9 @@ def label_forces(points, point_mask, contact_points, contact_forces, contact_mas
         raise ValueError(f"the CUDA labels hold a scene in shared memory: {n} points and {m} contacts need "
                          f"{label_bytes(n, m)} bytes, a block has at most {SHARED_MEMORY_BYTES}; use the XLA labels")
     ensure_registered()
-    f32 = lambda a: jax.lax.stop_gradient(jnp.asarray(a)).astype(jnp.float32)  # noqa: E731
+    f32 = lambda a: _as_f32(jax.lax.stop_gradient(a))  # noqa: E731
     ints = lambda a: jnp.asarray(a).astype(jnp.int32)  # noqa: E731
-    out = (jax.ShapeDtypeStruct((n,), jnp.float32), jax.ShapeDtypeStruct((1,), jnp.float32))
-    call = jax.ffi.ffi_call(LABELS_TARGET, out, vmap_method="expand_dims")
+    call = jax.ffi.ffi_call(LABELS_TARGET, (_f32(n), _f32(1)), vmap_method="expand_dims")
     force, unassigned = call(f32(points), ints(point_mask), f32(contact_points), f32(contact_forces),
                              ints(contact_mask), **_label_attrs(radius, exponent))
     return force, unassigned[0]
@@ -514,14 +582,12 @@ def host_label_forces(lib, points, point_mask, contact_points, contact_forces, c
                       exponent: float):
     """`label_forces` of one scene by the host library (`build_host`), on NumPy arrays."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
-    i = lambda a: np.ascontiguousarray(np.asarray(a).astype(np.int32))  # noqa: E731
-    keep = [f(points), i(point_mask), f(contact_points), f(contact_forces), i(contact_mask)]
+    keep = [_host(points, np.float32), _host(point_mask, np.int32), _host(contact_points, np.float32),
+            _host(contact_forces, np.float32), _host(contact_mask, np.int32)]
     n, m = keep[0].shape[0], keep[2].shape[0]
     force, unassigned = np.zeros(n, np.float32), np.zeros(1, np.float32)
     attrs = _label_attrs(radius, exponent)
-    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
-    handle.VhrLabelForcesHost(*map(ptr, keep), ctypes.c_int(n), ctypes.c_int(m), ctypes.c_float(attrs["r2"]),
-                              ctypes.c_float(attrs["exponent"]), ctypes.c_int(int(attrs["paper"])), ptr(force),
-                              ptr(unassigned))
+    handle.VhrLabelForcesHost(*map(_ptr, keep), ctypes.c_int(n), ctypes.c_int(m), ctypes.c_float(attrs["r2"]),
+                              ctypes.c_float(attrs["exponent"]), ctypes.c_int(int(attrs["paper"])), _ptr(force),
+                              _ptr(unassigned))
     return force, unassigned[0]

@@ -165,10 +165,10 @@ class SolverConfig:
       cuda_x0: where the ``"cuda"`` sweep reads x0: ``"shared"`` (copied into shared memory beside
         dx), ``"global"`` (where it lies, through the read-only cache; half the shared memory a
         scene, so more scenes to an SM), ``"auto"`` (shared where both fit a block).
-      cuda_contacts: the ``"cuda"`` path also runs each substep's contacts with the rigid geoms and
-        the substep's end in one CUDA kernel (``cuda_sweep.contacts_end``; every primitive type, not
-        meshes); tested equal to the XLA contacts through its host build, not yet run on a GPU, so
-        off by default.
+      cuda_contacts: the ``"cuda"`` path also runs each substep's tethers, contacts with the rigid
+        geoms and end in one CUDA kernel (``cuda_sweep.contacts_end``; every primitive type, not
+        meshes: a world with a mesh keeps the XLA forms); on an H100 it took dressing generation
+        from 7,527 to 10,677 labelled frames a second with the labels kernel (``experiments/RESULTS.md``).
     """
 
     frame_dt: float = 1.0 / 60.0
@@ -202,7 +202,7 @@ class SolverConfig:
     kernel_layout: Literal["components", "vec4"] = "vec4"
     cuda_threads: int | None = None
     cuda_x0: Literal["auto", "shared", "global"] = "auto"
-    cuda_contacts: bool = False
+    cuda_contacts: bool = True
 
     def __post_init__(self):
         errors = []
@@ -959,32 +959,54 @@ def _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface=None, 
     return x + dx, dx / h * damp, sums
 
 
+def _tether_step(tethers, points, x, dx, w, lam_l):
+    """The tethers' projection (zero compliance): C = |x_p - points[anchor_p]| - length_p <= 0; every
+    tether has one moving particle, so all are projected at once, exactly. points: (A, 3) the anchor
+    points (gripper point plus grasp offsets); lam_l: (P,) the multipliers so far (<= 0). Returns (dx,
+    the multipliers, the step lam n of this projection)."""
+    d = (x - points[tethers.anchor]) + dx
+    c = safe.safe_norm(d) - tethers.length
+    n = safe.safe_normalize(d)
+    lam_new = jnp.where(tethers.mask & (w > 0), jnp.minimum(lam_l + safe.safe_div(-c, w), 0.0), 0.0)
+    step = (lam_new - lam_l)[:, None] * n
+    return dx + w[:, None] * step, lam_new, step
+
+
 def _contacts_end_cuda(colliders, config: SolverConfig, cull: _ContactCull | None, x, dx, lam_n, lam_t, w, mask, sums,
-                       h, alpha_scale):
+                       h, alpha_scale, tethers=None, points=None, reaction=None):
     """`_contacts_xla` and `_substep_end` in one CUDA kernel (``cuda_sweep.contacts_end``), with their
-    XLA forms' backward pass. Returns (x, v, sums, miss)."""
+    XLA forms' backward pass; with `tethers` (and the anchor `points`, the frame's tether `reaction`
+    (``cuda_sweep.reaction_slots``, 3)) the substep's tether projection first. Returns (x, v, sums,
+    miss, reaction: each block's tether steps added; None without tethers)."""
     types = np.asarray(colliders.geom_type)
     p = x.shape[0]
     idx = cull.idx if cull is not None else jnp.zeros((1,), jnp.int32)
     near = cull.near if cull is not None else jnp.zeros(p, bool)
     solved = cull.solved if cull is not None else jnp.zeros(p, bool)
     damp = float(np.exp(-config.damping * h))  # a constant of the config (the XLA path's, to float32 rounding)
+    tether_in = None if tethers is None else (tethers.anchor, tethers.length, tethers.mask, points, reaction)
 
-    def reference(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums):
+    def reference(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums, tether_in):
         world = colliders.replace(pos=pos, rot=rot, size=size, friction=friction)
         frame_cull = None if cull is None else cull._replace(idx=idx, near=near, solved=solved)
+        reaction = None
+        if tether_in is not None:
+            anchor, length, tether_mask, points, reaction = tether_in
+            dx, _, step = _tether_step(tethers.replace(anchor=anchor, length=length, mask=tether_mask), points, x, dx,
+                                       w, jnp.zeros_like(lam_n))
+            reaction = reaction + cuda_sweep.block_sums(step)
         dx, lam_n, lam_t, surface, normal, geom, miss = _contacts_xla(world, config, frame_cull, x, dx, lam_n, lam_t,
                                                                        w, mask)
-        return _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface, normal, geom) + (miss,)
+        return _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface, normal, geom) + (miss, reaction)
 
-    def kernel(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums):
+    def kernel(pos, rot, size, friction, x, dx, lam_n, lam_t, w, mask, idx, near, solved, sums, tether_in):
         geoms = cuda_sweep.contact_geoms(pos, rot, size, friction, friction * config.kinetic_friction_ratio)
         return cuda_sweep.contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums,
                                        distance=config.contact_distance, slack=_CULL_SLACK_M, cull=cull is not None,
-                                       h=h, damp=damp, alpha=alpha_scale)
+                                       h=h, damp=damp, alpha=alpha_scale, tethers=tether_in)
 
     return _with_backward_of(reference, kernel)(colliders.pos, colliders.rot, colliders.size, colliders.friction, x,
-                                                dx, lam_n, lam_t, w, mask, idx, near, solved, tuple(sums))
+                                                dx, lam_n, lam_t, w, mask, idx, near, solved, tuple(sums), tether_in)
 
 
 def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState, gripper_target):
@@ -997,8 +1019,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     gravity = jnp.asarray(config.gravity, dtype)
     damp = jnp.exp(-config.damping * h).astype(dtype)
     has_geoms = colliders is not None and colliders.geom_count > 0
-    # The CUDA path (one iteration a substep: the contacts are its last projection) runs the contacts
-    # and the substep's end in one kernel where it knows every geom.
+    # The CUDA path (one iteration a substep: the contacts are its last projection) runs the tethers,
+    # the contacts and the substep's end in one kernel where it knows every geom.
     fused_end = (has_geoms and config.color_update == "cuda" and config.cuda_contacts
                  and _cuda_contacts_apply(colliders))
     counts = blocks = slots = None
@@ -1095,37 +1117,34 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                 dlam = jnp.where(grasp.mask[:, None] & (wp > 0), safe.safe_div(-c, wp), 0.0)
                 lam_a = lam_a + dlam
                 dx = dx.at[grasp.particle].add(wp * dlam)
-            if tethers is not None:
+            if tethers is not None and not fused_end:
                 with jax.named_scope("tethers"):
-                    # Unilateral C = |x_p - anchor point| - L <= 0, zero compliance; every
-                    # tether has one moving particle, so all are projected at once, exactly.
-                    d = (x - (grip[None] + grasp.offset[tethers.anchor])) + dx
-                    c = safe.safe_norm(d) - tethers.length
-                    n = safe.safe_normalize(d)
-                    lam_new = jnp.where(tethers.mask & (w > 0),
-                                        jnp.minimum(lam_l + safe.safe_div(-c, w), 0.0), 0.0)
-                    step_l = (lam_new - lam_l)[:, None] * n
-                    lam_l = lam_new
+                    # Unilateral C = |x_p - anchor point| - L <= 0 (the fused end projects them in its kernel).
+                    dx, lam_l, step_l = _tether_step(tethers, grip[None] + grasp.offset, x, dx, w, lam_l)
                     lam_lv = lam_lv + step_l
-                    dx = dx + w[:, None] * step_l
             if has_geoms and not fused_end:
                 with jax.named_scope("contacts"):
                     dx, lam_n, lam_t, surface, normal, geom, miss = _contacts_xla(
                         colliders, config, cull, x, dx, lam_n, lam_t, w, mask)
-        force, friction, anchor, touching, point, nrm, gidx, missed = acc
+        force, friction, anchor, touching, point, nrm, gidx, missed, reaction = acc
         sums = (force, friction, touching, point, nrm, gidx)
         if fused_end:
+            # The tethers too: each block of particles adds its tether steps to the frame's reaction, summed
+            # once at the frame's end (not over all particles every substep).
             with jax.named_scope("contacts"):
-                x, v, sums, miss = _contacts_end_cuda(colliders, config, cull, x, dx, lam_n, lam_t, w, mask, sums, h,
-                                                      alpha_scale)
+                x, v, sums, miss, fused_reaction = _contacts_end_cuda(
+                    colliders, config, cull, x, dx, lam_n, lam_t, w, mask, sums, h, alpha_scale, tethers,
+                    grip[None] + grasp.offset, reaction)
+            if tethers is not None:
+                reaction = fused_reaction
         else:
             x, v, sums = _substep_end(x, dx, lam_n, lam_t, sums, h, damp, alpha_scale, surface, normal, geom)
         if cull is not None:
             missed = missed | jnp.any(miss & mask & (w > 0))
         force, friction, touching, point, nrm, gidx = sums
-        anchor = anchor + (jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0)
-                           + jnp.sum(lam_lv, axis=0)) * alpha_scale
-        acc = (force, friction, anchor, touching, point, nrm, gidx, missed)
+        tether_sum = 0.0 if fused_end else jnp.sum(lam_lv, axis=0)
+        anchor = anchor + (jnp.sum(jnp.where(grasp.mask[:, None], lam_a, 0.0), axis=0) + tether_sum) * alpha_scale
+        acc = (force, friction, anchor, touching, point, nrm, gidx, missed, reaction)
         return (x, v, acc), None
 
     acc0 = (
@@ -1137,10 +1156,12 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
         jnp.zeros_like(state.x),
         jnp.full(p, -1, jnp.int32),
         jnp.zeros((), bool),
+        jnp.zeros((cuda_sweep.reaction_slots(p) if fused_end and tethers is not None else 0, 3), dtype),
     )
     steps = jnp.arange(config.substeps, dtype=dtype)
     (x, v, acc), _ = jax.lax.scan(substep, (state.x, state.v, acc0), steps)
-    force, friction, anchor, touching, point, nrm, gidx, missed = acc
+    force, friction, anchor, touching, point, nrm, gidx, missed, reaction = acc
+    anchor = anchor + jnp.sum(reaction, axis=0) * alpha_scale  # the fused end's tether reaction
     # A frame whose ellipsoid cull was too small, or missed a particle, has suspect contacts.
     cull_miss = missed if cull is None else missed | cull.overflow
     inv_s = 1.0 / config.substeps
