@@ -490,15 +490,23 @@ def test_the_cuda_contacts_equal_the_xla_contacts(world, culled, host_lib):
         assert want[6].sum() > 0 or world == "every primitive"
 
 
+@pytest.fixture(scope="module")
+def host_lib_skip(tmp_path_factory):
+    """The host build whose substep end skips the sums of particles that touch nothing (updated in place)."""
+    return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep_skip"), flags=("-DVHR_CONTACT_SKIP_IDLE=1",))
+
+
+@pytest.mark.parametrize("skip_idle", [False] if ON_GPU else [False, True])
 @pytest.mark.parametrize("tethered", [False, True])
 @pytest.mark.parametrize("culled", [False, True])
-def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered, host_lib):
+def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered, skip_idle, host_lib, host_lib_skip):
     """``cuda_sweep.contacts_end``: the tethers (where given), the contacts, then the substep's end
     (x + dx, v = dx / h damp, the frame's sums: force and friction added, a touching particle's point,
     normal and geom kept; the tether steps summed a block of particles into the frame's reaction) in
     one kernel, against ``xpbd._tether_step``, ``xpbd._contacts_xla``, ``xpbd._substep_end`` and
     ``cuda_sweep.block_sums``, from sums a frame had so far (some particles touched before, some not;
-    some tethers taut, some slack, some masked)."""
+    some tethers taut, some slack, some masked). On a CPU also the host build that leaves the sums of
+    particles touching nothing unread and unwritten (``-DVHR_CONTACT_SKIP_IDLE=1``, updated in place)."""
     colliders = _contact_worlds()["dressing body"]
     rng = np.random.default_rng(8)
     p = 3000
@@ -549,7 +557,7 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered,
         got = jax.jit(lambda *a: cuda_sweep.contacts_end(*a[:9], args[9], a[9], tethers=a[10], **kw))(
             *args[:9], args[10], tether_in)
     else:
-        got = cuda_sweep.host_contacts_end(host_lib, *args, tethers=tether_in, **kw)
+        got = cuda_sweep.host_contacts_end(host_lib_skip if skip_idle else host_lib, *args, tethers=tether_in, **kw)
     flat = lambda tree: [np.asarray(a) for a in jax.tree.leaves(tree)]  # noqa: E731
     got, want = flat(got), flat(want)
     # x, v, force, friction, touching, point, normal, geom, miss (and the reaction)

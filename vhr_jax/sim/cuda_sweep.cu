@@ -856,6 +856,7 @@ struct FrameSums {
   const bool* touching;
   const int32_t* geom;
   float h, damp, alpha;  // substep [s], velocity damping factor, 1 / h^2
+  bool in_place = false;  // the results are these buffers: a particle that touches nothing leaves them as they are
   int64_t s_force = 0, s_friction = 0, s_point = 0, s_normal = 0, s_touching = 0, s_geom = 0;  // (0: shared)
 };
 
@@ -960,6 +961,16 @@ __host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const 
 
 // Threads of a contact block: a thread a particle (cuda_sweep.CONTACT_THREADS).
 constexpr int kContactThreads = 256;
+// Blocks of the substep's end an SM must hold at once (__launch_bounds__; 0: the compiler's choice, 73
+// registers a thread, three blocks; 4 caps it at 64 registers).
+#ifndef VHR_CONTACT_MIN_BLOCKS
+#define VHR_CONTACT_MIN_BLOCKS 0
+#endif
+// 1: where the sums are updated in place, a particle that touches nothing neither reads nor writes them
+// (90 of its ~160 bytes a substep). Off until a GPU has measured it (VHR_JAX_NVCC_FLAGS=-DVHR_CONTACT_SKIP_IDLE=1).
+#ifndef VHR_CONTACT_SKIP_IDLE
+#define VHR_CONTACT_SKIP_IDLE 0
+#endif
 
 // The tethers a substep projects before its contacts (xpbd._frame, one iteration): particle q stays
 // within length[q] of anchor point points[anchor[q]] (the gripper point plus a grasp offset). The
@@ -998,13 +1009,16 @@ __host__ __device__ __forceinline__ V3 contact_end(const ContactIn& in, const Fr
   const bool touching = c.lam_n > 0.0f;
   store3(out.x + 3 * at, x0 + c.dx);
   store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
+  out.miss[at] = c.miss;
+  // A particle that touches nothing adds zero multipliers (lam_n = 0, so lam_t = 0) and keeps its point,
+  // normal, geom and flag: where the sums are updated in place, it need neither read nor write them.
+  if (VHR_CONTACT_SKIP_IDLE && !touching && sums.in_place) return step;
   out.force[at] = sums.force[scene * sums.s_force + q] + c.lam_n * sums.alpha;
   store3(out.friction + 3 * at, load3(sums.friction + scene * sums.s_friction + 3 * q) + c.lam_t * sums.alpha);
   store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + scene * sums.s_point + 3 * q));
   store3(out.normal + 3 * at, touching ? c.normal : load3(sums.normal + scene * sums.s_normal + 3 * q));
   out.touching[at] = sums.touching[scene * sums.s_touching + q] || touching;
   out.geom[at] = touching ? c.geom : sums.geom[scene * sums.s_geom + q];
-  out.miss[at] = c.miss;
   return step;
 }
 
@@ -1406,7 +1420,7 @@ __global__ void __launch_bounds__(kContactThreads) contact_kernel(ContactIn in, 
 
 // The substep's end; with tethers, each block adds its particles' tether steps (warps by shuffles, then
 // the warps' sums in order: the same bits every run) to its slot of the scene's reaction.
-__global__ void __launch_bounds__(kContactThreads) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out,
+__global__ void __launch_bounds__(kContactThreads, VHR_CONTACT_MIN_BLOCKS) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out,
                                                                       TetherIn t, float* reaction) {
   const int q = blockIdx.x * blockDim.x + threadIdx.x;
   V3 step = {0.0f, 0.0f, 0.0f};
@@ -1507,6 +1521,9 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
   if (e.failure() || grid.y == 0) return e;
   FrameSums sums{force.typed_data(), friction.typed_data(), point.typed_data(), normal.typed_data(),
                  touching.typed_data(), geom.typed_data(), h, damp, alpha};
+  sums.in_place = force.typed_data() == force_out->typed_data() && friction.typed_data() == friction_out->typed_data() &&
+                  point.typed_data() == point_out->typed_data() && normal.typed_data() == normal_out->typed_data() &&
+                  touching.typed_data() == touching_out->typed_data() && geom.typed_data() == geom_out->typed_data();
   const int64_t P = in.particles, scenes = grid.y;
   if ((e = stride_of(force.element_count(), P, scenes, "force", &sums.s_force)).failure()) return e;
   if ((e = stride_of(friction.element_count(), 3 * P, scenes, "friction", &sums.s_friction)).failure()) return e;
@@ -1689,7 +1706,8 @@ extern "C" int VhrContactsHost(const float* x, const float* dx, const float* lam
 // The contacts and the substep's end of one scene on the host: sums_in force, friction, point, normal
 // (floats), touching (bool) and geom (int32); the tethers (where `tethers`: anchor, length, mask, the
 // anchor points (anchors, 3), the reaction so far (a slot a block of kContactThreads particles)); out x,
-// v, force, friction, point, normal, then touching (bool), geom (int32), miss (bool), the reaction.
+// v, force, friction, point, normal, then touching (bool), geom (int32), miss (bool), the reaction. The
+// sums' results may be their inputs (the same pointers: updated in place, as on the GPU).
 extern "C" int VhrContactEndHost(const float* x, const float* dx, const float* lam_n, const float* lam_t,
                                  const float* w, const bool* mask, const bool* solved, const bool* near,
                                  const float* geoms, const int32_t* types, int particles, int geom_count,
@@ -1702,7 +1720,9 @@ extern "C" int VhrContactEndHost(const float* x, const float* dx, const float* l
                                  bool* miss, float* reaction_out) {
   const ContactIn in{x, dx, lam_n, lam_t, w, geoms, mask, solved, near, types, 0, 0, 0, 0, 0,
                      particles, geom_count, distance, slack, cull != 0};
-  const FrameSums sums{force, friction, point, normal, touching, geom, h, damp, alpha};
+  FrameSums sums{force, friction, point, normal, touching, geom, h, damp, alpha};
+  sums.in_place = force == force_out && friction == friction_out && point == point_out && normal == normal_out &&
+                  touching == touching_out && geom == geom_out;
   const EndOut out{x_out, v_out, force_out, friction_out, point_out, normal_out, touching_out, geom_out, miss};
   TetherIn t{anchor, length, points, reaction, tether_mask};
   t.anchors = anchors;

@@ -108,21 +108,24 @@ def _compile(cmd_head: list[str], name: str, out_dir) -> pathlib.Path:
 
 
 def build(out_dir=None, arch: str = "sm_90") -> pathlib.Path:
-    """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200)."""
+    """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200). ``$VHR_JAX_NVCC_FLAGS``
+    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``, ``-DVHR_CONTACT_SKIP_IDLE=1``); they are part of
+    the library's name."""
     nvcc = os.environ.get("VHR_JAX_NVCC") or shutil.which("nvcc")
     if nvcc is None:
         raise RuntimeError("color_update='cuda' compiles its kernel with nvcc (the CUDA toolkit), which is not on "
                            "PATH; set VHR_JAX_NVCC to it, or use color_update='kernel'")
+    extra = os.environ.get("VHR_JAX_NVCC_FLAGS", "").split()
     return _compile([nvcc, "-O3", "-std=c++17", f"-arch={arch}", "--shared", "-Xcompiler", "-fPIC,-Wno-return-type",
-                     f"-I{jax.ffi.include_dir()}"], f"cuda_sweep_{arch}", out_dir)
+                     f"-I{jax.ffi.include_dir()}", *extra], f"cuda_sweep_{arch}", out_dir)
 
 
-def build_host(out_dir=None) -> pathlib.Path:
-    """The host library (a C++ compiler: ``$CXX``, ``c++`` or ``g++``), no CUDA."""
+def build_host(out_dir=None, flags=()) -> pathlib.Path:
+    """The host library (a C++ compiler: ``$CXX``, ``c++`` or ``g++``), no CUDA; `flags` as ``build``'s."""
     cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
     if cxx is None:
         raise RuntimeError("building the sweep's host check needs a C++ compiler (CXX, c++ or g++)")
-    return _compile([cxx, "-x", "c++", "-O2", "-std=c++17", "-shared", "-fPIC"], "cuda_sweep_host", out_dir)
+    return _compile([cxx, "-x", "c++", "-O2", "-std=c++17", "-shared", "-fPIC", *flags], "cuda_sweep_host", out_dir)
 
 
 @functools.cache
@@ -532,8 +535,11 @@ def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, ty
         tkeep = [_host(anchor, np.int32), f(length), b(tether_mask), f(points), f(reaction)]
     outs = [np.zeros(s.shape, s.dtype) for s in _end_outputs(p)]  # x, v, force, friction, touching, point, normal, ...
     order = [outs[0], outs[1], outs[2], outs[3], outs[5], outs[6], outs[4], outs[7], outs[8], outs[9]]
+    # The sums in place, as on the GPU (END_ALIASES): each result starts as its input and is passed as both.
+    for result, given in zip(order[2:8], keep[10:16]):
+        result[...] = given
     handle.VhrContactEndHost(*map(_ptr, keep[:10]), ctypes.c_int(p), ctypes.c_int(g), ctypes.c_float(distance),
-                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(_ptr, keep[10:]), ctypes.c_float(h),
+                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(_ptr, order[2:8]), ctypes.c_float(h),
                              ctypes.c_float(damp), ctypes.c_float(alpha), *map(_ptr, tkeep[:4]),
                              ctypes.c_int(tkeep[3].shape[0]), _ptr(tkeep[4]), ctypes.c_int(int(tethers is not None)),
                              *map(_ptr, order))
