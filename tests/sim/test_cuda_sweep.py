@@ -603,7 +603,8 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
     assert len(call) == 1
     operands, results = call[0].split("-> (")
     assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, "
-            f"tensor<1x{p}xi1>, tensor<3x{p}xi1>, tensor<3x{p}xi1>, tensor<1x{g}x17xf32>, tensor<1x{g}xi32>)") in operands
+            f"tensor<1x{p}xi1>, tensor<3x{p}xi1>, tensor<3x{p}xi1>, tensor<1x{g}x17xf32>, "
+            f"tensor<1x{g}xi32>)") in operands
     assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, "
                               f"tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, tensor<3x{p}xi1>)")
     assert "output_operand_alias" not in call[0]
@@ -624,14 +625,16 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
         operands, results = call[0].split("-> (")
         assert call[0].split("@vhr_contact_end(")[1].split(")")[0].count("%") == 21
         # The substep's fresh multipliers are constants shared by the scenes (a size-1 axis), as the solver passes them.
-        assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, tensor<1x{p}x3xf32>, tensor<1x{p}xf32>, "
-                f"tensor<1x{p}xi1>") in operands
+        assert (f"(tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>, tensor<1x{p}x3xf32>, "
+                f"tensor<1x{p}xf32>, tensor<1x{p}xi1>") in operands
         assert (f"tensor<1x{g}x17xf32>, tensor<1x{g}xi32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi1>, "
                 f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, ") in operands
         # The tethers: the cloth's shared, the anchor points and the reaction the scenes'; placeholders without.
-        assert operands.rstrip().endswith(
+        tether_operands = (
             f"tensor<1x{p}xi32>, tensor<1x{p}xf32>, tensor<1x{p}xi1>, tensor<3x2x3xf32>, tensor<3x{slots}x3xf32>)"
-            if tethered else f"tensor<1x1xi32>, tensor<1x1xf32>, tensor<1x1xi1>, tensor<1x1x3xf32>, tensor<1x{slots}x3xf32>)")
+            if tethered else
+            f"tensor<1x1xi32>, tensor<1x1xf32>, tensor<1x1xi1>, tensor<1x1x3xf32>, tensor<1x{slots}x3xf32>)")
+        assert operands.rstrip().endswith(tether_operands)
         assert results.startswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>, "
                                   f"tensor<3x{p}xi1>, tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xi32>, "
                                   f"tensor<3x{p}xi1>, tensor<3x{slots}x3xf32>)")
@@ -643,7 +646,8 @@ def test_the_contact_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypa
         result_names = ("x", "v", "force", "friction", "touching", "point", "normal", "geom", "miss", "reaction")
         aliases = re.findall(r"output_tuple_indices = \[(\d+)\], operand_index = (\d+)", call[0])
         named = sorted((operand_names[int(operand)], result_names[int(out)]) for out, operand in aliases)
-        in_place = ("x", "force", "friction", "touching", "point", "normal", "geom") + (("reaction",) if tethered else ())
+        in_place = ("x", "force", "friction", "touching", "point", "normal", "geom")
+        in_place += ("reaction",) if tethered else ()
         assert named == sorted((n, n) for n in in_place)
         for name, value in (("h", "1.000000e-03 : f32"), ("damp", "9.900000e-01 : f32"),
                             ("alpha", "1.000000e+06 : f32"), ("tethers", f"{int(tethered)} : i64")):

@@ -949,7 +949,8 @@ __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int6
 
 __host__ __device__ __forceinline__ void contact_one(const ContactIn& in, const ContactOut& out, int64_t scene, int q) {
   const int64_t at = scene * in.particles + q;
-  const Contact c = contact_of(in, scene, q, load3(in.x + scene * in.s_x + 3 * q), load3(in.dx + scene * in.s_dx + 3 * q));
+  const Contact c =
+      contact_of(in, scene, q, load3(in.x + scene * in.s_x + 3 * q), load3(in.dx + scene * in.s_dx + 3 * q));
   store3(out.dx + 3 * at, c.dx);
   out.lam_n[at] = c.lam_n;
   store3(out.lam_t + 3 * at, c.lam_t);
@@ -1420,8 +1421,8 @@ __global__ void __launch_bounds__(kContactThreads) contact_kernel(ContactIn in, 
 
 // The substep's end; with tethers, each block adds its particles' tether steps (warps by shuffles, then
 // the warps' sums in order: the same bits every run) to its slot of the scene's reaction.
-__global__ void __launch_bounds__(kContactThreads, VHR_CONTACT_MIN_BLOCKS) contact_end_kernel(ContactIn in, FrameSums sums, EndOut out,
-                                                                      TetherIn t, float* reaction) {
+__global__ void __launch_bounds__(kContactThreads, VHR_CONTACT_MIN_BLOCKS)
+    contact_end_kernel(ContactIn in, FrameSums sums, EndOut out, TetherIn t, float* reaction) {
   const int q = blockIdx.x * blockDim.x + threadIdx.x;
   V3 step = {0.0f, 0.0f, 0.0f};
   if (q < in.particles) step = contact_end(in, sums, out, t, blockIdx.y, q);
@@ -1438,7 +1439,8 @@ __global__ void __launch_bounds__(kContactThreads, VHR_CONTACT_MIN_BLOCKS) conta
     V3 sum = {0.0f, 0.0f, 0.0f};
     for (int k = 0; k < kContactThreads / 32; ++k) sum = sum + load3(warp_sums + 3 * k);
     const int64_t scene = blockIdx.y;
-    store3(reaction + 3 * (scene * gridDim.x + blockIdx.x), load3(t.reaction + scene * t.s_reaction + 3 * blockIdx.x) + sum);
+    const float* before = t.reaction + scene * t.s_reaction + 3 * blockIdx.x;
+    store3(reaction + 3 * (scene * gridDim.x + blockIdx.x), load3(before) + sum);
   }
 }
 
@@ -1521,7 +1523,8 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
   if (e.failure() || grid.y == 0) return e;
   FrameSums sums{force.typed_data(), friction.typed_data(), point.typed_data(), normal.typed_data(),
                  touching.typed_data(), geom.typed_data(), h, damp, alpha};
-  sums.in_place = force.typed_data() == force_out->typed_data() && friction.typed_data() == friction_out->typed_data() &&
+  sums.in_place = force.typed_data() == force_out->typed_data() &&
+                  friction.typed_data() == friction_out->typed_data() &&
                   point.typed_data() == point_out->typed_data() && normal.typed_data() == normal_out->typed_data() &&
                   touching.typed_data() == touching_out->typed_data() && geom.typed_data() == geom_out->typed_data();
   const int64_t P = in.particles, scenes = grid.y;
@@ -1548,7 +1551,8 @@ ffi::Error contact_end_impl(cudaStream_t stream, F32 x, F32 dx, F32 lam_n, F32 l
     if ((e = stride_of(anchor.element_count(), P, scenes, "tether anchor", &t.s_anchor)).failure()) return e;
     if ((e = stride_of(length.element_count(), P, scenes, "tether length", &t.s_length)).failure()) return e;
     if ((e = stride_of(tether_mask.element_count(), P, scenes, "tether mask", &t.s_mask)).failure()) return e;
-    if ((e = stride_of(points.element_count(), 3 * t.anchors, scenes, "anchor points", &t.s_points)).failure()) return e;
+    e = stride_of(points.element_count(), 3 * t.anchors, scenes, "anchor points", &t.s_points);
+    if (e.failure()) return e;
     if ((e = stride_of(reaction.element_count(), 3 * blocks, scenes, "reaction", &t.s_reaction)).failure()) return e;
   }
   const EndOut out{x_out->typed_data(), v_out->typed_data(), force_out->typed_data(), friction_out->typed_data(),
