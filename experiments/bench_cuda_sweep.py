@@ -95,7 +95,7 @@ def host_check(args) -> None:
         want = np.asarray(jax.jit(lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0])(x0, dx))
         moved = float(np.abs(want - np.asarray(dx)).max())
         for where in args.x0.split(","):
-            got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, x0_shared=where == "shared")
+            got = cuda_sweep.host_sweep(lib, packed, colors, x0, dx, alpha, layout=where)
             row = {"cloth": name, "particles": model.particle_count, "check": "host_vs_xla", "x0": where,
                    "max_abs_diff": float(np.abs(got - want).max()), "moved": moved, "colors": dict(colors)}
             print(json.dumps(row), flush=True)
@@ -145,8 +145,9 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=40, help="sweeps per timed call")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", default="512", help="comma list of CUDA threads per scene")
-    ap.add_argument("--x0", default="shared,global",
-                    help="where the CUDA kernel reads x0: shared (copied beside dx), global, or both")
+    ap.add_argument("--x0", default="shared,global,positions",
+                    help="what the CUDA kernel holds in shared memory (cuda_sweep.LAYOUTS), a comma list: shared "
+                         "(x0 beside dx), global (dx; x0 read from global memory), positions (x0 + dx)")
     ap.add_argument("--substeps", type=int, default=40, help="h = 1 / 60 / substeps")
     ap.add_argument("--bandwidth-gbs", type=float, default=None, help="for the floor (default: the card's peak)")
     ap.add_argument("--build-dir", default=None, help="--host-check: where the host library is built")
@@ -187,9 +188,9 @@ def main() -> None:
             kernels = {"pallas": pallas}
             cuda = {}
             for t in (int(s) for s in args.threads.split(",")):
-                for where in args.x0.split(","):  # x0 in shared memory beside dx, or read from global memory
-                    if p <= cuda_sweep.capacity(where == "shared"):
-                        cuda[f"t{t}_{where}"] = dict(threads=t, x0_shared=where == "shared")
+                for where in args.x0.split(","):  # the layout: x0 beside dx, dx alone, or the positions
+                    if p <= cuda_sweep.capacity(where):
+                        cuda[f"t{t}_{where}"] = dict(threads=t, layout=where)
             if args.pairs:
                 solver = dressing_solver()
                 found = jax.jit(jax.vmap(lambda x: xpbd.self_collision_pairs(model, solver, x)))(x0)

@@ -139,11 +139,12 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
     return model, colliders, jnp.asarray(x0, jnp.float32)
 
 
-def throughput_row(n, batch, method, args, info, update="scatter", layout="components"):
+def throughput_row(n, batch, method, args, info, update="scatter", layout="components", cuda_x0="auto",
+                   cuda_threads=None):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
                                color_unroll=args.color_unroll, color_update=update,
                                kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps,
-                               kernel_layout=layout)
+                               kernel_layout=layout, cuda_x0=cuda_x0, cuda_threads=cuda_threads)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
     frames = args.frames
@@ -187,7 +188,8 @@ def throughput_row(n, batch, method, args, info, update="scatter", layout="compo
         "kind": "throughput", "size": n, "particles": p, "batch": batch, "method": method,
         "frames": frames, "substeps": config.substeps, "iterations": config.iterations, "color_unroll": config.color_unroll,
         "color_update": config.color_update, "kernel_rows": config.kernel_rows,
-        "kernel_warps": config.kernel_warps, "kernel_layout": config.kernel_layout, "model_per_scene": bool(args.model_per_scene),
+        "kernel_warps": config.kernel_warps, "kernel_layout": config.kernel_layout,
+        "cuda_x0": config.cuda_x0, "cuda_threads": config.cuda_threads, "model_per_scene": bool(args.model_per_scene),
         "compile_s": round(compile_s, 3), "first_call_s": round(first_s, 4),
         "steady_s": round(steady, 5), "steady_s_all": [round(t, 5) for t in times],
         "particle_substeps_per_s": round(batch * p * substeps_total / steady, 1),
@@ -218,26 +220,32 @@ def run_throughput(args, info):
     if budget is None:
         budget = CPU_MAX_PARTICLES if info["backend"] == "cpu" else 0
     skipped, rows = [], []
-    header = (f"{'N':>4} {'P':>6} {'B':>5} {'method':>12} {'compile s':>9} {'steady s':>9} "
+    header = (f"{'N':>4} {'P':>6} {'B':>5} {'method':>26} {'compile s':>9} {'steady s':>9} "
               f"{'p-substeps/s':>12} {'us/substep':>10} {'MB/substep':>10} {'floor frac':>10}")
     log(header)
     for n in args.sizes:
         for batch in args.batches:
-            for method, update, layout in itertools.product(args.methods, args.color_update, args.kernel_layout):
+            for method, update, layout, cuda_x0, threads in itertools.product(
+                    args.methods, args.color_update, args.kernel_layout, args.cuda_x0, args.cuda_threads):
                 if method == "jacobi" and update != args.color_update[0]:
                     continue  # the colour update is a Gauss-Seidel setting
                 if layout != args.kernel_layout[0] and (method == "jacobi" or update != "kernel"):
                     continue  # the layout is a setting of the kernel sweep
+                cuda_variant = (cuda_x0, threads) != (args.cuda_x0[0], args.cuda_threads[0])
+                if cuda_variant and (method == "jacobi" or update != "cuda"):
+                    continue  # the layout and threads are settings of the cuda sweep
                 if budget and n * n * batch > budget:
                     skipped.append({"size": n, "batch": batch, "method": method,
                                     "particles_x_batch": n * n * batch})
                     continue
-                row = throughput_row(n, batch, method, args, info, update, layout)
+                row = throughput_row(n, batch, method, args, info, update, layout, cuda_x0, threads or None)
                 rows.append(row)
                 emit(row)
                 frac = row.get("floor_fraction")
                 label = method if method == "jacobi" else f"gs/{update}" + (f"/{layout}" if update == "kernel" else "")
-                log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>12} {row['compile_s']:>9.2f} "
+                if update == "cuda" and method != "jacobi":
+                    label += f"/{cuda_x0}/t{threads or 'auto'}"
+                log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>26} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
                     f"{'-' if frac is None else f'{frac:.3g}':>10}")
@@ -338,7 +346,7 @@ def accuracy_row(scenario, n, method, substeps, args, info, tethers=False):
 
 
 def run_accuracy(args, info):
-    log(f"{'scenario':>8} {'N':>4} {'method':>12} {'subst':>5} {'wall/sim s':>10} {'p-steps/s':>10} "
+    log(f"{'scenario':>8} {'N':>4} {'method':>26} {'subst':>5} {'wall/sim s':>10} {'p-steps/s':>10} "
         f"{'F/mg':>8} {'strain max':>10} {'mean':>9} {'vmax':>8}")
     for scenario in args.scenarios:
         for n in args.sizes:
@@ -387,6 +395,12 @@ def main(argv=None):
                     help="rows a 'kernel' sweep projects at once (SolverConfig.kernel_rows)")
     ap.add_argument("--kernel-warps", type=int, default=4,
                     help="GPU warps of a 'kernel' sweep's program (SolverConfig.kernel_warps)")
+    ap.add_argument("--cuda-x0", type=_strs, default=["auto"],
+                    help="what the 'cuda' sweep holds in shared memory, comma-separated (SolverConfig.cuda_x0: auto, "
+                         "shared, global, positions)")
+    ap.add_argument("--cuda-threads", type=_ints, default=[0],
+                    help="CUDA threads of a scene's block in the 'cuda' sweep, comma-separated (0: the kernel's "
+                         "choice; SolverConfig.cuda_threads)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--max-particles", type=int, default=None,
                     help=f"skip combos with N*N*batch above this (default {CPU_MAX_PARTICLES} on CPU, "

@@ -221,11 +221,9 @@ fi
 # frame, named (both are on by default: gen_updates with GEN_UPDATES=cuda runs the same), and without either
 # (the XLA forms: SolverConfig.cuda_contacts=False, LabelConfig.kernel="xla").
 has gen_cuda_all && step gen_cuda_all ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=true --override data.label_kernel=cuda
-# The substep end's build switches (cuda_sweep.cu, through VHR_JAX_NVCC_FLAGS; each its own library): the sums of
-# particles touching nothing left unread and unwritten, and at most 64 registers a thread (four blocks to an SM).
-has gen_skip_idle && VHR_JAX_NVCC_FLAGS="-DVHR_CONTACT_SKIP_IDLE=1" step gen_skip_idle ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda
-has gen_skip_idle_b4 && VHR_JAX_NVCC_FLAGS="-DVHR_CONTACT_SKIP_IDLE=1 -DVHR_CONTACT_MIN_BLOCKS=4" step gen_skip_idle_b4 ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda
-has gpu_tests_skip_idle && VHR_JAX_NVCC_FLAGS="-DVHR_CONTACT_SKIP_IDLE=1" step gpu_tests_skip_idle 150 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_cuda_sweep.py -k "substep_end or frame_equals or contacts_equal"
+# The substep end built with at most 64 registers a thread (cuda_sweep.cu, through VHR_JAX_NVCC_FLAGS, its own
+# library): four blocks to an SM, 48 bytes spilled.
+has gen_b4 && VHR_JAX_NVCC_FLAGS="-DVHR_CONTACT_MIN_BLOCKS=4" step gen_b4 ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda
 has gen_xla_contacts && step gen_xla_contacts ${GEN_LIMIT:-150} $PY experiments/bench_train.py --tasks ${GEN_TASKS:-dressing} --models none --envs ${GEN_ENVS:-256} --repeats 2 --override data.color_update=cuda --override data.cuda_contacts=false --override data.label_kernel=xla
 # The kernel row with the sweep's old particle layout, three scattered words (SolverConfig.kernel_layout; the
 # default, vec4, made the sweep 1.48x faster on an H100).

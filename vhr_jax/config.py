@@ -84,7 +84,7 @@ class DataConfig:
         (``xpbd.SolverConfig.kernel_layout``; None: the task's).
       cuda_threads: threads of a scene's block in the ``cuda`` sweep (``xpbd.SolverConfig.cuda_threads``;
         None: the task's).
-      cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared`` or ``global``
+      cuda_x0: where the ``cuda`` sweep reads x0, ``auto``, ``shared``, ``global`` or ``positions``
         (``xpbd.SolverConfig.cuda_x0``; None: the task's).
       cuda_contacts: the ``cuda`` path's tethers, contacts and substep end as one CUDA kernel
         (``xpbd.SolverConfig.cuda_contacts``, on by default; None: the task's).
@@ -174,8 +174,8 @@ class DataConfig:
             errors.append(f"data.cuda_threads must be a multiple of 32 in [32, 1024] or none, got {self.cuda_threads}")
         if self.label_kernel not in (None, "auto", "xla", "cuda"):
             errors.append(f"data.label_kernel must be auto, xla, cuda or none, got {self.label_kernel!r}")
-        if self.cuda_x0 not in (None, "auto", "shared", "global"):
-            errors.append(f"data.cuda_x0 must be auto, shared, global or none, got {self.cuda_x0!r}")
+        if self.cuda_x0 not in (None, "auto", "shared", "global", "positions"):
+            errors.append(f"data.cuda_x0 must be auto, shared, global, positions or none, got {self.cuda_x0!r}")
         if not self.spacing_scale > 0:
             errors.append(f"data.spacing_scale must be > 0, got {self.spacing_scale}")
         if not 0 <= self.noise_m <= 0.1:

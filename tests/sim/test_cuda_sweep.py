@@ -49,15 +49,20 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         lambda x, d: xpbd._kernel_sweep_reference(model, colors, alpha, packed, x, d, zero)[0]))(x0, dx))
     moved = float(np.abs(want - np.asarray(dx)).max())
     assert moved > 1e-3  # the sweep does real work on these states
-    # x0 held in shared memory beside dx, or read where it lies.
-    for x0_shared in (True, False):
+    # x0 held in shared memory beside dx, read where it lies, or the positions x0 + dx held instead of dx.
+    for layout in cuda_sweep.LAYOUTS:
         if ON_GPU:
-            one = lambda x, d: cuda_sweep.sweep(packed, colors, x, d, alpha, x0_shared=x0_shared)  # noqa: E731
+            one = lambda x, d, layout=layout: cuda_sweep.sweep(packed, colors, x, d, alpha, layout=layout)  # noqa: E731
             got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
         else:
-            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, x0_shared)
+            got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, layout)
                             for b in range(3)])
-        np.testing.assert_allclose(got, want, atol=2e-5 * moved)  # float32 rounding through ~40 colours
+        atol = 2e-5 * moved  # float32 rounding of dx through ~40 colours
+        if layout == "positions":
+            # Each correction rounds a position at its own magnitude (a half ulp of |x|), not dx's; a particle
+            # takes some 20 corrections a sweep.
+            atol += 20 * 0.5 * np.finfo(np.float32).eps * float(np.abs(np.asarray(x0)).max())
+        np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=layout)
 
 
 def test_cuda_needs_one_iteration_and_names_what_it_lacks():
@@ -65,13 +70,17 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", iterations=2)
     with pytest.raises(ValueError, match="'scatter', 'gather', 'kernel', 'coalesced' or 'cuda'"):
         xpbd.SolverConfig(color_update="triton")
-    assert cuda_sweep.capacity(x0_shared=True) == 9685 and cuda_sweep.capacity() == 19370
-    big = np.zeros((cuda_sweep.capacity(x0_shared=True) + 1, 3), np.float32)
-    with pytest.raises(ValueError, match="dx and x0 in shared memory: 9686 particles need 232464 bytes"):
-        cuda_sweep.sweep({}, {}, big, big, 1.0, x0_shared=True)  # before any GPU is asked for
+    assert cuda_sweep.capacity("shared") == 9685 and cuda_sweep.capacity() == cuda_sweep.capacity("positions") == 19370
+    big = np.zeros((cuda_sweep.capacity("shared") + 1, 3), np.float32)
+    with pytest.raises(ValueError, match=r"x0 and dx in shared memory \(layout 'shared'\): 9686 particles need 232464"):
+        cuda_sweep.sweep({}, {}, big, big, 1.0, layout="shared")  # before any GPU is asked for
     bigger = np.zeros((cuda_sweep.capacity() + 1, 3), np.float32)
-    with pytest.raises(ValueError, match="dx in shared memory: 19371 particles need 232452 bytes"):
-        cuda_sweep.sweep({}, {}, bigger, bigger, 1.0)
+    with pytest.raises(ValueError, match=r"dx in shared memory \(layout 'global'\): 19371 particles need 232452 bytes"):
+        cuda_sweep.sweep({}, {}, bigger, bigger, 1.0, layout="global")
+    with pytest.raises(ValueError, match=r"positions in shared memory \(layout 'positions'\): 19371 particles"):
+        cuda_sweep.sweep({}, {}, bigger, bigger, 1.0)  # the default layout
+    with pytest.raises(ValueError, match="layout must be one of"):
+        cuda_sweep.sweep({}, {}, big, big, 1.0, layout="float4")
     with pytest.raises(ValueError, match="cuda_threads must be a multiple of 32"):
         xpbd.SolverConfig(color_update="cuda", cuda_threads=100)
     with pytest.raises(ValueError, match="cuda_x0 must be"):
@@ -107,27 +116,29 @@ def _host_contact_end_call(host_lib):
     return contacts_end
 
 
-@pytest.mark.parametrize("tethers", [False, True])
-def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib, tethers):
+@pytest.mark.parametrize("tethers,cuda_x0", [(False, "auto"), (True, "auto"), (False, "positions")])
+def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib, tethers, cuda_x0):
     """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
     scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
     scatter rollout's state at that frame, end where the scatter frames end, with the same contact
     forces and gripper reaction; the gradient of the end positions with respect to the gripper target
     is the scatter path's. The sphere's contacts and the substep's end run in one kernel
-    (``cuda_sweep.contacts_end``), with the tethers (taut ones among them) where the cloth has them.
-    On a CPU the kernels are their host builds, called back from the program per scene."""
+    (``cuda_sweep.contacts_end``), with the tethers (taut ones among them) where the cloth has them;
+    the sweep holds x0 beside dx (auto) or the positions. On a CPU the kernels are their host builds,
+    called back from the program per scene."""
     ended = []
     _spy(monkeypatch, "contacts_end", ended, _host_contact_end_call(host_lib))
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, *, threads, x0_shared):
+        def host(packed, colors, x0, dx, alpha_scale, *, threads, layout):
             def call(packed, x0, dx):
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, x0_shared is not False)
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, layout or "shared")
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
     model, colliders, path = _grasped_drape(tethers=tethers)
     frames = 10
-    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32, cuda_contacts=u == "cuda")
+    configs = {u: xpbd.SolverConfig(substeps=8, color_update=u, kernel_rows=32, cuda_contacts=u == "cuda",
+                                    cuda_x0=cuda_x0 if u == "cuda" else "auto")
                for u in ("scatter", "cuda")}
 
     def scatter_frames(state, targets):
@@ -221,16 +232,16 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
     tail = jnp.arange(pi.shape[0]) >= count
     lists = {"list": (pi, pj), "garbage past the count": (jnp.where(tail, junk, pi), jnp.where(tail, junk[::-1], pj))}
     for name, (a, b) in lists.items():
-        for x0_shared in (True, False):
+        for layout in cuda_sweep.LAYOUTS:
             if ON_GPU:
-                one = jax.jit(lambda x0, d, a=a, b=b, s=x0_shared: cuda_sweep.sweep_pairs(
-                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, x0_shared=s))
+                one = jax.jit(lambda x0, d, a=a, b=b, s=layout: cuda_sweep.sweep_pairs(
+                    packed, colors, x0, d, alpha, w, a, b, count, *PAIR_ARGS, layout=s))
                 got_dx, got_shift = (np.asarray(v) for v in one(x, dx))
             else:
                 got_dx, got_shift = cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x, dx, alpha, w, a, b, count,
-                                                                *PAIR_ARGS, x0_shared=x0_shared)
-            np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=name)
-            np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=name)
+                                                                *PAIR_ARGS, layout=layout)
+            np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=f"{name}, {layout}")
+            np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=f"{name}, {layout}")
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
 
 
@@ -259,10 +270,10 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     searched = []
     _spy(monkeypatch, "find_pairs", searched, _host_search(host_lib))
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, x0_shared):
+        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, layout):
             def call(packed, x0, dx, w, pi, pj, count):
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
-                                                   distance, mu_s, mu_k, x0_shared is not False)
+                                                   distance, mu_s, mu_k, layout or "shared")
             shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
             return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
@@ -296,11 +307,11 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     alpha = 1.0 / H**2
     batch = lambda a: jnp.stack([a] * 3)  # noqa: E731
     p = model.particle_count
-    plain = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, x0_shared=False))
+    plain = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, layout="global"))
     text = jax.jit(plain).trace(batch(x), batch(dx)).lower(lowering_platforms=("cuda",)).as_text()
     call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep(" in line]
     assert len(call) == 1
-    assert "x0_shared = 0 : i64" in call[0] and "threads = 512 : i64" in call[0]
+    assert "layout = 0 : i64" in call[0] and f"threads = {cuda_sweep.default_threads(p, 'global')} : i64" in call[0]
     assert "operand_index = 19" in call[0] and call[0].split("-> (")[0].count("tensor<1x") == 18
     assert call[0].endswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>) -> tensor<3x{p}x3xf32>")
 
@@ -312,7 +323,7 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     call = call[0]
     assert "operand_index = 19" in call and "output_tuple_indices = [0]" in call
     for name, value in (("distance", "1.250000e-02 : f32"), ("mu_s", "5.000000e-01 : f32"), ("mu_k", "4.000000e-01 : f32"),
-                        ("x0_shared", "1 : i64"), ("threads", "512 : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
+                        ("layout", "2 : i64"), ("threads", f"{cuda_sweep.default_threads(p)} : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
         assert f"{name} = {value}" in call, name
     m = pi.shape[0]
     operands = call.split("-> (")[0]
@@ -490,23 +501,17 @@ def test_the_cuda_contacts_equal_the_xla_contacts(world, culled, host_lib):
         assert want[6].sum() > 0 or world == "every primitive"
 
 
-@pytest.fixture(scope="module")
-def host_lib_skip(tmp_path_factory):
-    """The host build whose substep end skips the sums of particles that touch nothing (updated in place)."""
-    return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep_skip"), flags=("-DVHR_CONTACT_SKIP_IDLE=1",))
-
-
-@pytest.mark.parametrize("skip_idle", [False] if ON_GPU else [False, True])
+@pytest.mark.parametrize("in_place", [True] if ON_GPU else [True, False])
 @pytest.mark.parametrize("tethered", [False, True])
 @pytest.mark.parametrize("culled", [False, True])
-def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered, skip_idle, host_lib, host_lib_skip):
+def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered, in_place, host_lib):
     """``cuda_sweep.contacts_end``: the tethers (where given), the contacts, then the substep's end
     (x + dx, v = dx / h damp, the frame's sums: force and friction added, a touching particle's point,
     normal and geom kept; the tether steps summed a block of particles into the frame's reaction) in
     one kernel, against ``xpbd._tether_step``, ``xpbd._contacts_xla``, ``xpbd._substep_end`` and
     ``cuda_sweep.block_sums``, from sums a frame had so far (some particles touched before, some not;
-    some tethers taut, some slack, some masked). On a CPU also the host build that leaves the sums of
-    particles touching nothing unread and unwritten (``-DVHR_CONTACT_SKIP_IDLE=1``, updated in place)."""
+    some tethers taut, some slack, some masked). The sums are updated in place (as on the GPU: a particle
+    touching nothing leaves them unread and unwritten) and, on a CPU, also written to fresh buffers."""
     colliders = _contact_worlds()["dressing body"]
     rng = np.random.default_rng(8)
     p = 3000
@@ -557,7 +562,7 @@ def test_the_contacts_with_the_substep_end_equal_the_xla_forms(culled, tethered,
         got = jax.jit(lambda *a: cuda_sweep.contacts_end(*a[:9], args[9], a[9], tethers=a[10], **kw))(
             *args[:9], args[10], tether_in)
     else:
-        got = cuda_sweep.host_contacts_end(host_lib_skip if skip_idle else host_lib, *args, tethers=tether_in, **kw)
+        got = cuda_sweep.host_contacts_end(host_lib, *args, tethers=tether_in, in_place=in_place, **kw)
     flat = lambda tree: [np.asarray(a) for a in jax.tree.leaves(tree)]  # noqa: E731
     got, want = flat(got), flat(want)
     # x, v, force, friction, touching, point, normal, geom, miss (and the reaction)

@@ -14,16 +14,20 @@
 //
 // A particle in shared memory is three packed floats (12 bytes; one 16-byte float4 a particle,
 // tried on an H100, was no faster where two scenes fit an SM either way and slower where it left
-// room for one). x0 is held beside dx (`x0_shared` 1: 24 bytes a particle, 111 KB for the
-// 4,638-particle gown, two gowns to an H100 SM) or read where it lies in global memory through the
-// read-only cache (0); -1: held where both fit a block.
+// room for one). The `layout` attribute says what is held: x0 beside dx (kLayoutShared: 24 bytes a
+// particle, 111 KB for the 4,638-particle gown, two gowns to an H100 SM), dx alone with x0 read
+// where it lies in global memory through the read-only cache (kLayoutGlobal), or the positions
+// y = x0 + dx alone (kLayoutPositions: 12 bytes a particle and no x0 read until the end, where the
+// result dx_in + (y - (x0 + dx_in)) is written; a row's relative coordinates are then y_b - y_a,
+// rounded at the positions' magnitude after each correction where the other layouts round dx); -1:
+// x0 beside dx where both fit a block, else dx alone.
 //
 // Inputs, in order (the layout of gs_kernel.Packed, per kind stretch, shear, bend): idx (arity, R)
 // int32, w (arity, R), rest (R,), compliance (R,), aux (n_aux, R), mask (R,) int32; then x0 and dx
 // (P, 3) float32. Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
 // the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
-// kind, alpha_scale = 1 / h^2, threads per block, x0_shared. (A thread taking two of its rows of a
+// kind, alpha_scale = 1 / h^2, threads per block, layout. (A thread taking two of its rows of a
 // colour at once, their loads in flight together, was tried on an H100: 1.27-1.35x slower, its
 // registers spilling under the 1,024-thread launch bounds.)
 //
@@ -115,6 +119,30 @@ struct GlobalX0 {
 #endif
   }
 };
+
+// x0 of the positions layout: a row's gather of "x0" is zero and of "dx" the positions y = x0 + dx,
+// so its relative coordinates (x0_b - x0_a) + (dx_b - dx_a) are y_b - y_a and its corrections move y.
+struct Origin {
+  __host__ __device__ __forceinline__ V3 get(int) const { return {0.0f, 0.0f, 0.0f}; }
+};
+
+// dx of the positions layout where x0 is needed beside it (the self-collision pass): y - x0.
+struct Moved {
+  Particles y;
+  GlobalX0 x0;
+  __host__ __device__ __forceinline__ V3 get(int p) const { return y.get(p) - x0.get(p); }
+};
+
+// The positions layout's result for particle p: dx_in + (y - (x0 + dx_in)), the sweep's motion added to
+// the dx it was given, so a particle no row moved keeps its dx bit for bit (y - x0 would round it at
+// x0's magnitude).
+__host__ __device__ __forceinline__ V3 moved_by_sweep(const Particles& y, const GlobalX0& x0, const float* dx_in, int p) {
+  const V3 d = {dx_in[3 * p], dx_in[3 * p + 1], dx_in[3 * p + 2]};
+  return d + (y.get(p) - (x0.get(p) + d));
+}
+
+// What a sweep holds in shared memory (the `layout` attribute; cuda_sweep.LAYOUTS).
+constexpr int kLayoutGlobal = 0, kLayoutShared = 1, kLayoutPositions = 2;
 
 // A row's constraint data, loaded before anything else of the row.
 template <int kArity, int kAux>
@@ -967,11 +995,6 @@ constexpr int kContactThreads = 256;
 #ifndef VHR_CONTACT_MIN_BLOCKS
 #define VHR_CONTACT_MIN_BLOCKS 0
 #endif
-// 1: where the sums are updated in place, a particle that touches nothing neither reads nor writes them
-// (90 of its ~160 bytes a substep). Off until a GPU has measured it (VHR_JAX_NVCC_FLAGS=-DVHR_CONTACT_SKIP_IDLE=1).
-#ifndef VHR_CONTACT_SKIP_IDLE
-#define VHR_CONTACT_SKIP_IDLE 0
-#endif
 
 // The tethers a substep projects before its contacts (xpbd._frame, one iteration): particle q stays
 // within length[q] of anchor point points[anchor[q]] (the gripper point plus a grasp offset). The
@@ -1012,8 +1035,9 @@ __host__ __device__ __forceinline__ V3 contact_end(const ContactIn& in, const Fr
   store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
   out.miss[at] = c.miss;
   // A particle that touches nothing adds zero multipliers (lam_n = 0, so lam_t = 0) and keeps its point,
-  // normal, geom and flag: where the sums are updated in place, it need neither read nor write them.
-  if (VHR_CONTACT_SKIP_IDLE && !touching && sums.in_place) return step;
+  // normal, geom and flag: where the sums are updated in place, it neither reads nor writes them (90 of its
+  // ~160 bytes a substep; 1.12x dressing generation on an H200).
+  if (!touching && sums.in_place) return step;
   out.force[at] = sums.force[scene * sums.s_force + q] + c.lam_n * sums.alpha;
   store3(out.friction + 3 * at, load3(sums.friction + scene * sums.s_friction + 3 * q) + c.lam_t * sums.alpha);
   store3(out.point + 3 * at, touching ? c.surface : load3(sums.point + scene * sums.s_point + 3 * q));
@@ -1136,21 +1160,24 @@ struct Params {
   PairList pairs;  // kPairs only
 };
 
-// kSharedX0: x0 copied into shared memory beside dx, or read from global memory where it is.
-// kPairs: self-collision over the scene's pair list after the sweep (PairList). At most 1,024
-// threads a block, so at most 64 registers a thread.
-template <bool kSharedX0, bool kPairs>
+// kLayout: what shared memory holds (kLayoutShared: x0 copied beside dx; kLayoutGlobal: dx, x0 read
+// from global memory where it is; kLayoutPositions: y = x0 + dx, x0 read at the end). kPairs:
+// self-collision over the scene's pair list after the sweep (PairList). At most 1,024 threads a
+// block, so at most 64 registers a thread.
+template <int kLayout, bool kPairs>
 __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
-  const Particles dx{smem};
+  const Particles dx{smem};  // y in the positions layout
   const Particles x0_s{smem + 3 * P};
   const int64_t scene = blockIdx.x;
   const float* x0_g = p.x0 + scene * 3 * P;
   const float* dx_g = p.dx_in + scene * 3 * P;
+  const GlobalX0 x0_rows{x0_g};
   for (int q = threadIdx.x; q < P; q += blockDim.x) {
-    dx.set(q, {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]});
-    if (kSharedX0) x0_s.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
+    const V3 d = {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]};
+    dx.set(q, kLayout == kLayoutPositions ? x0_rows.get(q) + d : d);
+    if (kLayout == kLayoutShared) x0_s.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
     if (kPairs) {
       p.pairs.n[scene * P + q] = 0.0f;
       for (int c = 0; c < 3; ++c) {
@@ -1160,16 +1187,18 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
     }
   }
   __syncthreads();
-  const GlobalX0 x0_rows{x0_g};
-  if (kSharedX0) all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_s, dx);
-  else all_kinds(p.kind, scene, threadIdx.x, blockDim.x, p.alpha_scale, x0_rows, dx);
+  const int first = threadIdx.x, step = blockDim.x;
+  if (kLayout == kLayoutShared) all_kinds(p.kind, scene, first, step, p.alpha_scale, x0_s, dx);
+  else if (kLayout == kLayoutPositions) all_kinds(p.kind, scene, first, step, p.alpha_scale, Origin{}, dx);
+  else all_kinds(p.kind, scene, first, step, p.alpha_scale, x0_rows, dx);
   if (kPairs) {
-    if (kSharedX0) pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_s, dx);
-    else pair_passes(p.pairs, scene, threadIdx.x, blockDim.x, P, x0_rows, dx);
+    if (kLayout == kLayoutShared) pair_passes(p.pairs, scene, first, step, P, x0_s, dx);
+    else if (kLayout == kLayoutPositions) pair_passes(p.pairs, scene, first, step, P, x0_rows, Moved{dx, x0_rows});
+    else pair_passes(p.pairs, scene, first, step, P, x0_rows, dx);
   }
   float* out = p.dx_out + scene * 3 * P;
   for (int q = threadIdx.x; q < P; q += blockDim.x) {
-    V3 v = dx.get(q);
+    V3 v = kLayout == kLayoutPositions ? moved_by_sweep(dx, x0_rows, dx_g, q) : dx.get(q);
     if (kPairs) {
       const float* vel = p.pairs.vel + (scene * P + q) * 3;
       v = v + V3{summed(vel), summed(vel + 1), summed(vel + 2)};
@@ -1229,24 +1258,30 @@ ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 co
   return stride_of(mask.element_count(), R, scenes, "mask", &k->s_mask);
 }
 
-ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t x0_shared,
+ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t layout,
                   bool pairs, int limit) {
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
-  const bool shared_x0 = x0_shared > 0 || (x0_shared < 0 && 2 * per_particle * particles <= static_cast<size_t>(limit));
-  const size_t bytes = (shared_x0 ? 2 : 1) * per_particle * particles;
+  if (layout < -1 || layout > kLayoutPositions) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "layout must be -1, 0, 1 or 2, got " + std::to_string(layout));
+  }
+  if (layout < 0) layout = 2 * per_particle * particles <= static_cast<size_t>(limit) ? kLayoutShared : kLayoutGlobal;
+  const size_t bytes = (layout == kLayoutShared ? 2 : 1) * per_particle * particles;
   if (bytes > static_cast<size_t>(limit)) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
                       "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
                           " bytes of shared memory, a block may have " + std::to_string(limit));
   }
-  auto kernel = shared_x0 ? (pairs ? sweep_kernel<true, true> : sweep_kernel<true, false>)
-                          : (pairs ? sweep_kernel<false, true> : sweep_kernel<false, false>);
+  using Kernel = void (*)(Params);
+  const Kernel kernels[3][2] = {{sweep_kernel<kLayoutGlobal, false>, sweep_kernel<kLayoutGlobal, true>},
+                                {sweep_kernel<kLayoutShared, false>, sweep_kernel<kLayoutShared, true>},
+                                {sweep_kernel<kLayoutPositions, false>, sweep_kernel<kLayoutPositions, true>}};
+  const Kernel kernel = kernels[layout][pairs ? 1 : 0];
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
-  // x0 shared: as much of the SM's L1 / shared memory as shared memory; x0 global: the driver's
-  // split, which leaves L1 for the reads of x0.
+  // x0 held (shared, positions): as much of the SM's L1 / shared memory as shared memory; x0 read in
+  // the sweep (global): the driver's split, which leaves L1 for the reads of x0.
   cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
-                       shared_x0 ? cudaSharedmemCarveoutMaxShared : cudaSharedmemCarveoutDefault);
+                       layout == kLayoutGlobal ? cudaSharedmemCarveoutDefault : cudaSharedmemCarveoutMaxShared);
   kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(p);
   cudaError_t err = cudaGetLastError();
   if (err != cudaSuccess) {
@@ -1294,7 +1329,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                       F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
                       int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t x0_shared) {
+                      int64_t threads, int64_t layout) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -1302,7 +1337,7 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
                             h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
                             stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
   if (e.failure() || scenes == 0) return e;
-  return launch(stream, p, scenes, threads, x0_shared, false, limit);
+  return launch(stream, p, scenes, threads, layout, false, limit);
 }
 
 // The sweep, then self-collision over the pair list (pi, pj (M,) int32, count (1,) int32, w (P,)
@@ -1314,7 +1349,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
                             I32 count, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
                             ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
                             int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
-                            int64_t x0_shared, float distance, float mu_s, float mu_k) {
+                            int64_t layout, float distance, float mu_s, float mu_k) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -1342,7 +1377,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
   L.n = n->typed_data();
   L.vel = vel->typed_data();
   L.shift = shift->typed_data();
-  return launch(stream, p, scenes, threads, x0_shared, true, limit);
+  return launch(stream, p, scenes, threads, layout, true, limit);
 }
 
 
@@ -1611,29 +1646,32 @@ ffi::Error labels_impl(cudaStream_t stream, F32 points, I32 point_mask, F32 cont
 // The same sweep for one scene on the host, rows one after another (a colour's rows share no
 // particle, so any order within a colour is the kernel's result): a check of the projection on a
 // machine without a GPU. ptrs: the 18 constraint arrays in the FFI order, then x0 and dx (P, 3);
-// dims: rows, colours and aux rows of each kind (9 ints); x0_shared: read x0 from a packed copy
-// (as the kernel's shared memory) or from the (P, 3) rows (as its global reads); pairs: null, or
-// the self-collision pass after the sweep (its n, vel and shift zeroed here; shift_out gets the
-// shift). Writes dx_out (P, 3).
+// dims: rows, colours and aux rows of each kind (9 ints); layout: read x0 from a packed copy (as
+// the kernel's shared memory, 1), from the (P, 3) rows (as its global reads, 0), or hold the
+// positions x0 + dx (2); pairs: null, or the self-collision pass after the sweep (its n, vel and
+// shift zeroed here; shift_out gets the shift). Writes dx_out (P, 3).
 void host_sweep(const Kind* kinds, const float* x0_g, const float* dx_g, int particles, float alpha_scale,
-                int x0_shared, PairList* pairs, float* dx_out) {
+                int layout, PairList* pairs, float* dx_out) {
   float* scratch = new float[6 * particles];
-  const Particles dx{scratch}, x0{scratch + 3 * particles};
+  const Particles dx{scratch}, x0{scratch + 3 * particles};  // dx: y in the positions layout
+  const GlobalX0 x0_rows{x0_g};
   for (int q = 0; q < particles; ++q) {
-    dx.set(q, {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]});
+    const V3 d = {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]};
+    dx.set(q, layout == kLayoutPositions ? x0_rows.get(q) + d : d);
     x0.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
   }
-  const GlobalX0 x0_rows{x0_g};
-  if (x0_shared) all_kinds(kinds, 0, 0, 1, alpha_scale, x0, dx);
+  if (layout == kLayoutShared) all_kinds(kinds, 0, 0, 1, alpha_scale, x0, dx);
+  else if (layout == kLayoutPositions) all_kinds(kinds, 0, 0, 1, alpha_scale, Origin{}, dx);
   else all_kinds(kinds, 0, 0, 1, alpha_scale, x0_rows, dx);
   if (pairs) {
     for (int q = 0; q < particles; ++q) pairs->n[q] = 0.0f;
     for (int q = 0; q < 3 * particles; ++q) pairs->vel[q] = pairs->shift[q] = 0.0f;
-    if (x0_shared) pair_passes(*pairs, 0, 0, 1, particles, x0, dx);
+    if (layout == kLayoutShared) pair_passes(*pairs, 0, 0, 1, particles, x0, dx);
+    else if (layout == kLayoutPositions) pair_passes(*pairs, 0, 0, 1, particles, x0_rows, Moved{dx, x0_rows});
     else pair_passes(*pairs, 0, 0, 1, particles, x0_rows, dx);
   }
   for (int q = 0; q < particles; ++q) {
-    V3 v = dx.get(q);
+    V3 v = layout == kLayoutPositions ? moved_by_sweep(dx, x0_rows, dx_g, q) : dx.get(q);
     if (pairs) v = v + V3{pairs->vel[3 * q], pairs->vel[3 * q + 1], pairs->vel[3 * q + 2]};
     dx_out[3 * q] = v.x;
     dx_out[3 * q + 1] = v.y;
@@ -1655,18 +1693,18 @@ void host_kinds(const void* const* ptrs, const int* dims, Kind* kinds) {
 }  // namespace
 
 extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                int x0_shared, float* dx_out) {
+                                int layout, float* dx_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
   host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
-        x0_shared, nullptr, dx_out);
+        layout, nullptr, dx_out);
   return 0;
 }
 
 // The sweep and the self-collision pass on the host: pair_ptrs w (P,), pi, pj (capacity,), count
 // (1,); writes dx_out and shift_out (P, 3).
 extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, int particles, float alpha_scale,
-                                     int x0_shared, const void* const* pair_ptrs, int capacity,
+                                     int layout, const void* const* pair_ptrs, int capacity,
                                      float distance, float mu_s, float mu_k, float* dx_out, float* shift_out) {
   Kind kinds[3];
   host_kinds(ptrs, dims, kinds);
@@ -1676,7 +1714,7 @@ extern "C" int VhrXpbdSweepPairsHost(const void* const* ptrs, const int* dims, i
              static_cast<const int32_t*>(pair_ptrs[3]), static_cast<const float*>(pair_ptrs[0]),
              0, 0, 0, 0, capacity, distance, mu_s, mu_k, n, vel, shift_out};
   host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
-        x0_shared, &L, dx_out);
+        layout, &L, dx_out);
   delete[] n;
   delete[] vel;
   return 0;
@@ -1767,7 +1805,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
-                                  .Attr<int64_t>("x0_shared"));
+                                  .Attr<int64_t>("layout"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                               ffi::Ffi::Bind()
@@ -1790,7 +1828,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
-                                  .Attr<int64_t>("x0_shared")
+                                  .Attr<int64_t>("layout")
                                   .Attr<float>("distance")
                                   .Attr<float>("mu_s")
                                   .Attr<float>("mu_k"));

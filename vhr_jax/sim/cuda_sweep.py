@@ -4,8 +4,8 @@
 start at zero and are not returned) on the same packed layout (``gs_kernel.Packed``), for a CUDA
 GPU; ``xpbd`` runs it for ``SolverConfig(color_update="cuda")``, with the XLA sweep's backward
 pass. Where the Pallas kernel gathers each row's particles from global memory (Triton cannot
-gather from a scratch buffer), a block of threads here holds its scene's x0 and dx in shared
-memory through the whole sweep. ``sweep_pairs`` runs self-collision over the frame's pair list
+gather from a scratch buffer), a block of threads here holds its scene in shared memory through
+the whole sweep (``LAYOUTS``: x0 and dx, dx alone, or the positions x0 + dx). ``sweep_pairs`` runs self-collision over the frame's pair list
 after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair list), where
 ``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
 ``find_pairs`` is the frame's self-collision pair search (``neighbors.neighbor_pairs``, the same
@@ -49,6 +49,12 @@ SOURCE = pathlib.Path(__file__).resolve().with_suffix(".cu")
 SHARED_MEMORY_BYTES = 232_448
 #: Shared-memory bytes of a particle's dx (three float32); x0 held too doubles it.
 BYTES_PER_PARTICLE = 12
+#: What a sweep's block holds in shared memory (the kernel's `layout` attribute): ``"shared"`` x0 beside
+#: dx (24 bytes a particle); ``"global"`` dx alone, x0 read from global memory in every row; ``"positions"``
+#: the positions x0 + dx alone (12 bytes a particle, x0 read once at the end for dx = positions - x0).
+LAYOUTS = {"global": 0, "shared": 1, "positions": 2}
+#: Threads and blocks an SM holds at once (H100 / H200), for the default threads of a block.
+SM_THREADS, SM_BLOCKS = 2048, 32
 TARGET = "vhr_xpbd_sweep"
 #: The sweep followed by self-collision over the frame's pair list, in the same kernel.
 PAIRS_TARGET = "vhr_xpbd_sweep_pairs"
@@ -109,7 +115,7 @@ def _compile(cmd_head: list[str], name: str, out_dir) -> pathlib.Path:
 
 def build(out_dir=None, arch: str = "sm_90") -> pathlib.Path:
     """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200). ``$VHR_JAX_NVCC_FLAGS``
-    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``, ``-DVHR_CONTACT_SKIP_IDLE=1``); they are part of
+    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``); they are part of
     the library's name."""
     nvcc = os.environ.get("VHR_JAX_NVCC") or shutil.which("nvcc")
     if nvcc is None:
@@ -160,30 +166,51 @@ def ensure_registered() -> None:
     _registered.add(TARGET)
 
 
-def capacity(x0_shared: bool = False) -> int:
-    """The most particles a scene may have: dx (and x0 where `x0_shared`) in a block's shared memory."""
-    return SHARED_MEMORY_BYTES // (BYTES_PER_PARTICLE * (2 if x0_shared else 1))
+def _arrays_held(layout: str) -> int:
+    return 2 if layout == "shared" else 1
 
 
-def _launch_shape(p: int, threads: int | None, x0_shared: bool | None) -> tuple[int, bool]:
-    """(threads, x0_shared) of a scene of `p` particles, the defaults filled in; raises where dx
-    (and x0) do not fit a block's shared memory."""
-    if p > capacity(bool(x0_shared)):
-        need = p * BYTES_PER_PARTICLE * (2 if x0_shared else 1)
-        raise ValueError(f"color_update='cuda' holds a scene's dx{' and x0' if x0_shared else ''} in shared memory: "
+def capacity(layout: str = "global") -> int:
+    """The most particles a scene may have in `layout` (``LAYOUTS``): what it holds in a block's shared memory."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {sorted(LAYOUTS)}, got {layout!r}")
+    return SHARED_MEMORY_BYTES // (BYTES_PER_PARTICLE * _arrays_held(layout))
+
+
+def _launch_shape(p: int, threads: int | None, layout: str | None) -> tuple[int, str]:
+    """(threads, layout) of a scene of `p` particles, the defaults filled in; raises where what the
+    layout holds does not fit a block's shared memory."""
+    if layout is None:
+        layout = "positions"
+    if p > capacity(layout):
+        need = p * BYTES_PER_PARTICLE * _arrays_held(layout)
+        held = {"shared": "x0 and dx", "global": "dx", "positions": "positions"}[layout]
+        raise ValueError(f"color_update='cuda' holds a scene's {held} in shared memory (layout {layout!r}): "
                          f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
-                         f"({capacity(bool(x0_shared))} particles); use color_update='kernel'")
-    if x0_shared is None:
-        x0_shared = p <= capacity(True)
+                         f"({capacity(layout)} particles); use color_update='kernel'")
     if threads is None:
-        threads = 512 if 2 * p * BYTES_PER_PARTICLE * (2 if x0_shared else 1) <= SHARED_MEMORY_BYTES else 1024
-    return threads, bool(x0_shared)
+        threads = default_threads(p, layout)
+    return threads, layout
 
 
-def _attrs(colors: dict, alpha_scale: float, threads: int, x0_shared: bool) -> dict:
+def default_threads(p: int, layout: str = "positions") -> int:
+    """Threads of a scene's block: the fewest of 128, 256, 512 with which the blocks an SM's shared memory
+    holds have at least three quarters of its threads resident, else 1,024. Small blocks wait less at the
+    colours' barriers, more of them keep the SM busy. On an H100 (2026-12-25, the positions layout, 1,024
+    scenes a substep): 25 x 25 sheets 158 us at 128 threads against 178 at 256 and 230 at 512; 50 x 50
+    499 at 256 against 539 at 512 and 651 at 128; 100 x 100 1.97 ms at 1,024 (one block an SM)."""
+    held = max(1, p * BYTES_PER_PARTICLE * _arrays_held(layout))
+    for threads in (128, 256, 512):
+        resident = min(SHARED_MEMORY_BYTES // held, SM_THREADS // threads, SM_BLOCKS)
+        if resident * threads >= 3 * SM_THREADS // 4:
+            return threads
+    return 1024
+
+
+def _attrs(colors: dict, alpha_scale: float, threads: int, layout: str) -> dict:
     return dict(stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
                 bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-                x0_shared=np.int64(int(x0_shared)))
+                layout=np.int64(LAYOUTS[layout]))
 
 
 def _sweep_args(packed: dict, x0, dx) -> list:
@@ -193,22 +220,26 @@ def _sweep_args(packed: dict, x0, dx) -> list:
 
 
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
-          threads: int | None = None, x0_shared: bool | None = None):
+          threads: int | None = None, layout: str | None = None):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
       packed: kind -> ``gs_kernel.Packed`` (shared by all scenes or batched with them).
       colors: kind -> number of colours K. x0: (P, 3) substep-start positions; dx: (P, 3).
       alpha_scale: 1 / h^2. threads: CUDA threads of a scene's block (a multiple of 32, <= 1024);
-        None: 512 where two blocks fit an SM's shared memory, else 1,024 (on an H100, 256 gowns:
-        185 us a sweep at 512 against 206 at 1,024; 1,024 100 x 100 sheets: 1.72 ms at 1,024, 2.32 at 512).
-      x0_shared: hold x0 in shared memory beside dx (True) or read it from global memory (False);
-        None: True where both fit (``capacity(True)``, 9,685 particles), else False (up to 19,370).
+        None: ``default_threads`` (128 for a 25 x 25 sheet, 256 for 50 x 50, 512 for the gown, 1,024
+        for 100 x 100 in the positions layout).
+      layout: what a scene's block holds in shared memory (``LAYOUTS``): ``"shared"`` (x0 and dx, up to
+        ``capacity("shared")``, 9,685 particles), ``"global"`` (dx; x0 read from global memory, up to
+        19,370) or ``"positions"`` (x0 + dx, up to 19,370); None: ``"positions"``, the fastest of the three
+        on an H100 (1,024 100 x 100 sheets: 1.97 against 2.25 ms a substep for dx alone, 50 x 50: 499 against
+        549 us for x0 beside dx, both at their best threads; dressing generation 12,255 against 11,992
+        frames/s). Its results differ from the others' by float32 rounding at the positions' magnitude.
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
-    threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
-    attrs = _attrs(colors, alpha_scale, threads, x0_shared)
+    threads, layout = _launch_shape(x0.shape[0], threads, layout)
+    attrs = _attrs(colors, alpha_scale, threads, layout)
     ensure_registered()
     args = _sweep_args(packed, x0, dx)
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
@@ -218,7 +249,7 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
 
 def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, w: jax.Array,
                 pi: jax.Array, pj: jax.Array, count: jax.Array, distance: float, mu_s: float, mu_k: float, *,
-                threads: int | None = None, x0_shared: bool | None = None):
+                threads: int | None = None, layout: str | None = None):
     """`sweep`, then cloth self-collision over the frame's pair list in the same kernel, on the
     displacements the sweep left (``xpbd._solve_self_collision_pairs``, the pass of ``pair_kernel``).
 
@@ -230,8 +261,8 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     Returns (dx (P, 3) after the sweep and the pairs' velocity-changing corrections, the pairs'
     stale-overlap shift (P, 3)).
     """
-    threads, x0_shared = _launch_shape(x0.shape[0], threads, x0_shared)
-    attrs = _attrs(colors, alpha_scale, threads, x0_shared)
+    threads, layout = _launch_shape(x0.shape[0], threads, layout)
+    attrs = _attrs(colors, alpha_scale, threads, layout)
     ensure_registered()
     p = x0.shape[0]
     args = _sweep_args(packed, x0, dx)
@@ -260,19 +291,19 @@ def _floats(a: np.ndarray):
     return a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
 
 
-def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, x0_shared: bool = True) -> np.ndarray:
-    """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, x0 read as
-    the kernel reads it from shared memory (`x0_shared`) or from its (P, 3) rows."""
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, layout: str = "shared") -> np.ndarray:
+    """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, the scene
+    held as the kernel's `layout` (``LAYOUTS``) holds it."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                            ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)), _floats(out))
+                            ctypes.c_float(alpha_scale), ctypes.c_int(LAYOUTS[layout]), _floats(out))
     return out
 
 
 def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, w, pi, pj, count, distance: float,
-                     mu_s: float, mu_k: float, x0_shared: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     mu_s: float, mu_k: float, layout: str = "shared") -> tuple[np.ndarray, np.ndarray]:
     """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
@@ -281,7 +312,7 @@ def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float
     pair_ptrs = (ctypes.c_void_p * len(pairs))(*[a.ctypes.data for a in pairs])
     out, shift = np.zeros((p, 3), np.float32), np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepPairsHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
-                                 ctypes.c_float(alpha_scale), ctypes.c_int(int(x0_shared)),
+                                 ctypes.c_float(alpha_scale), ctypes.c_int(LAYOUTS[layout]),
                                  pair_ptrs, ctypes.c_int(pairs[1].shape[0]), ctypes.c_float(distance), ctypes.c_float(mu_s),
                                  ctypes.c_float(mu_k), _floats(out), _floats(shift))
     return out, shift
@@ -518,8 +549,11 @@ def contacts_end(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums,
 
 
 def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, sums, *, distance: float,
-                      slack: float, cull: bool, h: float, damp: float, alpha: float, tethers=None):
-    """`contacts_end` of one scene by the host library (`build_host`), on NumPy arrays."""
+                      slack: float, cull: bool, h: float, damp: float, alpha: float, tethers=None,
+                      in_place: bool = True):
+    """`contacts_end` of one scene by the host library (`build_host`), on NumPy arrays. `in_place`: the sums
+    updated where they lie, as on the GPU (END_ALIASES; a particle touching nothing leaves them unread and
+    unwritten), else written to fresh buffers."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
     f = lambda a: _host(a, np.float32)  # noqa: E731
     b = lambda a: _host(a, np.bool_)  # noqa: E731
@@ -535,11 +569,12 @@ def host_contacts_end(lib, x, dx, lam_n, lam_t, w, mask, solved, near, geoms, ty
         tkeep = [_host(anchor, np.int32), f(length), b(tether_mask), f(points), f(reaction)]
     outs = [np.zeros(s.shape, s.dtype) for s in _end_outputs(p)]  # x, v, force, friction, touching, point, normal, ...
     order = [outs[0], outs[1], outs[2], outs[3], outs[5], outs[6], outs[4], outs[7], outs[8], outs[9]]
-    # The sums in place, as on the GPU (END_ALIASES): each result starts as its input and is passed as both.
+    # In place, as on the GPU (END_ALIASES): each result starts as its input and is passed as both.
     for result, given in zip(order[2:8], keep[10:16]):
-        result[...] = given
+        result[...] = given if in_place else 0
+    inputs = order[2:8] if in_place else [keep[k] for k in (10, 11, 12, 13, 14, 15)]
     handle.VhrContactEndHost(*map(_ptr, keep[:10]), ctypes.c_int(p), ctypes.c_int(g), ctypes.c_float(distance),
-                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(_ptr, order[2:8]), ctypes.c_float(h),
+                             ctypes.c_float(slack), ctypes.c_int(int(cull)), *map(_ptr, inputs), ctypes.c_float(h),
                              ctypes.c_float(damp), ctypes.c_float(alpha), *map(_ptr, tkeep[:4]),
                              ctypes.c_int(tkeep[3].shape[0]), _ptr(tkeep[4]), ctypes.c_int(int(tethers is not None)),
                              *map(_ptr, order))

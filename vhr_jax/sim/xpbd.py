@@ -161,10 +161,12 @@ class SolverConfig:
         A third layout, x0 and dx side by side in one 32-byte row, was removed: on an H200 it ran
         the sweep 1.58x slower than vec4 (``gs_kernel``).
       cuda_threads: CUDA threads of a scene's block in the ``"cuda"`` sweep (a multiple of 32, <= 1024;
-        None: ``cuda_sweep.sweep``'s choice, 512 where two scenes fit an SM, else 1,024).
-      cuda_x0: where the ``"cuda"`` sweep reads x0: ``"shared"`` (copied into shared memory beside
-        dx), ``"global"`` (where it lies, through the read-only cache; half the shared memory a
-        scene, so more scenes to an SM), ``"auto"`` (shared where both fit a block).
+        None: ``cuda_sweep.default_threads``, 128 to 1,024 by the scenes an SM holds).
+      cuda_x0: where the ``"cuda"`` sweep reads x0 (``cuda_sweep.LAYOUTS``): ``"shared"`` (copied into
+        shared memory beside dx), ``"global"`` (where it lies, through the read-only cache; half the
+        shared memory a scene, so more scenes to an SM), ``"positions"`` (the positions x0 + dx held
+        instead of dx: half the shared memory and no reads of x0 in the rows), ``"auto"`` (positions,
+        the fastest on an H100: ``cuda_sweep.sweep``).
       cuda_contacts: the ``"cuda"`` path also runs each substep's tethers, contacts with the rigid
         geoms and end in one CUDA kernel (``cuda_sweep.contacts_end``; every primitive type, not
         meshes: a world with a mesh keeps the XLA forms); on an H100 it took dressing generation
@@ -201,7 +203,7 @@ class SolverConfig:
     kernel_warps: int = 4
     kernel_layout: Literal["components", "vec4"] = "vec4"
     cuda_threads: int | None = None
-    cuda_x0: Literal["auto", "shared", "global"] = "auto"
+    cuda_x0: Literal["auto", "shared", "global", "positions"] = "auto"
     cuda_contacts: bool = True
 
     def __post_init__(self):
@@ -236,8 +238,8 @@ class SolverConfig:
             errors.append(f"kernel_layout must be one of {sorted(gs_kernel.LAYOUTS)}, got {self.kernel_layout!r}")
         if self.cuda_threads is not None and not (32 <= self.cuda_threads <= 1024 and self.cuda_threads % 32 == 0):
             errors.append(f"cuda_threads must be a multiple of 32 in [32, 1024], got {self.cuda_threads}")
-        if self.cuda_x0 not in ("auto", "shared", "global"):
-            errors.append(f"cuda_x0 must be 'auto', 'shared' or 'global', got {self.cuda_x0!r}")
+        if self.cuda_x0 not in ("auto", "shared", "global", "positions"):
+            errors.append(f"cuda_x0 must be 'auto', 'shared', 'global' or 'positions', got {self.cuda_x0!r}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.ellipsoid_capacity is not None and self.ellipsoid_capacity < 1:
@@ -570,8 +572,9 @@ def _solve_kernel(model, config: SolverConfig, colors, alpha_scale, packed, x0, 
     return (out, None) if fresh else out
 
 
-#: SolverConfig.cuda_x0 as cuda_sweep's x0_shared.
-_CUDA_X0 = {"auto": None, "shared": True, "global": False}
+def _cuda_layout(config):
+    """SolverConfig.cuda_x0 as cuda_sweep's layout (None: the kernel's choice)."""
+    return None if config.cuda_x0 == "auto" else config.cuda_x0
 
 
 def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
@@ -583,7 +586,7 @@ def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
 
     def kernel(packed, x0, dx, lams):
         return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale, threads=config.cuda_threads,
-                                x0_shared=_CUDA_X0[config.cuda_x0])
+                                layout=_cuda_layout(config))
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
 
@@ -604,7 +607,7 @@ def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi,
     def kernel(packed, x0, dx, w, pi, pj, count):
         return cuda_sweep.sweep_pairs(packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
                                       config.self_collision_distance, *friction, threads=config.cuda_threads,
-                                      x0_shared=_CUDA_X0[config.cuda_x0])
+                                      layout=_cuda_layout(config))
 
     return _with_backward_of(reference, kernel)(packed, x0, dx, w, pi, pj, count)
 
