@@ -15,6 +15,9 @@ arrays and the colliders. With the cloth shared by all scenes (the default) the 
 counted once per batch, with ``--model-per-scene`` once per scene. The bandwidth floor is that
 byte count over ``--bandwidth-gbs`` (default on a GPU: the card's, 3350 GB/s for an H100 SXM, 4800 for an H200); the
 ``floor_fraction`` is floor time / measured time (1 = at the memory-bandwidth roofline).
+``bytes_rows_every_scene`` is what a sweep that runs one scene a block (the ``kernel`` and ``cuda``
+colour updates) reads of the cloth's arrays: all of them for every scene, from L2 where the scenes
+share them (the floor counts them once).
 
 Accuracy mode (``--accuracy``): the peers' scenarios (the CPU peer harnesses' MuJoCo and Newton scripts: 0.5 m cloth,
 0.1 kg, N x N; table = box top at z = 0.30, cloth 2 cm above; sphere r = 0.15 m, top at 0.45, cloth
@@ -101,8 +104,11 @@ def substep_bytes(model, colliders_one, config: xpbd.SolverConfig, batch: int, m
     world = _nbytes((colliders_one.pos, colliders_one.rot, colliders_one.size, colliders_one.friction))
     per_scene_world_state = state + world
     total = batch * per_scene_world_state + (batch if model_per_scene else 1) * cloth
+    # A sweep that runs a scene a block (the Pallas and CUDA kernels) reads the whole cloth's rows for every
+    # scene, from L2 where the scenes share them: bytes beyond the floor, which counts them once.
     return {"bytes_per_substep": int(total), "bytes_state_per_scene": int(state),
-            "bytes_cloth_arrays": int(cloth), "bytes_colliders_per_scene": int(world)}
+            "bytes_cloth_arrays": int(cloth), "bytes_colliders_per_scene": int(world),
+            "bytes_rows_every_scene": int(batch * cloth)}
 
 
 # --- throughput scenes ------------------------------------------------------------------------
