@@ -33,10 +33,18 @@ def host_lib(tmp_path_factory):
     return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep"))
 
 
+@pytest.fixture(scope="module")
+def host_lib_prefetch(tmp_path_factory):
+    """The host build whose sweep loads each row's constraint data one row ahead (-DVHR_SWEEP_PREFETCH=1)."""
+    return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep_prefetch"), flags=("-DVHR_SWEEP_PREFETCH=1",))
+
+
 @pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet, _larger_grid_sheet, _gown])
-def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
+def test_cuda_sweep_equals_the_xla_sweep(make, host_lib, host_lib_prefetch):
     """Three scenes displaced at random from the rest shape: dx after one sweep from zero multipliers
-    equals the XLA scatter sweep on the kernel's packed rows, scene by scene."""
+    equals the XLA scatter sweep on the kernel's packed rows, scene by scene, in each layout. On a CPU
+    also the build that loads each row one ahead (``-DVHR_SWEEP_PREFETCH=1``): the same rows in the same
+    order, so the same bits."""
     model = make()
     blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
     packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
@@ -57,6 +65,9 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         else:
             got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, layout)
                             for b in range(3)])
+            ahead = np.stack([cuda_sweep.host_sweep(host_lib_prefetch, packed, colors, x0[b], dx[b], alpha, layout)
+                              for b in range(3)])
+            np.testing.assert_array_equal(ahead, got, err_msg=f"{layout}, rows loaded one ahead")
         atol = 2e-5 * moved  # float32 rounding of dx through ~40 colours
         if layout == "positions":
             # Each correction rounds a position at its own magnitude (a half ulp of |x|), not dx's; a particle

@@ -253,16 +253,43 @@ struct KindShape<2> {
   static constexpr int kArity = 4, kAux = 4;
 };
 
+// 1: a thread loads its next row's constraint data (the next of this colour, or its first of the next
+// colour, across the barrier: the data are read-only) before it projects the current one, so the
+// loads' latency overlaps a projection instead of following each barrier. An experiment until a GPU
+// has measured it (VHR_JAX_NVCC_FLAGS=-DVHR_SWEEP_PREFETCH=1).
+#ifndef VHR_SWEEP_PREFETCH
+#define VHR_SWEEP_PREFETCH 0
+#endif
+
 // Every colour of kind T, a barrier after each (this colour's corrections before the next colour's
 // reads); `step` rows apart per thread (the block's threads), from `first`.
 template <int T, class X0, class DX>
 __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene, int first, int step, float a_scale,
                                                    const X0& x0, const DX& dx) {
   using S = KindShape<T>;
+  using R = Row<S::kArity, S::kAux>;
   const int padded = k.rows / k.colors;
+  if (VHR_SWEEP_PREFETCH) {
+    // The same rows in the same order, each loaded one row ahead of its projection.
+    R next;
+    if (first < padded) next = load_row<S::kArity, S::kAux>(k, scene, first);
+    for (int c = 0; c < k.colors; ++c) {
+      for (int r = first; r < padded; r += step) {
+        const R row = next;
+        const bool last_of_colour = r + step >= padded;
+        const int c_next = last_of_colour ? c + 1 : c, r_next = last_of_colour ? first : r + step;
+        if (c_next < k.colors) next = load_row<S::kArity, S::kAux>(k, scene, c_next * padded + r_next);
+        apply(row, gather(row, x0, dx), a_scale, dx);
+      }
+#ifdef __CUDA_ARCH__
+      __syncthreads();
+#endif
+    }
+    return;
+  }
   for (int c = 0; c < k.colors; ++c) {
     for (int r = first; r < padded; r += step) {
-      const Row<S::kArity, S::kAux> row = load_row<S::kArity, S::kAux>(k, scene, c * padded + r);
+      const R row = load_row<S::kArity, S::kAux>(k, scene, c * padded + r);
       apply(row, gather(row, x0, dx), a_scale, dx);
     }
 #ifdef __CUDA_ARCH__
