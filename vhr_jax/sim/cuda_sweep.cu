@@ -19,8 +19,7 @@
 // where it lies in global memory through the read-only cache (kLayoutGlobal), or the positions
 // y = x0 + dx alone (kLayoutPositions: 12 bytes a particle and no x0 read until the end, where the
 // result dx_in + (y - (x0 + dx_in)) is written; a row's relative coordinates are then y_b - y_a,
-// rounded at the positions' magnitude after each correction where the other layouts round dx); -1:
-// x0 beside dx where both fit a block, else dx alone.
+// rounded at the positions' magnitude after each correction where the other layouts round dx).
 //
 // Inputs, in order (the layout of gs_kernel.Packed, per kind stretch, shear, bend): idx (arity, R)
 // int32, w (arity, R), rest (R,), compliance (R,), aux (n_aux, R), mask (R,) int32; then x0 and dx
@@ -136,7 +135,8 @@ struct Moved {
 // The positions layout's result for particle p: dx_in + (y - (x0 + dx_in)), the sweep's motion added to
 // the dx it was given, so a particle no row moved keeps its dx bit for bit (y - x0 would round it at
 // x0's magnitude).
-__host__ __device__ __forceinline__ V3 moved_by_sweep(const Particles& y, const GlobalX0& x0, const float* dx_in, int p) {
+__host__ __device__ __forceinline__ V3 moved_by_sweep(const Particles& y, const GlobalX0& x0, const float* dx_in,
+                                                      int p) {
   const V3 d = {dx_in[3 * p], dx_in[3 * p + 1], dx_in[3 * p + 2]};
   return d + (y.get(p) - (x0.get(p) + d));
 }
@@ -1289,10 +1289,9 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
                   bool pairs, int limit) {
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
-  if (layout < -1 || layout > kLayoutPositions) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "layout must be -1, 0, 1 or 2, got " + std::to_string(layout));
+  if (layout < kLayoutGlobal || layout > kLayoutPositions) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "layout must be 0, 1 or 2, got " + std::to_string(layout));
   }
-  if (layout < 0) layout = 2 * per_particle * particles <= static_cast<size_t>(limit) ? kLayoutShared : kLayoutGlobal;
   const size_t bytes = (layout == kLayoutShared ? 2 : 1) * per_particle * particles;
   if (bytes > static_cast<size_t>(limit)) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,

@@ -5,9 +5,10 @@ start at zero and are not returned) on the same packed layout (``gs_kernel.Packe
 GPU; ``xpbd`` runs it for ``SolverConfig(color_update="cuda")``, with the XLA sweep's backward
 pass. Where the Pallas kernel gathers each row's particles from global memory (Triton cannot
 gather from a scratch buffer), a block of threads here holds its scene in shared memory through
-the whole sweep (``LAYOUTS``: x0 and dx, dx alone, or the positions x0 + dx). ``sweep_pairs`` runs self-collision over the frame's pair list
-after the sweep in the same kernel (``xpbd`` uses it where the solver has a pair list), where
-``"kernel"`` launches a second Pallas program (``pair_kernel``) that reads the scene again.
+the whole sweep (``LAYOUTS``: the positions x0 + dx, x0 and dx, or dx alone). ``sweep_pairs`` runs
+self-collision over the frame's pair list after the sweep in the same kernel (``xpbd`` uses it where
+the solver has a pair list), where ``"kernel"`` launches a second Pallas program (``pair_kernel``)
+that reads the scene again.
 ``find_pairs`` is the frame's self-collision pair search (``neighbors.neighbor_pairs``, the same
 list slot for slot) with a scene's grid, sort and half-shell search in one block's shared memory.
 ``contacts_end`` is a substep's tethers, contacts with the rigid geoms and end (positions, velocities,
@@ -51,7 +52,7 @@ SHARED_MEMORY_BYTES = 232_448
 BYTES_PER_PARTICLE = 12
 #: What a sweep's block holds in shared memory (the kernel's `layout` attribute): ``"shared"`` x0 beside
 #: dx (24 bytes a particle); ``"global"`` dx alone, x0 read from global memory in every row; ``"positions"``
-#: the positions x0 + dx alone (12 bytes a particle, x0 read once at the end for dx = positions - x0).
+#: the positions x0 + dx alone (12 bytes a particle, x0 read once more at the end, for the result dx).
 LAYOUTS = {"global": 0, "shared": 1, "positions": 2}
 #: Threads and blocks an SM holds at once (H100 / H200), for the default threads of a block.
 SM_THREADS, SM_BLOCKS = 2048, 32
@@ -170,7 +171,7 @@ def _arrays_held(layout: str) -> int:
     return 2 if layout == "shared" else 1
 
 
-def capacity(layout: str = "global") -> int:
+def capacity(layout: str = "positions") -> int:
     """The most particles a scene may have in `layout` (``LAYOUTS``): what it holds in a block's shared memory."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {sorted(LAYOUTS)}, got {layout!r}")
