@@ -352,7 +352,7 @@ def accuracy_row(scenario, n, method, substeps, args, info, tethers=False):
 
 
 def run_accuracy(args, info):
-    log(f"{'scenario':>8} {'N':>4} {'method':>26} {'subst':>5} {'wall/sim s':>10} {'p-steps/s':>10} "
+    log(f"{'scenario':>8} {'N':>4} {'method':>12} {'subst':>5} {'wall/sim s':>10} {'p-steps/s':>10} "
         f"{'F/mg':>8} {'strain max':>10} {'mean':>9} {'vmax':>8}")
     for scenario in args.scenarios:
         for n in args.sizes:
