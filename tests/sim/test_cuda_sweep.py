@@ -127,7 +127,7 @@ def _host_contact_end_call(host_lib):
     return contacts_end
 
 
-@pytest.mark.parametrize("tethers,cuda_x0", [(False, "auto"), (True, "auto"), (False, "positions")])
+@pytest.mark.parametrize("tethers,cuda_x0", [(False, "auto"), (True, "auto"), (False, "shared")])
 def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, host_lib, tethers, cuda_x0):
     """The solver's "cuda" path (packing, the kernel's arguments, the XLA backward pass, vmap over
     scenes): ten frames of a grasped cloth pulled over a sphere with friction, each started from the
@@ -135,14 +135,15 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     forces and gripper reaction; the gradient of the end positions with respect to the gripper target
     is the scatter path's. The sphere's contacts and the substep's end run in one kernel
     (``cuda_sweep.contacts_end``), with the tethers (taut ones among them) where the cloth has them;
-    the sweep holds x0 beside dx (auto) or the positions. On a CPU the kernels are their host builds,
-    called back from the program per scene."""
+    the sweep holds the positions (auto) or x0 beside dx. On a CPU the kernels are their host builds,
+    called back from the program per scene, in the layout the kernel would take."""
     ended = []
     _spy(monkeypatch, "contacts_end", ended, _host_contact_end_call(host_lib))
     if not ON_GPU:
         def host(packed, colors, x0, dx, alpha_scale, *, threads, layout):
             def call(packed, x0, dx):
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, layout or "shared")
+                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout)[1]
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, held)
             return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
@@ -251,8 +252,9 @@ def test_the_sweep_with_its_pair_pass_equals_the_sweep_then_the_xla_pair_solve(h
             else:
                 got_dx, got_shift = cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x, dx, alpha, w, a, b, count,
                                                                 *PAIR_ARGS, layout=layout)
-            np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=f"{name}, {layout}")
-            np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=f"{name}, {layout}")
+            where = f"{name}, {layout}"
+            np.testing.assert_allclose(got_dx, np.asarray(want_dx), rtol=0, atol=1e-6, err_msg=where)
+            np.testing.assert_allclose(got_shift, np.asarray(want_shift), rtol=0, atol=2e-7, err_msg=where)
             assert np.abs(got_dx[3] - np.asarray(dx)[3]).max() == 0.0 and np.abs(got_shift[3]).max() == 0.0
 
 
@@ -283,8 +285,9 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     if not ON_GPU:
         def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, layout):
             def call(packed, x0, dx, w, pi, pj, count):
+                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout)[1]
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
-                                                   distance, mu_s, mu_k, layout or "shared")
+                                                   distance, mu_s, mu_k, held)
             shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
             return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
@@ -334,7 +337,8 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     call = call[0]
     assert "operand_index = 19" in call and "output_tuple_indices = [0]" in call
     for name, value in (("distance", "1.250000e-02 : f32"), ("mu_s", "5.000000e-01 : f32"), ("mu_k", "4.000000e-01 : f32"),
-                        ("layout", "2 : i64"), ("threads", f"{cuda_sweep.default_threads(p)} : i64"), ("stretch_colors", f"{colors['stretch']} : i64")):
+                        ("layout", "2 : i64"), ("threads", f"{cuda_sweep.default_threads(p)} : i64"),
+                        ("stretch_colors", f"{colors['stretch']} : i64")):
         assert f"{name} = {value}" in call, name
     m = pi.shape[0]
     operands = call.split("-> (")[0]
