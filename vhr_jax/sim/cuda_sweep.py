@@ -116,7 +116,7 @@ def _compile(cmd_head: list[str], name: str, out_dir) -> pathlib.Path:
 
 def build(out_dir=None, arch: str = "sm_90") -> pathlib.Path:
     """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200). ``$VHR_JAX_NVCC_FLAGS``
-    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``); they are part of
+    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``, ``-DVHR_SWEEP_PREFETCH=1``); they are part of
     the library's name."""
     nvcc = os.environ.get("VHR_JAX_NVCC") or shutil.which("nvcc")
     if nvcc is None:
