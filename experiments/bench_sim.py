@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vhr_jax.sim import validation, xpbd
+from vhr_jax.sim import cuda_sweep, validation, xpbd
 from vhr_jax.sim.colliders import Colliders, GeomType
 
 #: The peers' cloth: 0.5 m x 0.5 m, 0.1 kg in total.
@@ -146,11 +146,12 @@ def bench_scenes(n: int, batch: int, seed: int, config: xpbd.SolverConfig):
 
 
 def throughput_row(n, batch, method, args, info, update="scatter", layout="components", cuda_x0="auto",
-                   cuda_threads=None):
+                   cuda_threads=None, cuda_group=None):
     config = xpbd.SolverConfig(substeps=args.substeps[0], iterations=args.iterations, method=method,
                                color_unroll=args.color_unroll, color_update=update,
                                kernel_rows=args.kernel_rows, kernel_warps=args.kernel_warps,
-                               kernel_layout=layout, cuda_x0=cuda_x0, cuda_threads=cuda_threads)
+                               kernel_layout=layout, cuda_x0=cuda_x0, cuda_threads=cuda_threads,
+                               cuda_scenes_per_block=cuda_group)
     model, colliders, x0 = bench_scenes(n, batch, args.seed, config)
     p = model.particle_count
     frames = args.frames
@@ -195,7 +196,8 @@ def throughput_row(n, batch, method, args, info, update="scatter", layout="compo
         "frames": frames, "substeps": config.substeps, "iterations": config.iterations, "color_unroll": config.color_unroll,
         "color_update": config.color_update, "kernel_rows": config.kernel_rows,
         "kernel_warps": config.kernel_warps, "kernel_layout": config.kernel_layout,
-        "cuda_x0": config.cuda_x0, "cuda_threads": config.cuda_threads, "model_per_scene": bool(args.model_per_scene),
+        "cuda_x0": config.cuda_x0, "cuda_threads": config.cuda_threads,
+        "cuda_scenes_per_block": config.cuda_scenes_per_block, "model_per_scene": bool(args.model_per_scene),
         "compile_s": round(compile_s, 3), "first_call_s": round(first_s, 4),
         "steady_s": round(steady, 5), "steady_s_all": [round(t, 5) for t in times],
         "particle_substeps_per_s": round(batch * p * substeps_total / steady, 1),
@@ -231,26 +233,35 @@ def run_throughput(args, info):
     log(header)
     for n in args.sizes:
         for batch in args.batches:
-            for method, update, layout, cuda_x0, threads in itertools.product(
-                    args.methods, args.color_update, args.kernel_layout, args.cuda_x0, args.cuda_threads):
+            for method, update, layout, cuda_x0, threads, group in itertools.product(
+                    args.methods, args.color_update, args.kernel_layout, args.cuda_x0, args.cuda_threads,
+                    args.cuda_group):
                 if method == "jacobi" and update != args.color_update[0]:
                     continue  # the colour update is a Gauss-Seidel setting
                 if layout != args.kernel_layout[0] and (method == "jacobi" or update != "kernel"):
                     continue  # the layout is a setting of the kernel sweep
-                cuda_variant = (cuda_x0, threads) != (args.cuda_x0[0], args.cuda_threads[0])
+                cuda_variant = (cuda_x0, threads, group) != (args.cuda_x0[0], args.cuda_threads[0], args.cuda_group[0])
                 if cuda_variant and (method == "jacobi" or update != "cuda"):
-                    continue  # the layout and threads are settings of the cuda sweep
+                    continue  # the layout, threads and group are settings of the cuda sweep
+                if update == "cuda" and method != "jacobi" and (threads or group):
+                    try:  # a block of `group` scenes must fit 1,024 threads and a block's shared memory
+                        cuda_sweep._launch_shape(n * n, threads or None, None if cuda_x0 == "auto" else cuda_x0,
+                                                 group or None)
+                    except ValueError as e:
+                        log(f"  skipped {n}x{n}, {threads or 'auto'} threads, {group or 'auto'} scenes a block: {e}")
+                        continue
                 if budget and n * n * batch > budget:
                     skipped.append({"size": n, "batch": batch, "method": method,
                                     "particles_x_batch": n * n * batch})
                     continue
-                row = throughput_row(n, batch, method, args, info, update, layout, cuda_x0, threads or None)
+                row = throughput_row(n, batch, method, args, info, update, layout, cuda_x0, threads or None,
+                                     group or None)
                 rows.append(row)
                 emit(row)
                 frac = row.get("floor_fraction")
                 label = method if method == "jacobi" else f"gs/{update}" + (f"/{layout}" if update == "kernel" else "")
                 if update == "cuda" and method != "jacobi":
-                    label += f"/{cuda_x0}/t{threads or 'auto'}"
+                    label += f"/{cuda_x0}/t{threads or 'auto'}/g{group or 'auto'}"
                 log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>26} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
@@ -407,6 +418,9 @@ def main(argv=None):
     ap.add_argument("--cuda-threads", type=_ints, default=[0],
                     help="CUDA threads of a scene's block in the 'cuda' sweep, comma-separated (0: the kernel's "
                          "choice; SolverConfig.cuda_threads)")
+    ap.add_argument("--cuda-group", type=_ints, default=[0],
+                    help="scenes a block of the 'cuda' sweep holds, comma-separated (0: the kernel's choice; "
+                         "SolverConfig.cuda_scenes_per_block)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--max-particles", type=int, default=None,
                     help=f"skip combos with N*N*batch above this (default {CPU_MAX_PARTICLES} on CPU, "

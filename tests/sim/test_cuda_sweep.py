@@ -33,18 +33,11 @@ def host_lib(tmp_path_factory):
     return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep"))
 
 
-@pytest.fixture(scope="module")
-def host_lib_prefetch(tmp_path_factory):
-    """The host build whose sweep loads each row's constraint data one row ahead (-DVHR_SWEEP_PREFETCH=1)."""
-    return cuda_sweep.build_host(tmp_path_factory.mktemp("cuda_sweep_prefetch"), flags=("-DVHR_SWEEP_PREFETCH=1",))
-
-
 @pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet, _larger_grid_sheet, _gown])
-def test_cuda_sweep_equals_the_xla_sweep(make, host_lib, host_lib_prefetch):
+def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
     """Three scenes displaced at random from the rest shape: dx after one sweep from zero multipliers
-    equals the XLA scatter sweep on the kernel's packed rows, scene by scene, in each layout. On a CPU
-    also the build that loads each row one ahead (``-DVHR_SWEEP_PREFETCH=1``): the same rows in the same
-    order, so the same bits."""
+    equals the XLA scatter sweep on the kernel's packed rows, scene by scene, in each layout (on a GPU
+    with its quick divisions and roots, ``VHR_SWEEP_FAST_MATH``, within the same tolerance)."""
     model = make()
     blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
     packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
@@ -62,18 +55,57 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib, host_lib_prefetch):
         if ON_GPU:
             one = lambda x, d, layout=layout: cuda_sweep.sweep(packed, colors, x, d, alpha, layout=layout)  # noqa: E731
             got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
+            # Scenes side by side in a block (two: the second block half empty; four: more than the
+            # batch) project the same rows in the same colours: the same bits.
+            held = model.particle_count * cuda_sweep.BYTES_PER_PARTICLE * cuda_sweep._arrays_held(layout)
+            for group in (g for g in (2, 4) if g * held <= cuda_sweep.SHARED_MEMORY_BYTES):
+                grouped = lambda x, d, layout=layout, g=group: cuda_sweep.sweep(  # noqa: E731
+                    packed, colors, x, d, alpha, layout=layout, scenes_per_block=g)
+                np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(grouped))(x0, dx)), got,
+                                              err_msg=f"{layout}, {group} scenes a block")
         else:
             got = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, layout)
                             for b in range(3)])
-            ahead = np.stack([cuda_sweep.host_sweep(host_lib_prefetch, packed, colors, x0[b], dx[b], alpha, layout)
-                              for b in range(3)])
-            np.testing.assert_array_equal(ahead, got, err_msg=f"{layout}, rows loaded one ahead")
         atol = 2e-5 * moved  # float32 rounding of dx through ~40 colours
         if layout == "positions":
             # Each correction rounds a position at its own magnitude (a half ulp of |x|), not dx's; a particle
             # takes some 20 corrections a sweep.
             atol += 20 * 0.5 * np.finfo(np.float32).eps * float(np.abs(np.asarray(x0)).max())
         np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=layout)
+
+
+def test_the_sweep_visits_each_colour_up_to_its_last_unmasked_row(host_lib):
+    """``colour_extents`` is each colour's last unmasked row + 1 (a NumPy scan of the packed masks, with
+    rows masked at random, the last rows of some colours among them); the sweep visiting each colour
+    up to it gives the bits of the sweep visiting every packed row, and stopping one row short of one
+    colour's extent changes the result (the kernel reads the extents it is given)."""
+    model = _grid_sheet()
+    blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
+    packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+    rng = np.random.default_rng(3)
+    packed = {k: p._replace(mask=jnp.asarray(np.asarray(p.mask) * (rng.uniform(size=p.mask.shape) > 0.3), jnp.int32))
+              for k, p in packed.items()}
+    extents = cuda_sweep.colour_extents(packed, colors)
+    for name, p in packed.items():
+        rows = np.asarray(p.mask).reshape(colors[name], -1)
+        want = [max([s + 1 for s in range(rows.shape[1]) if rows[c, s]], default=0) for c in range(colors[name])]
+        np.testing.assert_array_equal(np.asarray(extents[name]), want, err_msg=name)
+        assert min(want) < rows.shape[1]  # padding is skipped in every colour of this sheet
+    everything = {k: np.full(colors[k], p.rest.shape[0] // colors[k], np.int32) for k, p in packed.items()}
+    short = {k: np.asarray(v).copy() for k, v in extents.items()}
+    short["shear"][2] -= 1
+    rng = np.random.default_rng(4)
+    x0 = np.asarray(model.rest_positions) + rng.normal(size=(1, 3)) * 0.1
+    dx = rng.normal(size=x0.shape) * 5e-3
+    alpha = 1.0 / H**2
+    if ON_GPU:
+        run = lambda e: np.asarray(jax.jit(lambda x, d: cuda_sweep.sweep(  # noqa: E731
+            packed, colors, x, d, alpha, extents=e))(jnp.asarray(x0, jnp.float32), jnp.asarray(dx, jnp.float32)))
+    else:
+        run = lambda e: cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha, "positions", e)  # noqa: E731
+    got = run(None)
+    np.testing.assert_array_equal(run(everything), got)
+    assert np.abs(run(short) - got).max() > 1e-6
 
 
 def test_cuda_needs_one_iteration_and_names_what_it_lacks():
@@ -96,6 +128,21 @@ def test_cuda_needs_one_iteration_and_names_what_it_lacks():
         xpbd.SolverConfig(color_update="cuda", cuda_threads=100)
     with pytest.raises(ValueError, match="cuda_x0 must be"):
         xpbd.SolverConfig(color_update="cuda", cuda_x0="texture")
+    with pytest.raises(ValueError, match=r"cuda_scenes_per_block must be in \[1, 32\]"):
+        xpbd.SolverConfig(color_update="cuda", cuda_scenes_per_block=0)
+    small = np.zeros((625, 3), np.float32)
+    with pytest.raises(ValueError, match="scenes_per_block=8 x 256 threads a scene = 2048 threads, a block has at most"):
+        cuda_sweep.sweep({}, {}, small, small, 1.0, threads=256, scenes_per_block=8)
+    with pytest.raises(ValueError, match="scenes_per_block must be a positive integer, got 0"):
+        cuda_sweep.sweep({}, {}, small, small, 1.0, scenes_per_block=0)
+    gown_sized = np.zeros((4638, 3), np.float32)  # 55,656 bytes a scene held as positions: four fit, five do not
+    assert cuda_sweep._launch_shape(4638, None, None, 4)[2] == 4
+    with pytest.raises(ValueError, match=r"scenes_per_block=5 scenes of 4638 particles \(layout 'positions'\) need "
+                                         r"278280 bytes of shared memory, a block has at most 232448"):
+        cuda_sweep.sweep({}, {}, gown_sized, gown_sized, 1.0, scenes_per_block=5)
+    # Without threads given, a group takes the default threads, fewer where the block would pass 1,024.
+    assert cuda_sweep._launch_shape(625, None, None, 4) == (128, "positions", 4)
+    assert cuda_sweep._launch_shape(625, None, None, 16) == (64, "positions", 16)
     if not ON_GPU:  # a step asks for the GPU by name, before anything compiles
         model = _grid_sheet()
         state = xpbd.init_state(model, jnp.zeros(3))
@@ -140,11 +187,11 @@ def test_a_cuda_frame_equals_the_scatter_frame_and_differentiates(monkeypatch, h
     ended = []
     _spy(monkeypatch, "contacts_end", ended, _host_contact_end_call(host_lib))
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, *, threads, layout):
-            def call(packed, x0, dx):
-                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout)[1]
-                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, held)
-            return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, x0, dx,
+        def host(packed, colors, x0, dx, alpha_scale, *, threads, layout, scenes_per_block, extents):
+            def call(packed, extents, x0, dx):  # the frame's extents: rows past them are not visited
+                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout, scenes_per_block)[1]
+                return cuda_sweep.host_sweep(host_lib, packed, colors, x0, dx, alpha_scale, held, extents)
+            return jax.pure_callback(call, jax.ShapeDtypeStruct(dx.shape, jnp.float32), packed, extents, x0, dx,
                                      vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep", host)
     model, colliders, path = _grasped_drape(tethers=tethers)
@@ -283,13 +330,15 @@ def test_a_cuda_frame_with_self_collision_equals_the_kernel_frame_and_differenti
     searched = []
     _spy(monkeypatch, "find_pairs", searched, _host_search(host_lib))
     if not ON_GPU:
-        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, layout):
-            def call(packed, x0, dx, w, pi, pj, count):
-                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout)[1]
+        def host(packed, colors, x0, dx, alpha_scale, w, pi, pj, count, distance, mu_s, mu_k, *, threads, layout,
+                 scenes_per_block, extents):
+            def call(packed, extents, x0, dx, w, pi, pj, count):
+                held = cuda_sweep._launch_shape(x0.shape[0], threads, layout, scenes_per_block)[1]
                 return cuda_sweep.host_sweep_pairs(host_lib, packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
-                                                   distance, mu_s, mu_k, held)
+                                                   distance, mu_s, mu_k, held, extents)
             shape = jax.ShapeDtypeStruct(dx.shape, jnp.float32)
-            return jax.pure_callback(call, (shape, shape), packed, x0, dx, w, pi, pj, count, vmap_method="sequential")
+            return jax.pure_callback(call, (shape, shape), packed, extents, x0, dx, w, pi, pj, count,
+                                     vmap_method="sequential")
         monkeypatch.setattr(cuda_sweep, "sweep_pairs", host)
     model, _, _, x, _, _, _, _, _ = _crumpled()
     base = xpbd.SolverConfig(damping=2.0, self_collision=True, substeps=4, pair_capacity=2048, kernel_rows=64)
@@ -326,8 +375,15 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     call = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep(" in line]
     assert len(call) == 1
     assert "layout = 0 : i64" in call[0] and f"threads = {cuda_sweep.default_threads(p, 'global')} : i64" in call[0]
-    assert "operand_index = 19" in call[0] and call[0].split("-> (")[0].count("tensor<1x") == 18
-    assert call[0].endswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>) -> tensor<3x{p}x3xf32>")
+    assert "group = 1 : i64" in call[0]
+    grouped = jax.vmap(lambda x0, d: cuda_sweep.sweep(packed, colors, x0, d, alpha, threads=64, scenes_per_block=3))
+    text = jax.jit(grouped).trace(batch(x), batch(dx)).lower(lowering_platforms=("cuda",)).as_text()
+    call_g = [line for line in text.splitlines() if "stablehlo.custom_call @vhr_xpbd_sweep(" in line]
+    assert len(call_g) == 1 and "group = 3 : i64" in call_g[0] and "threads = 64 : i64" in call_g[0]
+    # 18 shared constraint arrays and the three kinds' colour extents (shared: from the shared masks).
+    assert "operand_index = 19" in call[0] and call[0].split("-> (")[0].count("tensor<1x") == 21
+    ext = f"tensor<1x{colors['stretch']}xi32>, tensor<1x{colors['shear']}xi32>, tensor<1x{colors['bend']}xi32>"
+    assert call[0].endswith(f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, {ext}) -> tensor<3x{p}x3xf32>")
 
     pairs = jax.vmap(lambda x0, d, a, b, n: cuda_sweep.sweep_pairs(packed, colors, x0, d, alpha, w, a, b, n,
                                                                     *PAIR_ARGS))
@@ -337,14 +393,15 @@ def test_the_ffi_calls_lower_for_cuda_as_the_handlers_bind_them(monkeypatch):
     call = call[0]
     assert "operand_index = 19" in call and "output_tuple_indices = [0]" in call
     for name, value in (("distance", "1.250000e-02 : f32"), ("mu_s", "5.000000e-01 : f32"), ("mu_k", "4.000000e-01 : f32"),
-                        ("layout", "2 : i64"), ("threads", f"{cuda_sweep.default_threads(p)} : i64"),
+                        ("layout", "2 : i64"), ("threads", f"{cuda_sweep.default_threads(p)} : i64"), ("group", "1 : i64"),
                         ("stretch_colors", f"{colors['stretch']} : i64")):
         assert f"{name} = {value}" in call, name
     m = pi.shape[0]
     operands = call.split("-> (")[0]
-    # 18 constraint arrays with a size-1 scene axis (shared), then x0, dx, w (shared), pi, pj, count (the scenes').
-    assert operands.count("tensor<1x") == 19 and f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>" in operands
-    assert f"tensor<3x{m}xi32>, tensor<3x{m}xi32>, tensor<3x1xi32>" in operands
+    # 18 constraint arrays with a size-1 scene axis (shared), then x0, dx, w (shared), pi, pj, count (the
+    # scenes'), then the extents (shared).
+    assert operands.count("tensor<1x") == 22 and f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<1x{p}xf32>" in operands
+    assert f"tensor<3x{m}xi32>, tensor<3x{m}xi32>, tensor<3x1xi32>, {ext})" in operands
     results = call.split("-> (")[1]
     assert f"tensor<3x{p}x3xf32>, tensor<3x{p}x3xf32>, tensor<3x{p}xf32>, tensor<3x{p}x3xf32>" in results
 

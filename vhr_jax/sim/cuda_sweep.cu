@@ -25,14 +25,17 @@
 // int32, w (arity, R), rest (R,), compliance (R,), aux (n_aux, R), mask (R,) int32; then x0 and dx
 // (P, 3) float32. Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
-// the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
-// kind, alpha_scale = 1 / h^2, threads per block, layout. (A thread taking two of its rows of a
+// the scenes' (read per scene); then each kind's extents (K,) int32 (a colour's rows up to its last
+// unmasked one: the rows past it are not visited). Output: dx (P, 3) per scene. Attributes: the colour count of each
+// kind, alpha_scale = 1 / h^2, threads a scene, layout, group (scenes a block: a block of group x
+// threads holds `group` scenes side by side, stepping through the colours together). (A thread taking two of its rows of a
 // colour at once, their loads in flight together, was tried on an H100: 1.27-1.35x slower, its
-// registers spilling under the 1,024-thread launch bounds.)
+// registers spilling under the 1,024-thread launch bounds; a thread loading its next row's data one
+// row ahead, across the colours' barriers, 1.10-1.13x slower.)
 //
 // A second handler (VhrXpbdSweepPairs, cuda_sweep.sweep_pairs) runs cloth self-collision over the
 // frame's pair list after the sweep in the same kernel (PairList below): extra inputs w (P,), pi,
-// pj (M,) int32 and count (1,) int32, extra attributes distance, mu_s and mu_k; results dx, the
+// pj (M,) int32 and count (1,) int32 between dx and the extents, extra attributes distance, mu_s and mu_k; results dx, the
 // stale-overlap shift (P, 3) and two scratch buffers.
 //
 // More kernels of the CUDA path live here: the frame's self-collision pair search (VhrPairSearch, a
@@ -76,6 +79,10 @@ struct Kind {
   int rows;    // R = colours x padded rows
   int colors;  // K
   int n_aux;
+  // (K,) int32: each colour's rows up to its last unmasked one; the rows past it (the colour's
+  // padding, and masked rows at its end) change nothing and are not visited.
+  const int32_t* extent;
+  int64_t s_extent;
 };
 
 __host__ __device__ __forceinline__ float safe_div(float num, float den) { return den != 0.0f ? num / den : 0.0f; }
@@ -94,6 +101,37 @@ __host__ __device__ __forceinline__ V3 operator-(V3 a, V3 b) { return {a.x - b.x
 __host__ __device__ __forceinline__ V3 operator*(V3 a, float s) { return {a.x * s, a.y * s, a.z * s}; }
 __host__ __device__ __forceinline__ float dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 __host__ __device__ __forceinline__ V3 vdiv(V3 a, float s) { return {safe_div(a.x, s), safe_div(a.y, s), safe_div(a.z, s)}; }
+
+// 1 (the default): the constraint projections divide and take roots with the GPU's quick forms
+// (__fdividef, x * rsqrt(x): within two ulps, where IEEE division and sqrt are a dozen dependent
+// instructions each), which shortens every row's dependent chain; 0: IEEE, as XLA. On the host
+// both are IEEE. Only the sweep's rows use them (not the pair pass, the contacts or the labels).
+// On an H100, 1,024 scenes a substep: 25 x 25 sheets 154.2 -> 128.1 us, 50 x 50 496.4 -> 418.9,
+// 100 x 100 1.97 -> 1.74 ms (the sweep is bound by each row's chain of dependent latencies, not by
+// its bytes: skipping 45 % of a 25 x 25 sheet's rows gained 4 %, sharing rows between scenes none).
+#ifndef VHR_SWEEP_FAST_MATH
+#define VHR_SWEEP_FAST_MATH 1
+#endif
+
+__host__ __device__ __forceinline__ float quick_div(float num, float den) {
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+  return den != 0.0f ? __fdividef(num, den) : 0.0f;
+#else
+  return safe_div(num, den);
+#endif
+}
+
+__host__ __device__ __forceinline__ float quick_root(float sq) {
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+  return sq > kTinySq ? sq * rsqrtf(sq) : 0.0f;
+#else
+  return root(sq);
+#endif
+}
+
+__host__ __device__ __forceinline__ V3 quick_vdiv(V3 a, float s) {
+  return {quick_div(a.x, s), quick_div(a.y, s), quick_div(a.z, s)};
+}
 
 // A scene's particles in shared memory (or, on the host, a scratch copy): three packed floats a particle.
 struct Particles {
@@ -194,9 +232,9 @@ __host__ __device__ __forceinline__ Near<kArity> gather(const Row<kArity, kAux>&
 template <class DX>
 __host__ __device__ __forceinline__ void apply(const Row<2, 0>& r, const Near<2>& q, float a_scale, const DX& dx) {
   V3 d = (q.p[1] - q.p[0]) + (q.d[1] - q.d[0]);
-  float length = root(dot(d, d));
-  V3 n = vdiv(d, length);
-  float dlam = safe_div(-(length - r.rest), r.w[0] + r.w[1] + r.comp * a_scale);
+  float length = quick_root(dot(d, d));
+  V3 n = quick_vdiv(d, length);
+  float dlam = quick_div(-(length - r.rest), r.w[0] + r.w[1] + r.comp * a_scale);
   if (!r.active) return;
   dx.set(r.i[0], q.d[0] + (n * -1.0f) * r.w[0] * dlam);
   dx.set(r.i[1], q.d[1] + n * r.w[1] * dlam);
@@ -208,17 +246,17 @@ __host__ __device__ __forceinline__ void apply(const Row<3, 4>& r, const Near<3>
   V3 e1 = (q.p[1] - q.p[0]) + (q.d[1] - q.d[0]), e2 = (q.p[2] - q.p[0]) + (q.d[2] - q.d[0]);
   V3 f1 = e1 * a00 + e2 * a10;
   V3 f2 = e1 * a01 + e2 * a11;
-  float n1 = root(dot(f1, f1)), n2 = root(dot(f2, f2));
-  float inv12 = safe_div(1.0f, n1 * n2);
+  float n1 = quick_root(dot(f1, f1)), n2 = quick_root(dot(f2, f2));
+  float inv12 = quick_div(1.0f, n1 * n2);
   float c = dot(f1, f2) * inv12;
-  float s1 = safe_div(c, n1 * n1), s2 = safe_div(c, n2 * n2);
+  float s1 = quick_div(c, n1 * n1), s2 = quick_div(c, n2 * n2);
   V3 g1 = f2 * inv12 - f1 * s1;
   V3 g2 = f1 * inv12 - f2 * s2;
   V3 ge1 = g1 * a00 + g2 * a01;
   V3 ge2 = g1 * a10 + g2 * a11;
   V3 g0 = (ge1 + ge2) * -1.0f;
   float denom = r.w[0] * dot(g0, g0) + r.w[1] * dot(ge1, ge1) + r.w[2] * dot(ge2, ge2) + r.comp * a_scale;
-  float dlam = safe_div(-(c - r.rest), denom);
+  float dlam = quick_div(-(c - r.rest), denom);
   if (!r.active) return;
   dx.set(r.i[0], q.d[0] + g0 * r.w[0] * dlam);
   dx.set(r.i[1], q.d[1] + ge1 * r.w[1] * dlam);
@@ -232,7 +270,7 @@ __host__ __device__ __forceinline__ void apply(const Row<4, 4>& r, const Near<4>
   c = c + ((q.p[3] - q.p[0]) + (q.d[3] - q.d[0])) * kw[3];
   float denom = r.w[0] * kw[0] * kw[0] + r.w[1] * kw[1] * kw[1] + r.w[2] * kw[2] * kw[2] + r.w[3] * kw[3] * kw[3] +
                 r.comp * a_scale;
-  V3 dlam = {safe_div(-c.x, denom), safe_div(-c.y, denom), safe_div(-c.z, denom)};
+  V3 dlam = {quick_div(-c.x, denom), quick_div(-c.y, denom), quick_div(-c.z, denom)};
   if (!r.active) return;
   for (int a = 0; a < 4; ++a) dx.set(r.i[a], q.d[a] + dlam * (r.w[a] * kw[a]));
 }
@@ -253,14 +291,6 @@ struct KindShape<2> {
   static constexpr int kArity = 4, kAux = 4;
 };
 
-// 1: a thread loads its next row's constraint data (the next of this colour, or its first of the next
-// colour, across the barrier: the data are read-only) before it projects the current one, so the
-// loads' latency overlaps a projection instead of following each barrier. An experiment until a GPU
-// has measured it (VHR_JAX_NVCC_FLAGS=-DVHR_SWEEP_PREFETCH=1).
-#ifndef VHR_SWEEP_PREFETCH
-#define VHR_SWEEP_PREFETCH 0
-#endif
-
 // Every colour of kind T, a barrier after each (this colour's corrections before the next colour's
 // reads); `step` rows apart per thread (the block's threads), from `first`.
 template <int T, class X0, class DX>
@@ -269,32 +299,23 @@ __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene,
   using S = KindShape<T>;
   using R = Row<S::kArity, S::kAux>;
   const int padded = k.rows / k.colors;
-  if (VHR_SWEEP_PREFETCH) {
-    // The same rows in the same order, each loaded one row ahead of its projection.
-    R next;
-    if (first < padded) next = load_row<S::kArity, S::kAux>(k, scene, first);
-    for (int c = 0; c < k.colors; ++c) {
-      for (int r = first; r < padded; r += step) {
-        const R row = next;
-        const bool last_of_colour = r + step >= padded;
-        const int c_next = last_of_colour ? c + 1 : c, r_next = last_of_colour ? first : r + step;
-        if (c_next < k.colors) next = load_row<S::kArity, S::kAux>(k, scene, c_next * padded + r_next);
-        apply(row, gather(row, x0, dx), a_scale, dx);
-      }
-#ifdef __CUDA_ARCH__
-      __syncthreads();
-#endif
-    }
-    return;
-  }
+  const int32_t* extent = k.extent + scene * k.s_extent;
+  // Colour c's rows that may change something: up to its extent (never past its padded rows).
+  auto bound = [&](int c) {
+    const int e = extent[c];
+    return e < padded ? e : padded;
+  };
+  int end = bound(0);
   for (int c = 0; c < k.colors; ++c) {
-    for (int r = first; r < padded; r += step) {
+    const int end_next = c + 1 < k.colors ? bound(c + 1) : 0;  // loaded while this colour projects
+    for (int r = first; r < end; r += step) {
       const R row = load_row<S::kArity, S::kAux>(k, scene, c * padded + r);
       apply(row, gather(row, x0, dx), a_scale, dx);
     }
 #ifdef __CUDA_ARCH__
     __syncthreads();
 #endif
+    end = end_next;
   }
 }
 
@@ -1176,6 +1197,14 @@ __host__ __device__ __forceinline__ void label_scene(const LabelIn& in, int64_t 
   if (tid == 0) unassigned[0] = sum[0];
 }
 
+// 1 (the default): a sweep's blocks ask for only the shared memory of the blocks an SM holds,
+// leaving the rest to L1 (where the rows of a colour serve the SM's other scenes); 0: all of it
+// shared memory. On an H100 with the quick projections, 1,024 scenes: 25 x 25 sheets 128.1 -> 122.7
+// us a substep, 100 x 100 1.74 -> 1.64 ms (VHR_JAX_NVCC_FLAGS=-DVHR_SWEEP_CARVEOUT=0 for the old split).
+#ifndef VHR_SWEEP_CARVEOUT
+#define VHR_SWEEP_CARVEOUT 1
+#endif
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -1183,6 +1212,8 @@ struct Params {
   const float* dx_in;
   float* dx_out;
   int particles;
+  int scenes;  // of the batch
+  int group;   // scenes a block (the block's threads split evenly among them)
   float alpha_scale;
   PairList pairs;  // kPairs only
 };
@@ -1195,13 +1226,22 @@ template <int kLayout, bool kPairs>
 __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
-  const Particles dx{smem};  // y in the positions layout
-  const Particles x0_s{smem + 3 * P};
-  const int64_t scene = blockIdx.x;
+  // A block holds p.group scenes, each with blockDim.x / p.group threads and its own particles; they
+  // step through the colours together (the barriers are the block's), so the rows a colour reads
+  // once from L2 serve the block's other scenes from L1 where the scenes share them. A block's last
+  // scenes may lie past the batch (`live` false): their threads take the barriers and nothing else.
+  const int per_scene = blockDim.x / p.group;
+  const int local = threadIdx.x / per_scene, lane = threadIdx.x % per_scene;
+  const int64_t wanted = static_cast<int64_t>(blockIdx.x) * p.group + local;
+  const bool live = wanted < p.scenes;
+  const int64_t scene = live ? wanted : p.scenes - 1;  // reads in bounds; writes only where live
+  float* held = smem + local * (kLayout == kLayoutShared ? 6 : 3) * P;
+  const Particles dx{held};  // y in the positions layout
+  const Particles x0_s{held + 3 * P};
   const float* x0_g = p.x0 + scene * 3 * P;
   const float* dx_g = p.dx_in + scene * 3 * P;
   const GlobalX0 x0_rows{x0_g};
-  for (int q = threadIdx.x; q < P; q += blockDim.x) {
+  for (int q = lane; live && q < P; q += per_scene) {
     const V3 d = {dx_g[3 * q], dx_g[3 * q + 1], dx_g[3 * q + 2]};
     dx.set(q, kLayout == kLayoutPositions ? x0_rows.get(q) + d : d);
     if (kLayout == kLayoutShared) x0_s.set(q, {x0_g[3 * q], x0_g[3 * q + 1], x0_g[3 * q + 2]});
@@ -1214,7 +1254,7 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
     }
   }
   __syncthreads();
-  const int first = threadIdx.x, step = blockDim.x;
+  const int first = live ? lane : (1 << 30), step = per_scene;  // past every row and pair: no work
   if (kLayout == kLayoutShared) all_kinds(p.kind, scene, first, step, p.alpha_scale, x0_s, dx);
   else if (kLayout == kLayoutPositions) all_kinds(p.kind, scene, first, step, p.alpha_scale, Origin{}, dx);
   else all_kinds(p.kind, scene, first, step, p.alpha_scale, x0_rows, dx);
@@ -1224,7 +1264,7 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
     else pair_passes(p.pairs, scene, first, step, P, x0_rows, dx);
   }
   float* out = p.dx_out + scene * 3 * P;
-  for (int q = threadIdx.x; q < P; q += blockDim.x) {
+  for (int q = lane; live && q < P; q += per_scene) {
     V3 v = kLayout == kLayoutPositions ? moved_by_sweep(dx, x0_rows, dx_g, q) : dx.get(q);
     if (kPairs) {
       const float* vel = p.pairs.vel + (scene * P + q) * 3;
@@ -1254,7 +1294,7 @@ using I32 = ffi::Buffer<ffi::S32>;
 using F32 = ffi::Buffer<ffi::F32>;
 using B8 = ffi::Buffer<ffi::PRED>;  // bool, a byte an element
 
-ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 comp, F32 aux, I32 mask,
+ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 comp, F32 aux, I32 mask, I32 extent,
                      int64_t colors, int64_t scenes) {
   auto d_idx = idx.dimensions(), d_aux = aux.dimensions();
   if (d_idx.size() < 2 || d_aux.size() < 2 || rest.dimensions().size() < 1) {
@@ -1282,22 +1322,35 @@ ffi::Error fill_kind(Kind* k, const char* name, I32 idx, F32 w, F32 rest, F32 co
   if ((e = stride_of(rest.element_count(), R, scenes, "rest", &k->s_rest)).failure()) return e;
   if ((e = stride_of(comp.element_count(), R, scenes, "compliance", &k->s_comp)).failure()) return e;
   if ((e = stride_of(aux.element_count(), n_aux * R, scenes, "aux", &k->s_aux)).failure()) return e;
-  return stride_of(mask.element_count(), R, scenes, "mask", &k->s_mask);
+  if ((e = stride_of(mask.element_count(), R, scenes, "mask", &k->s_mask)).failure()) return e;
+  k->extent = extent.typed_data();
+  return stride_of(extent.element_count(), colors, scenes, "extent", &k->s_extent);
 }
 
-ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t threads, int64_t layout,
+// A block of `group` scenes with `threads` each (p.scenes, p.group filled in here).
+ffi::Error launch(cudaStream_t stream, Params& p, int64_t scenes, int64_t threads, int64_t group, int64_t layout,
                   bool pairs, int limit) {
   const size_t per_particle = 3 * sizeof(float);
   const size_t particles = static_cast<size_t>(p.particles);
   if (layout < kLayoutGlobal || layout > kLayoutPositions) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "layout must be 0, 1 or 2, got " + std::to_string(layout));
   }
-  const size_t bytes = (layout == kLayoutShared ? 2 : 1) * per_particle * particles;
+  if (group < 1 || group * threads > 1024) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "group must be at least 1 with group x threads <= 1024, got " + std::to_string(group) +
+                          " scenes of " + std::to_string(threads) + " threads");
+  }
+  group = group < scenes ? group : scenes;
+  const size_t scene_bytes = (layout == kLayoutShared ? 2 : 1) * per_particle * particles;
+  const size_t bytes = static_cast<size_t>(group) * scene_bytes;
   if (bytes > static_cast<size_t>(limit)) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
-                      "a scene of " + std::to_string(particles) + " particles needs " + std::to_string(bytes) +
-                          " bytes of shared memory, a block may have " + std::to_string(limit));
+                      std::to_string(group) + " scene(s) of " + std::to_string(particles) + " particles need " +
+                          std::to_string(bytes) + " bytes of shared memory, a block may have " + std::to_string(limit));
   }
+  p.scenes = static_cast<int>(scenes);
+  p.group = static_cast<int>(group);
+  const int64_t blocks = (scenes + group - 1) / group;
   using Kernel = void (*)(Params);
   const Kernel kernels[3][2] = {{sweep_kernel<kLayoutGlobal, false>, sweep_kernel<kLayoutGlobal, true>},
                                 {sweep_kernel<kLayoutShared, false>, sweep_kernel<kLayoutShared, true>},
@@ -1306,9 +1359,21 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
   cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   // x0 held (shared, positions): as much of the SM's L1 / shared memory as shared memory; x0 read in
   // the sweep (global): the driver's split, which leaves L1 for the reads of x0.
-  cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
-                       layout == kLayoutGlobal ? cudaSharedmemCarveoutDefault : cudaSharedmemCarveoutMaxShared);
-  kernel<<<static_cast<unsigned>(scenes), static_cast<unsigned>(threads), bytes, stream>>>(p);
+  int carveout = layout == kLayoutGlobal ? cudaSharedmemCarveoutDefault : cudaSharedmemCarveoutMaxShared;
+  cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, carveout);
+  if (VHR_SWEEP_CARVEOUT && layout != kLayoutGlobal) {
+    // The shared memory of the blocks an SM holds anyway (registers and threads permitting), the
+    // rest L1, where the colours' rows stay for the SM's other scenes.
+    int resident = 0, device = 0, sm_bytes = 0;
+    cudaOccupancyMaxActiveBlocksPerMultiprocessor(&resident, kernel, static_cast<int>(threads * group), bytes);
+    cudaGetDevice(&device);
+    cudaDeviceGetAttribute(&sm_bytes, cudaDevAttrMaxSharedMemoryPerMultiprocessor, device);
+    const double need = static_cast<double>(resident) * (bytes + 1024);  // 1 KB a block the system keeps
+    carveout = sm_bytes > 0 ? static_cast<int>(std::ceil(100.0 * need / sm_bytes)) : 100;
+    carveout = carveout < 1 ? 1 : (carveout > 100 ? 100 : carveout);
+    cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, carveout);
+  }
+  kernel<<<static_cast<unsigned>(blocks), static_cast<unsigned>(threads * group), bytes, stream>>>(p);
   cudaError_t err = cudaGetLastError();
   if (err != cudaSuccess) {
     return ffi::Error(ffi::ErrorCode::kInternal, std::string("sweep kernel launch: ") + cudaGetErrorString(err));
@@ -1319,8 +1384,8 @@ ffi::Error launch(cudaStream_t stream, const Params& p, int64_t scenes, int64_t 
 // Params of a sweep from the FFI arguments; `limit` the shared memory a block may opt into.
 ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux,
                       I32 s_mask, I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx,
-                      F32 b_w, F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, float* out,
-                      int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
+                      F32 b_w, F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, I32 s_ext, I32 h_ext,
+                      I32 b_ext, float* out, int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
                       int64_t threads) {
   auto d = dx.dimensions();
   if (d.size() < 2 || d.back() != 3) {
@@ -1336,10 +1401,13 @@ ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w
                       "threads must be a multiple of 32 in [32, 1024], got " + std::to_string(threads));
   }
   if (*scenes == 0) return ffi::Error::Success();
-  ffi::Error e = fill_kind(&p->kind[0], "stretch", s_idx, s_w, s_rest, s_comp, s_aux, s_mask, stretch_colors, *scenes);
+  ffi::Error e = fill_kind(&p->kind[0], "stretch", s_idx, s_w, s_rest, s_comp, s_aux, s_mask, s_ext, stretch_colors,
+                           *scenes);
   if (e.failure()) return e;
-  if ((e = fill_kind(&p->kind[1], "shear", h_idx, h_w, h_rest, h_comp, h_aux, h_mask, shear_colors, *scenes)).failure()) return e;
-  if ((e = fill_kind(&p->kind[2], "bend", b_idx, b_w, b_rest, b_comp, b_aux, b_mask, bend_colors, *scenes)).failure()) return e;
+  e = fill_kind(&p->kind[1], "shear", h_idx, h_w, h_rest, h_comp, h_aux, h_mask, h_ext, shear_colors, *scenes);
+  if (e.failure()) return e;
+  e = fill_kind(&p->kind[2], "bend", b_idx, b_w, b_rest, b_comp, b_aux, b_mask, b_ext, bend_colors, *scenes);
+  if (e.failure()) return e;
   p->x0 = x0.typed_data();
   p->dx_in = dx.typed_data();
   p->dx_out = out;
@@ -1353,17 +1421,17 @@ ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w
 
 ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
-                      F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, ffi::ResultBuffer<ffi::F32> out,
-                      int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t layout) {
+                      F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, I32 s_ext, I32 h_ext, I32 b_ext,
+                      ffi::ResultBuffer<ffi::F32> out, int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
+                      int64_t threads, int64_t layout, int64_t group) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
   ffi::Error e = fill_sweep(&p, &limit, &scenes, s_idx, s_w, s_rest, s_comp, s_aux, s_mask, h_idx, h_w, h_rest, h_comp,
-                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
-                            stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
+                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, s_ext, h_ext, b_ext,
+                            out->typed_data(), stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
   if (e.failure() || scenes == 0) return e;
-  return launch(stream, p, scenes, threads, layout, false, limit);
+  return launch(stream, p, scenes, threads, group, layout, false, limit);
 }
 
 // The sweep, then self-collision over the pair list (pi, pj (M,) int32, count (1,) int32, w (P,)
@@ -1372,16 +1440,16 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
 ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
                             I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                             F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, F32 w, I32 pi, I32 pj,
-                            I32 count, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
+                            I32 count, I32 s_ext, I32 h_ext, I32 b_ext, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
                             ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
                             int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
-                            int64_t layout, float distance, float mu_s, float mu_k) {
+                            int64_t layout, int64_t group, float distance, float mu_s, float mu_k) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
   ffi::Error e = fill_sweep(&p, &limit, &scenes, s_idx, s_w, s_rest, s_comp, s_aux, s_mask, h_idx, h_w, h_rest, h_comp,
-                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, out->typed_data(),
-                            stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
+                            h_aux, h_mask, b_idx, b_w, b_rest, b_comp, b_aux, b_mask, x0, dx, s_ext, h_ext, b_ext,
+                            out->typed_data(), stretch_colors, shear_colors, bend_colors, alpha_scale, threads);
   if (e.failure() || scenes == 0) return e;
   auto d_pi = pi.dimensions();
   if (d_pi.size() < 1 || pj.dimensions().size() < 1 || pj.dimensions().back() != d_pi.back()) {
@@ -1403,7 +1471,7 @@ ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest,
   L.n = n->typed_data();
   L.vel = vel->typed_data();
   L.shift = shift->typed_data();
-  return launch(stream, p, scenes, threads, layout, true, limit);
+  return launch(stream, p, scenes, threads, group, layout, true, limit);
 }
 
 
@@ -1712,7 +1780,8 @@ void host_kinds(const void* const* ptrs, const int* dims, Kind* kinds) {
     kinds[t] = Kind{static_cast<const int32_t*>(a[0]), static_cast<const float*>(a[1]),
                     static_cast<const float*>(a[2]), static_cast<const float*>(a[3]),
                     static_cast<const float*>(a[4]), static_cast<const int32_t*>(a[5]),
-                    0, 0, 0, 0, 0, 0, dims[3 * t], dims[3 * t + 1], dims[3 * t + 2]};
+                    0, 0, 0, 0, 0, 0, dims[3 * t], dims[3 * t + 1], dims[3 * t + 2],
+                    static_cast<const int32_t*>(ptrs[20 + t]), 0};
   }
 }
 
@@ -1823,15 +1892,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweep, sweep_impl,
                                   .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
                                   .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
                                   .Arg<I32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<F32>().Arg<I32>()
-                                  .Arg<F32>()
-                                  .Arg<F32>()
+                                  .Arg<F32>()   // x0
+                                  .Arg<F32>()   // dx
+                                  .Arg<I32>().Arg<I32>().Arg<I32>()   // the colours' extents
                                   .Ret<F32>()
                                   .Attr<int64_t>("stretch_colors")
                                   .Attr<int64_t>("shear_colors")
                                   .Attr<int64_t>("bend_colors")
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
-                                  .Attr<int64_t>("layout"));
+                                  .Attr<int64_t>("layout")
+                                  .Attr<int64_t>("group"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                               ffi::Ffi::Bind()
@@ -1845,6 +1916,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Arg<I32>()   // pi
                                   .Arg<I32>()   // pj
                                   .Arg<I32>()   // count
+                                  .Arg<I32>().Arg<I32>().Arg<I32>()   // the colours' extents
                                   .Ret<F32>()   // dx
                                   .Ret<F32>()   // shift
                                   .Ret<F32>()   // n (scratch)
@@ -1855,6 +1927,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VhrXpbdSweepPairs, sweep_pairs_impl,
                                   .Attr<float>("alpha_scale")
                                   .Attr<int64_t>("threads")
                                   .Attr<int64_t>("layout")
+                                  .Attr<int64_t>("group")
                                   .Attr<float>("distance")
                                   .Attr<float>("mu_s")
                                   .Attr<float>("mu_k"));

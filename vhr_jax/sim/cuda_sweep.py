@@ -116,7 +116,7 @@ def _compile(cmd_head: list[str], name: str, out_dir) -> pathlib.Path:
 
 def build(out_dir=None, arch: str = "sm_90") -> pathlib.Path:
     """The GPU library (nvcc; `arch` the CUDA architecture, sm_90 for H100 / H200). ``$VHR_JAX_NVCC_FLAGS``
-    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``, ``-DVHR_SWEEP_PREFETCH=1``); they are part of
+    adds flags (for experiments: ``-DVHR_CONTACT_MIN_BLOCKS=4``, ``-DVHR_SWEEP_FAST_MATH=0``); they are part of
     the library's name."""
     nvcc = os.environ.get("VHR_JAX_NVCC") or shutil.which("nvcc")
     if nvcc is None:
@@ -178,9 +178,10 @@ def capacity(layout: str = "positions") -> int:
     return SHARED_MEMORY_BYTES // (BYTES_PER_PARTICLE * _arrays_held(layout))
 
 
-def _launch_shape(p: int, threads: int | None, layout: str | None) -> tuple[int, str]:
-    """(threads, layout) of a scene of `p` particles, the defaults filled in; raises where what the
-    layout holds does not fit a block's shared memory."""
+def _launch_shape(p: int, threads: int | None, layout: str | None,
+                  group: int | None = None) -> tuple[int, str, int]:
+    """(threads a scene, layout, scenes a block) of a scene of `p` particles, the defaults filled in;
+    raises where what the layout holds does not fit a block's shared memory, or the group its threads."""
     if layout is None:
         layout = "positions"
     if p > capacity(layout):
@@ -189,9 +190,20 @@ def _launch_shape(p: int, threads: int | None, layout: str | None) -> tuple[int,
         raise ValueError(f"color_update='cuda' holds a scene's {held} in shared memory (layout {layout!r}): "
                          f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
                          f"({capacity(layout)} particles); use color_update='kernel'")
-    if threads is None:
-        threads = default_threads(p, layout)
-    return threads, layout
+    if group is None:
+        group = 1
+    if not isinstance(group, (int, np.integer)) or group < 1:
+        raise ValueError(f"scenes_per_block must be a positive integer, got {group!r}")
+    if threads is None:  # the default, fewer where a block of `group` scenes would pass 1,024 threads
+        threads = max(32, min(default_threads(p, layout), 1024 // group // 32 * 32))
+    if group * threads > 1024:
+        raise ValueError(f"scenes_per_block={group} x {threads} threads a scene = {group * threads} threads, "
+                         "a block has at most 1024")
+    if group * p * BYTES_PER_PARTICLE * _arrays_held(layout) > SHARED_MEMORY_BYTES:
+        raise ValueError(f"scenes_per_block={group} scenes of {p} particles (layout {layout!r}) need "
+                         f"{group * p * BYTES_PER_PARTICLE * _arrays_held(layout)} bytes of shared memory, a block "
+                         f"has at most {SHARED_MEMORY_BYTES}")
+    return threads, layout, int(group)
 
 
 def default_threads(p: int, layout: str = "positions") -> int:
@@ -208,10 +220,10 @@ def default_threads(p: int, layout: str = "positions") -> int:
     return 1024
 
 
-def _attrs(colors: dict, alpha_scale: float, threads: int, layout: str) -> dict:
+def _attrs(colors: dict, alpha_scale: float, threads: int, layout: str, group: int) -> dict:
     return dict(stretch_colors=np.int64(colors["stretch"]), shear_colors=np.int64(colors["shear"]),
                 bend_colors=np.int64(colors["bend"]), alpha_scale=np.float32(alpha_scale), threads=np.int64(threads),
-                layout=np.int64(LAYOUTS[layout]))
+                layout=np.int64(LAYOUTS[layout]), group=np.int64(group))
 
 
 def _sweep_args(packed: dict, x0, dx) -> list:
@@ -220,8 +232,29 @@ def _sweep_args(packed: dict, x0, dx) -> list:
     return constraints + [x0.astype(jnp.float32), dx.astype(jnp.float32)]
 
 
+def colour_extents(packed: dict, colors: dict) -> dict:
+    """kind -> (K,) int32: each colour's rows up to and with its last unmasked one. The rows past it (a
+    colour's padding to the longest colour, masked rows at its end) change nothing, and the kernel
+    does not visit them: on a 25 x 25 sheet 45 % of the packed rows. Computed where the rows are packed
+    (once a frame) and passed to `sweep`, or by `sweep` itself."""
+    out = {}
+    for name, _, _ in gs_kernel.KINDS:
+        mask = jnp.asarray(packed[name].mask)
+        k = colors[name]
+        live = mask.reshape(mask.shape[:-1] + (k, mask.shape[-1] // k)) != 0
+        ends = jnp.arange(1, live.shape[-1] + 1, dtype=jnp.int32)
+        out[name] = jnp.max(jnp.where(live, ends, 0), axis=-1).astype(jnp.int32)
+    return out
+
+
+def _extent_args(packed: dict, colors: dict, extents: dict | None) -> list:
+    extents = colour_extents(packed, colors) if extents is None else extents
+    return [jnp.asarray(extents[name]).astype(jnp.int32) for name, _, _ in gs_kernel.KINDS]
+
+
 def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, *,
-          threads: int | None = None, layout: str | None = None):
+          threads: int | None = None, layout: str | None = None, scenes_per_block: int | None = None,
+          extents: dict | None = None):
     """One sweep over every colour of stretch, shear and bend from zero multipliers.
 
     Args:
@@ -236,21 +269,32 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
         on an H100 (1,024 100 x 100 sheets: 1.97 against 2.25 ms a substep for dx alone, 50 x 50: 499 against
         549 us for x0 beside dx, both at their best threads; dressing generation 12,255 against 11,992
         frames/s). Its results differ from the others' by float32 rounding at the positions' magnitude.
+      scenes_per_block: scenes a block holds side by side (`threads` each, at most 1,024 threads and the
+        shared memory of a block in all), stepping through the colours together so that a colour's rows,
+        read once from L2, serve the block's other scenes from L1; None: 1. Each scene's result does not
+        depend on it. On an H100 it did not pay (1,024 25 x 25 sheets at 128 threads: 150 us a substep
+        alone, 154 / 166 / 178 with 2 / 4 / 8 scenes a block): the sweep waits on each row's chain of
+        dependent instructions, not on the rows' bytes.
+      extents: ``colour_extents(packed, colors)`` if already computed (None: computed here).
+
+    On a GPU the rows divide and take square roots with the quick forms (``VHR_SWEEP_FAST_MATH`` in the
+    source; within two ulps of IEEE, tested against the XLA sweep like the rest): 1.13-1.20x on an H100.
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
-    threads, layout = _launch_shape(x0.shape[0], threads, layout)
-    attrs = _attrs(colors, alpha_scale, threads, layout)
+    threads, layout, group = _launch_shape(x0.shape[0], threads, layout, scenes_per_block)
+    attrs = _attrs(colors, alpha_scale, threads, layout, group)
     ensure_registered()
-    args = _sweep_args(packed, x0, dx)
+    args = _sweep_args(packed, x0, dx) + _extent_args(packed, colors, extents)
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(dx.shape, dx.dtype), vmap_method="expand_dims",
-                            input_output_aliases={len(args) - 1: 0})
+                            input_output_aliases={19: 0})
     return call(*args, **attrs)
 
 
 def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale: float, w: jax.Array,
                 pi: jax.Array, pj: jax.Array, count: jax.Array, distance: float, mu_s: float, mu_k: float, *,
-                threads: int | None = None, layout: str | None = None):
+                threads: int | None = None, layout: str | None = None, scenes_per_block: int | None = None,
+                extents: dict | None = None):
     """`sweep`, then cloth self-collision over the frame's pair list in the same kernel, on the
     displacements the sweep left (``xpbd._solve_self_collision_pairs``, the pass of ``pair_kernel``).
 
@@ -262,13 +306,14 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     Returns (dx (P, 3) after the sweep and the pairs' velocity-changing corrections, the pairs'
     stale-overlap shift (P, 3)).
     """
-    threads, layout = _launch_shape(x0.shape[0], threads, layout)
-    attrs = _attrs(colors, alpha_scale, threads, layout)
+    threads, layout, group = _launch_shape(x0.shape[0], threads, layout, scenes_per_block)
+    attrs = _attrs(colors, alpha_scale, threads, layout, group)
     ensure_registered()
     p = x0.shape[0]
     args = _sweep_args(packed, x0, dx)
     args += [w.astype(jnp.float32), pi.astype(jnp.int32), pj.astype(jnp.int32),
              jnp.reshape(count, (1,)).astype(jnp.int32)]
+    args += _extent_args(packed, colors, extents)
     call = jax.ffi.ffi_call(PAIRS_TARGET, (_f32(p, 3), _f32(p, 3), _f32(p), _f32(p, 3)), vmap_method="expand_dims",
                             input_output_aliases={19: 0})
     out, shift, _, _ = call(*args, **attrs, distance=np.float32(distance),
@@ -276,12 +321,14 @@ def sweep_pairs(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_
     return out, shift
 
 
-def _host_args(packed: dict, colors: dict, x0, dx):
-    """What the host entry points take for one scene: (the arrays, which must outlive the call;
-    their pointers; the rows, colours and aux rows of each kind; P)."""
+def _host_args(packed: dict, colors: dict, x0, dx, extents=None):
+    """What the host entry points take for one scene: (the arrays, which must outlive the call: the
+    18 constraint arrays, x0, dx and the kinds' colour extents; their pointers; the rows, colours
+    and aux rows of each kind; P)."""
     arrays = [np.ascontiguousarray(np.asarray(a), dtype=np.int32 if np.asarray(a).dtype.kind in "iu" else np.float32)
               for name, _, _ in gs_kernel.KINDS for a in packed[name]]
     arrays += [np.ascontiguousarray(np.asarray(a, np.float32)) for a in (x0, dx)]
+    arrays += [np.ascontiguousarray(np.asarray(a), dtype=np.int32) for a in _extent_args(packed, colors, extents)]
     ptrs = (ctypes.c_void_p * len(arrays))(*[a.ctypes.data for a in arrays])
     dims = np.asarray([d for name, _, _ in gs_kernel.KINDS
                        for d in (packed[name].rest.shape[0], colors[name], packed[name].aux.shape[0])], np.int32)
@@ -292,11 +339,13 @@ def _floats(a: np.ndarray):
     return a.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
 
 
-def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, layout: str = "shared") -> np.ndarray:
+def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, layout: str = "shared",
+               extents: dict | None = None) -> np.ndarray:
     """`sweep` of one scene by the host library (`build_host`): dx (P, 3) after the sweep, the scene
-    held as the kernel's `layout` (``LAYOUTS``) holds it."""
+    held as the kernel's `layout` (``LAYOUTS``) holds it, each colour's rows visited up to its extent
+    (`extents`, ``colour_extents``; None: computed here)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
+    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx, extents)
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
                             ctypes.c_float(alpha_scale), ctypes.c_int(LAYOUTS[layout]), _floats(out))
@@ -304,10 +353,11 @@ def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, layo
 
 
 def host_sweep_pairs(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, w, pi, pj, count, distance: float,
-                     mu_s: float, mu_k: float, layout: str = "shared") -> tuple[np.ndarray, np.ndarray]:
+                     mu_s: float, mu_k: float, layout: str = "shared",
+                     extents: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`sweep_pairs` of one scene by the host library (`build_host`): (dx, shift), each (P, 3)."""
     handle = ctypes.cdll.LoadLibrary(str(lib))
-    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx)
+    arrays, ptrs, dims, p = _host_args(packed, colors, x0, dx, extents)
     pairs = [np.ascontiguousarray(np.asarray(w, np.float32))]
     pairs += [np.ascontiguousarray(np.asarray(a).reshape(-1), dtype=np.int32) for a in (pi, pj, count)]
     pair_ptrs = (ctypes.c_void_p * len(pairs))(*[a.ctypes.data for a in pairs])

@@ -167,6 +167,9 @@ class SolverConfig:
         shared memory a scene, so more scenes to an SM), ``"positions"`` (the positions x0 + dx held
         instead of dx: half the shared memory and no reads of x0 in the rows), ``"auto"`` (positions,
         the fastest on an H100: ``cuda_sweep.sweep``).
+      cuda_scenes_per_block: scenes a block of the ``"cuda"`` sweep holds side by side, `cuda_threads`
+        each (``cuda_sweep.sweep``'s `scenes_per_block`; None: the kernel's default). The results do not
+        depend on it.
       cuda_contacts: the ``"cuda"`` path also runs each substep's tethers, contacts with the rigid
         geoms and end in one CUDA kernel (``cuda_sweep.contacts_end``; every primitive type, not
         meshes: a world with a mesh keeps the XLA forms); on an H100 it took dressing generation
@@ -204,6 +207,7 @@ class SolverConfig:
     kernel_layout: Literal["components", "vec4"] = "vec4"
     cuda_threads: int | None = None
     cuda_x0: Literal["auto", "shared", "global", "positions"] = "auto"
+    cuda_scenes_per_block: int | None = None
     cuda_contacts: bool = True
 
     def __post_init__(self):
@@ -240,6 +244,8 @@ class SolverConfig:
             errors.append(f"cuda_threads must be a multiple of 32 in [32, 1024], got {self.cuda_threads}")
         if self.cuda_x0 not in ("auto", "shared", "global", "positions"):
             errors.append(f"cuda_x0 must be 'auto', 'shared', 'global' or 'positions', got {self.cuda_x0!r}")
+        if self.cuda_scenes_per_block is not None and not 1 <= self.cuda_scenes_per_block <= 32:
+            errors.append(f"cuda_scenes_per_block must be in [1, 32] or None, got {self.cuda_scenes_per_block}")
         if not (isinstance(self.color_unroll, bool) or self.color_unroll >= 1):
             errors.append(f"color_unroll must be >= 1 or a bool, got {self.color_unroll}")
         if self.ellipsoid_capacity is not None and self.ellipsoid_capacity < 1:
@@ -577,21 +583,23 @@ def _cuda_layout(config):
     return None if config.cuda_x0 == "auto" else config.cuda_x0
 
 
-def _solve_cuda(model, config, colors, alpha_scale, packed, x0, dx, lams):
+def _solve_cuda(model, config, colors, alpha_scale, packed, extents, x0, dx, lams):
     """The CUDA sweep (``cuda_sweep``) of a substep's only iteration, differentiable like
-    `_solve_kernel`'s: its backward pass is the XLA scatter sweep's. Returns (dx, None)."""
+    `_solve_kernel`'s: its backward pass is the XLA scatter sweep's. `extents`: the frame's
+    ``cuda_sweep.colour_extents``. Returns (dx, None)."""
 
-    def reference(packed, x0, dx, lams):
+    def reference(packed, extents, x0, dx, lams):
         return _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, lams)[0]
 
-    def kernel(packed, x0, dx, lams):
+    def kernel(packed, extents, x0, dx, lams):
         return cuda_sweep.sweep(packed, colors, x0, dx, alpha_scale, threads=config.cuda_threads,
-                                layout=_cuda_layout(config))
+                                layout=_cuda_layout(config), scenes_per_block=config.cuda_scenes_per_block,
+                                extents=extents)
 
-    return _with_backward_of(reference, kernel)(packed, x0, dx, lams), None
+    return _with_backward_of(reference, kernel)(packed, extents, x0, dx, lams), None
 
 
-def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi, pj, count):
+def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, extents, x0, dx, w, pi, pj, count):
     """The CUDA sweep and self-collision over the frame's pair list in one kernel
     (``cuda_sweep.sweep_pairs``): `_solve_cuda` then `_solve_self_collision_kernel`, in one launch
     that keeps the scene's particles in shared memory between them. Its backward pass is the XLA
@@ -600,16 +608,17 @@ def _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x0, dx, w, pi,
     zero = {name: np.zeros((n_lam, packed[name].rest.shape[0]), dx.dtype) for name, _, n_lam in gs_kernel.KINDS}
     friction = (config.self_collision_friction, config.self_collision_friction * config.kinetic_friction_ratio)
 
-    def reference(packed, x0, dx, w, pi, pj, count):
+    def reference(packed, extents, x0, dx, w, pi, pj, count):
         swept = _kernel_sweep_reference(model, colors, alpha_scale, packed, x0, dx, zero)[0]
         return _solve_self_collision_pairs(x0, swept, w, pi, pj, config.self_collision_distance, *friction)
 
-    def kernel(packed, x0, dx, w, pi, pj, count):
+    def kernel(packed, extents, x0, dx, w, pi, pj, count):
         return cuda_sweep.sweep_pairs(packed, colors, x0, dx, alpha_scale, w, pi, pj, count,
                                       config.self_collision_distance, *friction, threads=config.cuda_threads,
-                                      layout=_cuda_layout(config))
+                                      layout=_cuda_layout(config), scenes_per_block=config.cuda_scenes_per_block,
+                                      extents=extents)
 
-    return _with_backward_of(reference, kernel)(packed, x0, dx, w, pi, pj, count)
+    return _with_backward_of(reference, kernel)(packed, extents, x0, dx, w, pi, pj, count)
 
 
 def _with_backward_of(reference, fast):
@@ -1026,7 +1035,7 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
     # the contacts and the substep's end in one kernel where it knows every geom.
     fused_end = (has_geoms and config.color_update == "cuda" and config.cuda_contacts
                  and _cuda_contacts_apply(colliders))
-    counts = blocks = slots = None
+    counts = blocks = slots = extents = None
     if config.method == "jacobi":
         counts = _constraint_counts(model)
         lam_shapes = {name: (cs.count,) + shape for name, cs, _, shape in _sets(model)}
@@ -1040,6 +1049,8 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                 raise ValueError(f"color_update={config.color_update!r} needs isometric bending, the cloth has "
                                  f"{model.bending!r}")
             packed, colors = _kernel_blocks(blocks, config.kernel_rows, config.kernel_warps)
+            if config.color_update == "cuda":  # once a frame, not in every substep's sweep
+                extents = cuda_sweep.colour_extents(packed, colors)
             lam_shapes = {name: (n_lam, packed[name].rest.shape[0])
                           for name, _, n_lam in gs_kernel.KINDS}
     with jax.named_scope("neighbor_list"):
@@ -1085,10 +1096,10 @@ def _frame(model: ClothModel, colliders, config: SolverConfig, state: ClothState
                     dx, lams = _solve_kernel(model, config, colors, alpha_scale, packed, x, dx, lams,
                                              fresh=config.iterations == 1)
                 elif fused_pairs:
-                    dx, shift = _solve_cuda_pairs(model, config, colors, alpha_scale, packed, x, dx, w, *pairs,
-                                                  pair_count)
+                    dx, shift = _solve_cuda_pairs(model, config, colors, alpha_scale, packed, extents, x, dx, w,
+                                                  *pairs, pair_count)
                 elif config.color_update == "cuda":
-                    dx, lams = _solve_cuda(model, config, colors, alpha_scale, packed, x, dx, lams)
+                    dx, lams = _solve_cuda(model, config, colors, alpha_scale, packed, extents, x, dx, lams)
                 elif config.color_update == "coalesced" and config.method == "gauss_seidel":
                     dx, lams = _solve_coalesced(model, x, dx, lams, alpha_scale, blocks, config.color_unroll)
                 elif config.method == "gauss_seidel":
