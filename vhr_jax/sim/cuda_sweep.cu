@@ -23,20 +23,20 @@
 //
 // Inputs, in order (the layout of gs_kernel.Packed, per kind stretch, shear, bend): idx (arity, R)
 // int32, w (arity, R), rest (R,), compliance (R,), aux (n_aux, R), mask (R,) int32; then x0 and dx
-// (P, 3) float32. Each input may carry leading batch dimensions (jax.ffi's
+// (P, 3) float32; then each kind's extents (K,) int32 (a colour's rows up to its last unmasked one:
+// the rows past it are not visited). Each input may carry leading batch dimensions (jax.ffi's
 // vmap_method="expand_dims"): size-1 ones (shared by every scene, as a cloth's constraints are) or
-// the scenes' (read per scene); then each kind's extents (K,) int32 (a colour's rows up to its last
-// unmasked one: the rows past it are not visited). Output: dx (P, 3) per scene. Attributes: the colour count of each
+// the scenes' (read per scene). Output: dx (P, 3) per scene. Attributes: the colour count of each
 // kind, alpha_scale = 1 / h^2, threads a scene, layout, group (scenes a block: a block of group x
-// threads holds `group` scenes side by side, stepping through the colours together). (A thread taking two of its rows of a
-// colour at once, their loads in flight together, was tried on an H100: 1.27-1.35x slower, its
-// registers spilling under the 1,024-thread launch bounds; a thread loading its next row's data one
-// row ahead, across the colours' barriers, 1.10-1.13x slower.)
+// threads holds `group` scenes side by side, stepping through the colours together). (A thread
+// taking two of its rows of a colour at once, their loads in flight together, was tried on an H100:
+// 1.27-1.35x slower, its registers spilling under the 1,024-thread launch bounds; a thread loading
+// its next row's data one row ahead, across the colours' barriers, 1.10-1.16x slower.)
 //
 // A second handler (VhrXpbdSweepPairs, cuda_sweep.sweep_pairs) runs cloth self-collision over the
 // frame's pair list after the sweep in the same kernel (PairList below): extra inputs w (P,), pi,
-// pj (M,) int32 and count (1,) int32 between dx and the extents, extra attributes distance, mu_s and mu_k; results dx, the
-// stale-overlap shift (P, 3) and two scratch buffers.
+// pj (M,) int32 and count (1,) int32 between dx and the extents, extra attributes distance, mu_s
+// and mu_k; results dx, the stale-overlap shift (P, 3) and two scratch buffers.
 //
 // More kernels of the CUDA path live here: the frame's self-collision pair search (VhrPairSearch, a
 // block a scene), a substep's contacts with the rigid geoms followed by the substep's end
@@ -1385,8 +1385,8 @@ ffi::Error launch(cudaStream_t stream, Params& p, int64_t scenes, int64_t thread
 ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux,
                       I32 s_mask, I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx,
                       F32 b_w, F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, I32 s_ext, I32 h_ext,
-                      I32 b_ext, float* out, int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads) {
+                      I32 b_ext, float* out, int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors,
+                      float alpha_scale, int64_t threads) {
   auto d = dx.dimensions();
   if (d.size() < 2 || d.back() != 3) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dx must be (..., P, 3)");
@@ -1422,8 +1422,8 @@ ffi::Error fill_sweep(Params* p, int* limit, int64_t* scenes, I32 s_idx, F32 s_w
 ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
                       I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                       F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, I32 s_ext, I32 h_ext, I32 b_ext,
-                      ffi::ResultBuffer<ffi::F32> out, int64_t stretch_colors, int64_t shear_colors, int64_t bend_colors, float alpha_scale,
-                      int64_t threads, int64_t layout, int64_t group) {
+                      ffi::ResultBuffer<ffi::F32> out, int64_t stretch_colors, int64_t shear_colors,
+                      int64_t bend_colors, float alpha_scale, int64_t threads, int64_t layout, int64_t group) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
@@ -1440,10 +1440,11 @@ ffi::Error sweep_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s
 ffi::Error sweep_pairs_impl(cudaStream_t stream, I32 s_idx, F32 s_w, F32 s_rest, F32 s_comp, F32 s_aux, I32 s_mask,
                             I32 h_idx, F32 h_w, F32 h_rest, F32 h_comp, F32 h_aux, I32 h_mask, I32 b_idx, F32 b_w,
                             F32 b_rest, F32 b_comp, F32 b_aux, I32 b_mask, F32 x0, F32 dx, F32 w, I32 pi, I32 pj,
-                            I32 count, I32 s_ext, I32 h_ext, I32 b_ext, ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> shift,
-                            ffi::ResultBuffer<ffi::F32> n, ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors,
-                            int64_t shear_colors, int64_t bend_colors, float alpha_scale, int64_t threads,
-                            int64_t layout, int64_t group, float distance, float mu_s, float mu_k) {
+                            I32 count, I32 s_ext, I32 h_ext, I32 b_ext, ffi::ResultBuffer<ffi::F32> out,
+                            ffi::ResultBuffer<ffi::F32> shift, ffi::ResultBuffer<ffi::F32> n,
+                            ffi::ResultBuffer<ffi::F32> vel, int64_t stretch_colors, int64_t shear_colors,
+                            int64_t bend_colors, float alpha_scale, int64_t threads, int64_t layout, int64_t group,
+                            float distance, float mu_s, float mu_k) {
   Params p;
   int limit = 0;
   int64_t scenes = 0;
