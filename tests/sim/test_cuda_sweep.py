@@ -57,7 +57,7 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
             got = np.asarray(jax.jit(jax.vmap(one))(x0, dx))
             # Scenes side by side in a block (two: the second block half empty; four: more than the
             # batch) project the same rows in the same colours: the same bits.
-            held = model.particle_count * cuda_sweep.BYTES_PER_PARTICLE * cuda_sweep._arrays_held(layout)
+            held = cuda_sweep.scene_bytes(model.particle_count, layout)
             for group in (g for g in (2, 4) if g * held <= cuda_sweep.SHARED_MEMORY_BYTES):
                 grouped = lambda x, d, layout=layout, g=group: cuda_sweep.sweep(  # noqa: E731
                     packed, colors, x, d, alpha, layout=layout, scenes_per_block=g)

@@ -171,6 +171,11 @@ def _arrays_held(layout: str) -> int:
     return 2 if layout == "shared" else 1
 
 
+def scene_bytes(p: int, layout: str = "positions") -> int:
+    """Shared memory a scene of `p` particles takes in a sweep's block in `layout` (``LAYOUTS``)."""
+    return p * BYTES_PER_PARTICLE * _arrays_held(layout)
+
+
 def capacity(layout: str = "positions") -> int:
     """The most particles a scene may have in `layout` (``LAYOUTS``): what it holds in a block's shared memory."""
     if layout not in LAYOUTS:
@@ -185,7 +190,7 @@ def _launch_shape(p: int, threads: int | None, layout: str | None,
     if layout is None:
         layout = "positions"
     if p > capacity(layout):
-        need = p * BYTES_PER_PARTICLE * _arrays_held(layout)
+        need = scene_bytes(p, layout)
         held = {"shared": "x0 and dx", "global": "dx", "positions": "positions"}[layout]
         raise ValueError(f"color_update='cuda' holds a scene's {held} in shared memory (layout {layout!r}): "
                          f"{p} particles need {need} bytes, a block has at most {SHARED_MEMORY_BYTES} "
@@ -199,9 +204,9 @@ def _launch_shape(p: int, threads: int | None, layout: str | None,
     if group * threads > 1024:
         raise ValueError(f"scenes_per_block={group} x {threads} threads a scene = {group * threads} threads, "
                          "a block has at most 1024")
-    if group * p * BYTES_PER_PARTICLE * _arrays_held(layout) > SHARED_MEMORY_BYTES:
+    if group * scene_bytes(p, layout) > SHARED_MEMORY_BYTES:
         raise ValueError(f"scenes_per_block={group} scenes of {p} particles (layout {layout!r}) need "
-                         f"{group * p * BYTES_PER_PARTICLE * _arrays_held(layout)} bytes of shared memory, a block "
+                         f"{group * scene_bytes(p, layout)} bytes of shared memory, a block "
                          f"has at most {SHARED_MEMORY_BYTES}")
     return threads, layout, int(group)
 
@@ -212,7 +217,7 @@ def default_threads(p: int, layout: str = "positions") -> int:
     colours' barriers, more of them keep the SM busy. On an H100 (2026-12-25, the positions layout, 1,024
     scenes a substep): 25 x 25 sheets 158 us at 128 threads against 178 at 256 and 230 at 512; 50 x 50
     499 at 256 against 539 at 512 and 651 at 128; 100 x 100 1.97 ms at 1,024 (one block an SM)."""
-    held = max(1, p * BYTES_PER_PARTICLE * _arrays_held(layout))
+    held = max(1, scene_bytes(p, layout))
     for threads in (128, 256, 512):
         resident = min(SHARED_MEMORY_BYTES // held, SM_THREADS // threads, SM_BLOCKS)
         if resident * threads >= 3 * SM_THREADS // 4:
