@@ -19,6 +19,14 @@ byte count over ``--bandwidth-gbs`` (default on a GPU: the card's, 3350 GB/s for
 colour updates) reads of the cloth's arrays: all of them for every scene, from L2 where the scenes
 share them (the floor counts them once).
 
+The SM-side floor (GPU): a sweep moves each active row's constraint data and, through shared memory,
+each of its particles' three floats read and written (``sweep_sm_bytes``, per scene, not shared by
+the batch) through the SMs' L1 / shared-memory data path, 128 bytes a clock an SM on Hopper.
+``sm_floor_us_per_substep`` is that byte count over the SMs' peak rate (``core_count`` SMs at the
+boost clock of ``DEVICE_BOOST_GHZ``), and ``floor_fraction_ceiling`` is the memory-bandwidth floor
+over it: the highest ``floor_fraction`` a substep of this sweep can reach, were everything else in
+it free and the data path busy every clock.
+
 Accuracy mode (``--accuracy``): the peers' scenarios (the CPU peer harnesses' MuJoCo and Newton scripts: 0.5 m cloth,
 0.1 kg, N x N; table = box top at z = 0.30, cloth 2 cm above; sphere r = 0.15 m, top at 0.45, cloth
 2 cm above; hang = vertical sheet held along its top row), one scene each, with force / weight
@@ -64,6 +72,12 @@ DEVICE_GBS = {"H200": 4800.0, "H100": H100_SXM_GBS}
 def device_bandwidth_gbs(device_kind: str) -> float:
     """The card's peak memory bandwidth [GB/s]: ``DEVICE_GBS``'s entry, else the H100 SXM's."""
     return next((gbs for name, gbs in DEVICE_GBS.items() if name in device_kind), H100_SXM_GBS)
+
+
+#: Bytes an SM's L1 / shared-memory data path moves a clock (Hopper: 128, so 33.5 TB/s over an H100 SXM's
+#: 132 SMs at 1.98 GHz), and the boost clock [GHz] by device kind: the SM-side floor of a sweep.
+SM_BYTES_PER_CLOCK = 128
+DEVICE_BOOST_GHZ = {"H200": 1.98, "H100": 1.98}
 #: Default particle x batch budget per combination on CPU (0 = no limit, the GPU default).
 CPU_MAX_PARTICLES = 50_000
 
@@ -109,6 +123,21 @@ def substep_bytes(model, colliders_one, config: xpbd.SolverConfig, batch: int, m
     return {"bytes_per_substep": int(total), "bytes_state_per_scene": int(state),
             "bytes_cloth_arrays": int(cloth), "bytes_colliders_per_scene": int(world),
             "bytes_rows_every_scene": int(batch * cloth)}
+
+
+def sweep_sm_bytes(model, config: xpbd.SolverConfig) -> int:
+    """Bytes one scene's sweep moves through an SM's L1 / shared-memory data path a substep, at the least:
+    each active row's constraint data (idx and w of each particle, rest, compliance, the aux entries, mask:
+    4 bytes each) loaded once, and each of its particles' three floats read from and written to shared
+    memory once (24 bytes a particle of a row). Rows of a colour share no particle, so no row reuses
+    another's loads; the bytes do not shrink with the batch."""
+    shapes = {"stretch": (2, 0), "shear": (3, 4), "bend": (4, 4)}  # arity, aux entries (cuda_sweep.cu's KindShape)
+    total = 0
+    for name in shapes:
+        arity, n_aux = shapes[name]
+        rows = int(np.asarray(getattr(model, name).mask).sum())
+        total += rows * (4 * (2 * arity + 3 + n_aux) + 24 * arity)
+    return total * config.iterations
 
 
 # --- throughput scenes ------------------------------------------------------------------------
@@ -215,6 +244,16 @@ def throughput_row(n, batch, method, args, info, update="scatter", layout="compo
         row.update(bandwidth_gbs=bw, floor_us_per_substep=round(1e6 * floor, 4),
                    floor_fraction=round(floor / per_substep, 6),
                    achieved_gbs=round(row["bytes_per_substep"] / per_substep / 1e9, 3))
+    sms = getattr(jax.devices()[0], "core_count", None)
+    ghz = next((g for name, g in DEVICE_BOOST_GHZ.items() if name in info["device_kind"]), None)
+    if bw and sms and ghz:
+        # The sweep alone at the SMs' peak L1 / shared-memory rate: no substep is faster, so floor time over it
+        # bounds the floor fraction a substep can reach (were the rest of the substep free).
+        sm_bytes = batch * sweep_sm_bytes(model, config)
+        sm_floor = sm_bytes / (sms * SM_BYTES_PER_CLOCK * ghz * 1e9)
+        row.update(sm_count=int(sms), sm_bytes_per_substep=int(sm_bytes),
+                   sm_floor_us_per_substep=round(1e6 * sm_floor, 4),
+                   floor_fraction_ceiling=round(floor / sm_floor, 4))
     row.update(info)
     if profile:
         row["top_ops"] = profile

@@ -102,19 +102,39 @@ __host__ __device__ __forceinline__ V3 operator*(V3 a, float s) { return {a.x * 
 __host__ __device__ __forceinline__ float dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 __host__ __device__ __forceinline__ V3 vdiv(V3 a, float s) { return {safe_div(a.x, s), safe_div(a.y, s), safe_div(a.z, s)}; }
 
-// 1 (the default): the constraint projections divide and take roots with the GPU's quick forms
-// (__fdividef, x * rsqrt(x): within two ulps, where IEEE division and sqrt are a dozen dependent
-// instructions each), which shortens every row's dependent chain; 0: IEEE, as XLA. On the host
-// both are IEEE. Only the sweep's rows use them (not the pair pass, the contacts or the labels).
-// On an H100, 1,024 scenes a substep: 25 x 25 sheets 154.2 -> 128.1 us, 50 x 50 496.4 -> 418.9,
-// 100 x 100 1.97 -> 1.74 ms (the sweep is bound by each row's chain of dependent latencies, not by
-// its bytes: skipping 45 % of a 25 x 25 sheet's rows gained 4 %, sharing rows between scenes none).
+// 2 (the default): the constraint projections divide and take roots with the GPU's quick forms,
+// subnormals flushed (div.approx.ftz, x * rsqrt.approx.ftz(x): within two ulps, where IEEE division
+// and sqrt are a dozen dependent instructions each), which shortens every row's dependent chain;
+// 1: the same without the flush (__fdividef, rsqrtf: a few fix-up instructions more); 0: IEEE, as
+// XLA. On the host all are IEEE. The rows use them, and the contacts with VHR_CONTACT_FAST_MATH
+// (not the pair pass or the labels). On an H100, 1,024 scenes a substep, 0 -> 1: 25 x 25 sheets
+// 154.2 -> 128.1 us, 50 x 50 496.4 -> 418.9, 100 x 100 1.97 -> 1.74 ms; on an H200, 1 -> 2:
+// 120.9 -> 117.1 us, 385.0 -> 371.2, 1.55 -> 1.50 ms (the sweep is bound by each row's chain of
+// dependent latencies, not by its bytes: skipping 45 % of a 25 x 25 sheet's rows gained 4 %,
+// sharing rows between scenes none).
 #ifndef VHR_SWEEP_FAST_MATH
-#define VHR_SWEEP_FAST_MATH 1
+#define VHR_SWEEP_FAST_MATH 2
+#endif
+
+#ifdef __CUDA_ARCH__
+// The quick forms with subnormals flushed (2: no fix-up instructions around the approximations; a
+// row's operands are far from subnormal).
+__device__ __forceinline__ float div_ftz(float num, float den) {
+  float q;
+  asm("div.approx.ftz.f32 %0, %1, %2;" : "=f"(q) : "f"(num), "f"(den));
+  return q;
+}
+__device__ __forceinline__ float rsqrt_ftz(float x) {
+  float r;
+  asm("rsqrt.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
+  return r;
+}
 #endif
 
 __host__ __device__ __forceinline__ float quick_div(float num, float den) {
-#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH == 2
+  return den != 0.0f ? div_ftz(num, den) : 0.0f;
+#elif defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
   return den != 0.0f ? __fdividef(num, den) : 0.0f;
 #else
   return safe_div(num, den);
@@ -122,7 +142,9 @@ __host__ __device__ __forceinline__ float quick_div(float num, float den) {
 }
 
 __host__ __device__ __forceinline__ float quick_root(float sq) {
-#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH == 2
+  return sq > kTinySq ? sq * rsqrt_ftz(sq) : 0.0f;
+#elif defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
   return sq > kTinySq ? sq * rsqrtf(sq) : 0.0f;
 #else
   return root(sq);
@@ -803,13 +825,42 @@ struct Sdf {
   V3 n;
 };
 
-__host__ __device__ __forceinline__ float safe_norm3(V3 v) { return root(dot(v, v)); }
+// 1 (the default): the contacts (the geoms' distances and normals, the contact and friction
+// projections, the tethers, the substep's end) divide and take roots with the rows' quick forms
+// (VHR_SWEEP_FAST_MATH's; a normal is v * rsqrt(|v|^2), a velocity dx * (damp / h)); 0: IEEE, as
+// XLA. The ellipsoid's Newton steps stay IEEE. On an H200, 1,024 scenes a substep, with the rows at
+// VHR_SWEEP_FAST_MATH=2: 25 x 25 sheets 117.1 -> 112.9 us, 50 x 50 371.2 -> 341.0, 100 x 100 1.50 ->
+// 1.38 ms.
+#ifndef VHR_CONTACT_FAST_MATH
+#define VHR_CONTACT_FAST_MATH 1
+#endif
+
+__host__ __device__ __forceinline__ float contact_div(float num, float den) {
+#if VHR_CONTACT_FAST_MATH
+  return quick_div(num, den);
+#else
+  return safe_div(num, den);
+#endif
+}
+
+__host__ __device__ __forceinline__ float safe_norm3(V3 v) {
+#if VHR_CONTACT_FAST_MATH
+  return quick_root(dot(v, v));
+#else
+  return root(dot(v, v));
+#endif
+}
 
 __host__ __device__ __forceinline__ V3 safe_normalize3(V3 v, V3 fallback) {
   const float sq = dot(v, v);
   if (!(sq > kTinySq)) return fallback;
+#if VHR_CONTACT_FAST_MATH && defined(__CUDA_ARCH__)
+  const float inv = VHR_SWEEP_FAST_MATH == 2 ? rsqrt_ftz(sq) : rsqrtf(sq);
+  return {v.x * inv, v.y * inv, v.z * inv};
+#else
   const float len = std::sqrt(sq);
   return {v.x / len, v.y / len, v.z / len};
+#endif
 }
 
 __host__ __device__ __forceinline__ float sign_of(float v) { return v >= 0.0f ? 1.0f : -1.0f; }
@@ -1009,15 +1060,15 @@ __host__ __device__ __forceinline__ Contact contact_of(const ContactIn& in, int6
   const float wq = in.w[scene * in.s_w + q];
   const bool can = in.mask[scene * in.s_mask + q] && wq > 0.0f;
   const float lam0 = in.lam_n[scene * in.s_lam_n + q];
-  const float lam = can ? max_of(lam0 + safe_div(-(phi - in.distance), wq), 0.0f) : 0.0f;
+  const float lam = can ? max_of(lam0 + contact_div(-(phi - in.distance), wq), 0.0f) : 0.0f;
   V3 moved = dx + best_n * (wq * (lam - lam0));
   const V3 slip = moved - best_n * dot(moved, best_n);
   const V3 lt0 = load3(in.lam_t + scene * in.s_lam_t + 3 * q);
-  const V3 cand = lt0 - V3{safe_div(slip.x, wq), safe_div(slip.y, wq), safe_div(slip.z, wq)};
+  const V3 cand = lt0 - V3{contact_div(slip.x, wq), contact_div(slip.y, wq), contact_div(slip.z, wq)};
   const float cand_norm = safe_norm3(cand);
   const float* G = geoms + kGeomFloats * best_g;
   const bool stick = cand_norm < G[15] * lam;
-  const V3 lt = lam > 0.0f ? (stick ? cand : cand * safe_div(G[16] * lam, cand_norm)) : V3{0.0f, 0.0f, 0.0f};
+  const V3 lt = lam > 0.0f ? (stick ? cand : cand * contact_div(G[16] * lam, cand_norm)) : V3{0.0f, 0.0f, 0.0f};
   moved = moved + (lt - lt0) * wq;
   return {moved, lt, surface, best_n, lam, best_g,
           in.cull && !in.near[scene * in.s_near + q] && min_bound < in.distance + in.slack};
@@ -1063,7 +1114,7 @@ __host__ __device__ __forceinline__ V3 tether_step(const TetherIn& t, float wq, 
   const int a = raw < 0 ? 0 : (raw < t.anchors ? raw : t.anchors - 1);
   const V3 d = (x0 - load3(t.points + scene * t.s_points + 3 * a)) + *dx;
   const float c = safe_norm3(d) - t.length[scene * t.s_length + q];
-  const V3 step = safe_normalize3(d, {0.0f, 0.0f, 0.0f}) * min_of(safe_div(-c, wq), 0.0f);
+  const V3 step = safe_normalize3(d, {0.0f, 0.0f, 0.0f}) * min_of(contact_div(-c, wq), 0.0f);
   *dx = *dx + step * wq;
   return step;
 }
@@ -1080,7 +1131,12 @@ __host__ __device__ __forceinline__ V3 contact_end(const ContactIn& in, const Fr
   const Contact c = contact_of(in, scene, q, x0, dx);
   const bool touching = c.lam_n > 0.0f;
   store3(out.x + 3 * at, x0 + c.dx);
+#if VHR_CONTACT_FAST_MATH && defined(__CUDA_ARCH__)
+  const float to_v = sums.damp / sums.h;
+  store3(out.v + 3 * at, c.dx * to_v);
+#else
   store3(out.v + 3 * at, V3{c.dx.x / sums.h * sums.damp, c.dx.y / sums.h * sums.damp, c.dx.z / sums.h * sums.damp});
+#endif
   out.miss[at] = c.miss;
   // A particle that touches nothing adds zero multipliers (lam_n = 0, so lam_t = 0) and keeps its point,
   // normal, geom and flag: where the sums are updated in place, it neither reads nor writes them (90 of its

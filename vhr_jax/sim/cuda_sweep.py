@@ -282,8 +282,9 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
         dependent instructions, not on the rows' bytes.
       extents: ``colour_extents(packed, colors)`` if already computed (None: computed here).
 
-    On a GPU the rows divide and take square roots with the quick forms (``VHR_SWEEP_FAST_MATH`` in the
-    source; within two ulps of IEEE, tested against the XLA sweep like the rest): 1.13-1.20x on an H100.
+    On a GPU the rows divide and take square roots with the quick forms, subnormals flushed
+    (``VHR_SWEEP_FAST_MATH`` in the source; within two ulps of IEEE, tested against the XLA sweep like
+    the rest): 1.13-1.20x on an H100 without the flush, 1.03-1.04x more with it on an H200.
 
     Returns dx (P, 3) after the sweep; under ``jax.vmap`` the scenes are the kernel's blocks.
     """
@@ -506,6 +507,9 @@ def contacts(x, dx, lam_n, lam_t, w, mask, solved, near, geoms, types, *, distan
     Returns:
       (dx, lam_n, lam_t, surface (P, 3), normal (P, 3), geom (P,) int32, miss (P,) bool); under
       ``jax.vmap`` the scenes are the kernel's grid rows.
+
+    On a GPU the divisions and roots take the quick forms (``VHR_CONTACT_FAST_MATH`` in the source;
+    the ellipsoid's Newton steps excepted), tested against the XLA forms like the rest.
     """
     types = _contact_types(types)
     ensure_registered()
