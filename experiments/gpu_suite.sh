@@ -52,6 +52,14 @@ if has sim_base; then
     echo "== sim_base skipped: BASE=${BASE:-} holds no vhr_jax/" | tee -a "$OUT/suite.txt"
   fi
 fi
+# The folded sweep (cuda_sweep.cu's VHR_SWEEP_FOLD: each row a thread loads projected for every scene of its block)
+# beside the default build, then its GPU tests (the bits of one scene a block), each build its own library.
+if has sim_fold; then
+  FOLD_ARGS=(--sizes ${FOLD_SIZES:-25,50} --batches 1024 --methods gauss_seidel --color-update cuda --frames 2 --max-particles 0 --cuda-threads ${FOLD_THREADS:-32,64,128} --cuda-group ${FOLD_GROUPS:-1,2,4})
+  step sim_fold_off ${FOLD_LIMIT:-120} $PY experiments/bench_sim.py "${FOLD_ARGS[@]}" --device-label fold_off
+  VHR_JAX_NVCC_FLAGS=-DVHR_SWEEP_FOLD=1 step sim_fold_on ${FOLD_LIMIT:-120} $PY experiments/bench_sim.py "${FOLD_ARGS[@]}" --device-label fold_on
+  VHR_JAX_NVCC_FLAGS=-DVHR_SWEEP_FOLD=1 step gpu_tests_fold 150 $PY -m pytest -q -o addopts= -p no:cacheprovider tests/sim/test_cuda_sweep.py -k "equals_the_xla_sweep or folded"
+fi
 has jacobi && step jacobi 40 $PY experiments/bench_sim.py --sizes 100 --batches 1024 --methods jacobi --frames 2 --max-particles 0
 has observe && step observe 70 $PY experiments/bench_observe.py --batches 1,256
 has validate && step validate 90 $PY experiments/validate_physics.py --size 25

@@ -74,6 +74,30 @@ def test_cuda_sweep_equals_the_xla_sweep(make, host_lib):
         np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=layout)
 
 
+@pytest.mark.parametrize("make", [_grid_sheet, _irregular_sheet])
+def test_the_folded_sweep_gives_each_scene_the_bits_of_its_own_sweep(make, host_lib):
+    """The ``-DVHR_SWEEP_FOLD=1`` build's block of several scenes (``fold_sweep``: each row a thread loads
+    is projected for every scene of the block before the next row, the scenes' positions one after
+    another) gives each scene the bits of its own sweep in the positions layout: three scenes displaced
+    at random, on the host (on a GPU, that build's blocks are checked against one scene a block by
+    ``test_cuda_sweep_equals_the_xla_sweep``)."""
+    model = make()
+    blocks = {name: xpbd._color_blocks(cs, model.inv_mass) for name, cs, _, _ in xpbd._sets(model)}
+    packed, colors = xpbd._kernel_blocks(blocks, 1024, 4)
+    rng = np.random.default_rng(3)
+    x0 = (np.asarray(model.rest_positions)[None] + rng.normal(size=(3, 1, 3)) * 0.1).astype(np.float32)
+    dx = (rng.normal(size=x0.shape) * 5e-3).astype(np.float32)
+    alpha = 1.0 / H**2
+    got = cuda_sweep.host_sweep_fold(host_lib, packed, colors, x0, dx, alpha)
+    want = np.stack([cuda_sweep.host_sweep(host_lib, packed, colors, x0[b], dx[b], alpha, "positions")
+                     for b in range(3)])
+    np.testing.assert_array_equal(got, want)
+    moved = got - dx
+    assert np.abs(moved).max() > 1e-3 and not np.array_equal(moved[0], moved[1])  # real, and each scene its own
+    with pytest.raises(ValueError, match=r"x0 and dx must be the same \(S, P, 3\)"):
+        cuda_sweep.host_sweep_fold(host_lib, packed, colors, x0[0], dx[0], alpha)
+
+
 def test_the_sweep_visits_each_colour_up_to_its_last_unmasked_row(host_lib):
     """``colour_extents`` is each colour's last unmasked row + 1 (a NumPy scan of the packed masks, with
     rows masked at random, the last rows of some colours among them); the sweep visiting each colour

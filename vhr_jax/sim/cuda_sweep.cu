@@ -341,6 +341,36 @@ __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene,
   }
 }
 
+// kind_pass for `fold` scenes whose rows are the same (shared by the batch) held one after another in
+// `held` (the positions layout, 3 P floats a scene): each row a thread loads is projected for every
+// scene (VHR_SWEEP_FOLD), so a block's scenes load each row once between them.
+template <int T>
+__host__ __device__ __forceinline__ void kind_pass_fold(const Kind& k, int first, int step, float a_scale, float* held,
+                                                        int P, int fold) {
+  using S = KindShape<T>;
+  using R = Row<S::kArity, S::kAux>;
+  const int padded = k.rows / k.colors;
+  auto bound = [&](int c) {
+    const int e = k.extent[c];
+    return e < padded ? e : padded;
+  };
+  int end = bound(0);
+  for (int c = 0; c < k.colors; ++c) {
+    const int end_next = c + 1 < k.colors ? bound(c + 1) : 0;
+    for (int r = first; r < end; r += step) {
+      const R row = load_row<S::kArity, S::kAux>(k, 0, c * padded + r);
+      for (int g = 0; g < fold; ++g) {
+        const Particles y{held + 3 * P * g};
+        apply(row, gather(row, Origin{}, y), a_scale, y);
+      }
+    }
+#ifdef __CUDA_ARCH__
+    __syncthreads();
+#endif
+    end = end_next;
+  }
+}
+
 template <class X0, class DX>
 __host__ __device__ __forceinline__ void all_kinds(const Kind* kinds, int64_t scene, int first, int step,
                                                    float a_scale, const X0& x0, const DX& dx) {
@@ -1261,6 +1291,44 @@ __host__ __device__ __forceinline__ void label_scene(const LabelIn& in, int64_t 
 #define VHR_SWEEP_CARVEOUT 1
 #endif
 
+// 1: a block of several scenes (`group` > 1, the positions layout, no pair pass, rows shared by the
+// scenes) steps all its threads through the rows, each thread projecting every row it loads for each
+// of the block's scenes (kind_pass_fold), so the rows are loaded once a block, not once a scene; 0 (the
+// default): each scene of a block has its own threads and loads its rows itself. An experiment for
+// small cloths, whose rows are 39 % of the bytes a sweep moves through an SM.
+#ifndef VHR_SWEEP_FOLD
+#define VHR_SWEEP_FOLD 0
+#endif
+
+// The sweep of `fold` scenes whose rows are the same, in the positions layout, every thread on every
+// scene (VHR_SWEEP_FOLD): x0, dx_in and dx_out are the first scene's (P, 3) rows with the others after
+// them; `held` takes each scene's positions x0 + dx one after another (3 P floats a scene).
+__host__ __device__ __forceinline__ void fold_sweep(const Kind* kinds, const float* x0, const float* dx_in,
+                                                    float* dx_out, int P, int fold, float a_scale, float* held,
+                                                    int first, int step) {
+  for (int g = 0; g < fold; ++g) {
+    const Particles y{held + 3 * P * g};
+    const GlobalX0 x0g{x0 + 3 * P * g};
+    const float* d = dx_in + 3 * P * g;
+    for (int q = first; q < P; q += step) y.set(q, x0g.get(q) + V3{d[3 * q], d[3 * q + 1], d[3 * q + 2]});
+  }
+  block_sync();
+  kind_pass_fold<0>(kinds[0], first, step, a_scale, held, P, fold);
+  kind_pass_fold<1>(kinds[1], first, step, a_scale, held, P, fold);
+  kind_pass_fold<2>(kinds[2], first, step, a_scale, held, P, fold);
+  for (int g = 0; g < fold; ++g) {
+    const Particles y{held + 3 * P * g};
+    const GlobalX0 x0g{x0 + 3 * P * g};
+    float* out = dx_out + 3 * P * g;
+    for (int q = first; q < P; q += step) {
+      const V3 v = moved_by_sweep(y, x0g, dx_in + 3 * P * g, q);
+      out[3 * q] = v.x;
+      out[3 * q + 1] = v.y;
+      out[3 * q + 2] = v.z;
+    }
+  }
+}
+
 #ifdef __CUDACC__
 struct Params {
   Kind kind[3];
@@ -1286,6 +1354,13 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   // step through the colours together (the barriers are the block's), so the rows a colour reads
   // once from L2 serve the block's other scenes from L1 where the scenes share them. A block's last
   // scenes may lie past the batch (`live` false): their threads take the barriers and nothing else.
+  if (VHR_SWEEP_FOLD && kLayout == kLayoutPositions && !kPairs && p.group > 1) {
+    // Every thread on every scene of the block (VHR_SWEEP_FOLD); the last block's scenes past the batch are not held.
+    const int64_t base = static_cast<int64_t>(blockIdx.x) * p.group, at = base * 3 * P;
+    const int fold = static_cast<int>(p.scenes - base < p.group ? p.scenes - base : p.group);
+    fold_sweep(p.kind, p.x0 + at, p.dx_in + at, p.dx_out + at, P, fold, p.alpha_scale, smem, threadIdx.x, blockDim.x);
+    return;
+  }
   const int per_scene = blockDim.x / p.group;
   const int local = threadIdx.x / per_scene, lane = threadIdx.x % per_scene;
   const int64_t wanted = static_cast<int64_t>(blockIdx.x) * p.group + local;
@@ -1403,6 +1478,15 @@ ffi::Error launch(cudaStream_t stream, Params& p, int64_t scenes, int64_t thread
     return ffi::Error(ffi::ErrorCode::kInvalidArgument,
                       std::to_string(group) + " scene(s) of " + std::to_string(particles) + " particles need " +
                           std::to_string(bytes) + " bytes of shared memory, a block may have " + std::to_string(limit));
+  }
+  if (VHR_SWEEP_FOLD && layout == kLayoutPositions && !pairs && group > 1) {
+    for (const Kind& k : p.kind) {
+      if (k.s_idx || k.s_w || k.s_rest || k.s_comp || k.s_aux || k.s_mask || k.s_extent) {
+        return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                          "VHR_SWEEP_FOLD projects a row for every scene of a block: the rows must be shared by "
+                          "the scenes, these are the scenes' own");
+      }
+    }
   }
   p.scenes = static_cast<int>(scenes);
   p.group = static_cast<int>(group);
@@ -1850,6 +1934,18 @@ extern "C" int VhrXpbdSweepHost(const void* const* ptrs, const int* dims, int pa
   host_kinds(ptrs, dims, kinds);
   host_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), particles, alpha_scale,
         layout, nullptr, dx_out);
+  return 0;
+}
+
+// The folded sweep (VHR_SWEEP_FOLD's, fold_sweep) of `scenes` scenes on the host: x0 and dx (ptrs[18],
+// ptrs[19]) are (scenes, P, 3), the rows shared; writes dx_out (scenes, P, 3).
+extern "C" int VhrXpbdSweepFoldHost(const void* const* ptrs, const int* dims, int particles, int scenes,
+                                    float alpha_scale, float* dx_out) {
+  Kind kinds[3];
+  host_kinds(ptrs, dims, kinds);
+  std::vector<float> held(static_cast<size_t>(3) * particles * scenes);
+  fold_sweep(kinds, static_cast<const float*>(ptrs[18]), static_cast<const float*>(ptrs[19]), dx_out, particles,
+             scenes, alpha_scale, held.data(), 0, 1);
   return 0;
 }
 

@@ -279,7 +279,10 @@ def sweep(packed: dict, colors: dict, x0: jax.Array, dx: jax.Array, alpha_scale:
         read once from L2, serve the block's other scenes from L1; None: 1. Each scene's result does not
         depend on it. On an H100 it did not pay (1,024 25 x 25 sheets at 128 threads: 150 us a substep
         alone, 154 / 166 / 178 with 2 / 4 / 8 scenes a block): the sweep waits on each row's chain of
-        dependent instructions, not on the rows' bytes.
+        dependent instructions, not on the rows' bytes. Built with ``-DVHR_SWEEP_FOLD=1``
+        (``$VHR_JAX_NVCC_FLAGS``, an experiment) a block's threads instead all step through the rows, each
+        projecting every row it loads for each of the block's scenes (the positions layout, rows shared
+        by the scenes).
       extents: ``colour_extents(packed, colors)`` if already computed (None: computed here).
 
     On a GPU the rows divide and take square roots with the quick forms, subnormals flushed
@@ -355,6 +358,23 @@ def host_sweep(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float, layo
     out = np.zeros((p, 3), np.float32)
     handle.VhrXpbdSweepHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
                             ctypes.c_float(alpha_scale), ctypes.c_int(LAYOUTS[layout]), _floats(out))
+    return out
+
+
+def host_sweep_fold(lib, packed: dict, colors: dict, x0, dx, alpha_scale: float,
+                    extents: dict | None = None) -> np.ndarray:
+    """The sweep of several scenes whose rows are the same, each row projected for every scene before
+    the next (the ``-DVHR_SWEEP_FOLD=1`` build's blocks of ``scenes_per_block`` scenes, in the positions
+    layout), by the host library: x0, dx (S, P, 3) -> dx (S, P, 3)."""
+    handle = ctypes.cdll.LoadLibrary(str(lib))
+    x0, dx = np.asarray(x0, np.float32), np.asarray(dx, np.float32)
+    if x0.ndim != 3 or x0.shape != dx.shape or x0.shape[-1] != 3:
+        raise ValueError(f"x0 and dx must be the same (S, P, 3), got {x0.shape} and {dx.shape}")
+    arrays, ptrs, dims, _ = _host_args(packed, colors, x0, dx, extents)
+    scenes, p = x0.shape[:2]
+    out = np.zeros((scenes, p, 3), np.float32)
+    handle.VhrXpbdSweepFoldHost(ptrs, dims.ctypes.data_as(ctypes.POINTER(ctypes.c_int)), ctypes.c_int(p),
+                                ctypes.c_int(scenes), ctypes.c_float(alpha_scale), _floats(out))
     return out
 
 
