@@ -268,7 +268,7 @@ def run_throughput(args, info):
         budget = CPU_MAX_PARTICLES if info["backend"] == "cpu" else 0
     skipped, rows = [], []
     header = (f"{'N':>4} {'P':>6} {'B':>5} {'method':>26} {'compile s':>9} {'steady s':>9} "
-              f"{'p-substeps/s':>12} {'us/substep':>10} {'MB/substep':>10} {'floor frac':>10}")
+              f"{'p-substeps/s':>12} {'us/substep':>10} {'MB/substep':>10} {'floor frac':>10} {'ceiling':>8}")
     log(header)
     for n in args.sizes:
         for batch in args.batches:
@@ -304,7 +304,7 @@ def run_throughput(args, info):
                 log(f"{n:>4} {row['particles']:>6} {batch:>5} {label:>26} {row['compile_s']:>9.2f} "
                     f"{row['steady_s']:>9.4f} {row['particle_substeps_per_s']:>12.3e} "
                     f"{row['us_per_substep']:>10.1f} {row['bytes_per_substep'] / 1e6:>10.3f} "
-                    f"{'-' if frac is None else f'{frac:.3g}':>10}")
+                    f"{'-' if frac is None else f'{frac:.3g}':>10} {row.get('floor_fraction_ceiling', '-'):>8}")
     if skipped:
         emit({"kind": "skipped", "max_particles": budget,
               "reason": "particles x batch above --max-particles", "combos": skipped, **info})
