@@ -314,10 +314,12 @@ struct KindShape<2> {
 };
 
 // Every colour of kind T, a barrier after each (this colour's corrections before the next colour's
-// reads); `step` rows apart per thread (the block's threads), from `first`.
-template <int T, class X0, class DX>
+// reads); `step` rows apart per thread (the block's threads), from `first`. kFold: each row is projected
+// for `fold` scenes whose rows are the same, their particles `stride` floats apart from dx's
+// (VHR_SWEEP_FOLD), so a block's scenes load each row once between them.
+template <int T, bool kFold = false, class X0, class DX>
 __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene, int first, int step, float a_scale,
-                                                   const X0& x0, const DX& dx) {
+                                                   const X0& x0, const DX& dx, int fold = 1, int stride = 0) {
   using S = KindShape<T>;
   using R = Row<S::kArity, S::kAux>;
   const int padded = k.rows / k.colors;
@@ -332,36 +334,13 @@ __host__ __device__ __forceinline__ void kind_pass(const Kind& k, int64_t scene,
     const int end_next = c + 1 < k.colors ? bound(c + 1) : 0;  // loaded while this colour projects
     for (int r = first; r < end; r += step) {
       const R row = load_row<S::kArity, S::kAux>(k, scene, c * padded + r);
-      apply(row, gather(row, x0, dx), a_scale, dx);
-    }
-#ifdef __CUDA_ARCH__
-    __syncthreads();
-#endif
-    end = end_next;
-  }
-}
-
-// kind_pass for `fold` scenes whose rows are the same (shared by the batch) held one after another in
-// `held` (the positions layout, 3 P floats a scene): each row a thread loads is projected for every
-// scene (VHR_SWEEP_FOLD), so a block's scenes load each row once between them.
-template <int T>
-__host__ __device__ __forceinline__ void kind_pass_fold(const Kind& k, int first, int step, float a_scale, float* held,
-                                                        int P, int fold) {
-  using S = KindShape<T>;
-  using R = Row<S::kArity, S::kAux>;
-  const int padded = k.rows / k.colors;
-  auto bound = [&](int c) {
-    const int e = k.extent[c];
-    return e < padded ? e : padded;
-  };
-  int end = bound(0);
-  for (int c = 0; c < k.colors; ++c) {
-    const int end_next = c + 1 < k.colors ? bound(c + 1) : 0;
-    for (int r = first; r < end; r += step) {
-      const R row = load_row<S::kArity, S::kAux>(k, 0, c * padded + r);
-      for (int g = 0; g < fold; ++g) {
-        const Particles y{held + 3 * P * g};
-        apply(row, gather(row, Origin{}, y), a_scale, y);
+      if constexpr (kFold) {
+        for (int g = 0; g < fold; ++g) {
+          const Particles y{dx.s + stride * g};
+          apply(row, gather(row, x0, y), a_scale, y);
+        }
+      } else {
+        apply(row, gather(row, x0, dx), a_scale, dx);
       }
     }
 #ifdef __CUDA_ARCH__
@@ -1293,7 +1272,7 @@ __host__ __device__ __forceinline__ void label_scene(const LabelIn& in, int64_t 
 
 // 1: a block of several scenes (`group` > 1, the positions layout, no pair pass, rows shared by the
 // scenes) steps all its threads through the rows, each thread projecting every row it loads for each
-// of the block's scenes (kind_pass_fold), so the rows are loaded once a block, not once a scene; 0 (the
+// of the block's scenes (kind_pass's kFold), so the rows are loaded once a block, not once a scene; 0 (the
 // default): each scene of a block has its own threads and loads its rows itself. An experiment for
 // small cloths, whose rows are 39 % of the bytes a sweep moves through an SM.
 #ifndef VHR_SWEEP_FOLD
@@ -1313,9 +1292,10 @@ __host__ __device__ __forceinline__ void fold_sweep(const Kind* kinds, const flo
     for (int q = first; q < P; q += step) y.set(q, x0g.get(q) + V3{d[3 * q], d[3 * q + 1], d[3 * q + 2]});
   }
   block_sync();
-  kind_pass_fold<0>(kinds[0], first, step, a_scale, held, P, fold);
-  kind_pass_fold<1>(kinds[1], first, step, a_scale, held, P, fold);
-  kind_pass_fold<2>(kinds[2], first, step, a_scale, held, P, fold);
+  const Particles first_scene{held};
+  kind_pass<0, true>(kinds[0], 0, first, step, a_scale, Origin{}, first_scene, fold, 3 * P);
+  kind_pass<1, true>(kinds[1], 0, first, step, a_scale, Origin{}, first_scene, fold, 3 * P);
+  kind_pass<2, true>(kinds[2], 0, first, step, a_scale, Origin{}, first_scene, fold, 3 * P);
   for (int g = 0; g < fold; ++g) {
     const Particles y{held + 3 * P * g};
     const GlobalX0 x0g{x0 + 3 * P * g};
