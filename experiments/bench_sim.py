@@ -78,6 +78,7 @@ def device_bandwidth_gbs(device_kind: str) -> float:
 #: 132 SMs at 1.98 GHz), and the boost clock [GHz] by device kind: the SM-side floor of a sweep.
 SM_BYTES_PER_CLOCK = 128
 DEVICE_BOOST_GHZ = {"H200": 1.98, "H100": 1.98}
+
 #: Default particle x batch budget per combination on CPU (0 = no limit, the GPU default).
 CPU_MAX_PARTICLES = 50_000
 
