@@ -1330,10 +1330,6 @@ template <int kLayout, bool kPairs>
 __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
   extern __shared__ float smem[];
   const int P = p.particles;
-  // A block holds p.group scenes, each with blockDim.x / p.group threads and its own particles; they
-  // step through the colours together (the barriers are the block's), so the rows a colour reads
-  // once from L2 serve the block's other scenes from L1 where the scenes share them. A block's last
-  // scenes may lie past the batch (`live` false): their threads take the barriers and nothing else.
   if (VHR_SWEEP_FOLD && kLayout == kLayoutPositions && !kPairs && p.group > 1) {
     // Every thread on every scene of the block (VHR_SWEEP_FOLD); the last block's scenes past the batch are not held.
     const int64_t base = static_cast<int64_t>(blockIdx.x) * p.group, at = base * 3 * P;
@@ -1341,6 +1337,10 @@ __global__ void __launch_bounds__(1024) sweep_kernel(Params p) {
     fold_sweep(p.kind, p.x0 + at, p.dx_in + at, p.dx_out + at, P, fold, p.alpha_scale, smem, threadIdx.x, blockDim.x);
     return;
   }
+  // A block holds p.group scenes, each with blockDim.x / p.group threads and its own particles; they
+  // step through the colours together (the barriers are the block's), so the rows a colour reads
+  // once from L2 serve the block's other scenes from L1 where the scenes share them. A block's last
+  // scenes may lie past the batch (`live` false): their threads take the barriers and nothing else.
   const int per_scene = blockDim.x / p.group;
   const int local = threadIdx.x / per_scene, lane = threadIdx.x % per_scene;
   const int64_t wanted = static_cast<int64_t>(blockIdx.x) * p.group + local;
