@@ -141,11 +141,14 @@ __host__ __device__ __forceinline__ float quick_div(float num, float den) {
 #endif
 }
 
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+// 1 / sqrt(x) in the quick form VHR_SWEEP_FAST_MATH picks (x > 0).
+__device__ __forceinline__ float quick_rsqrt(float x) { return VHR_SWEEP_FAST_MATH == 2 ? rsqrt_ftz(x) : rsqrtf(x); }
+#endif
+
 __host__ __device__ __forceinline__ float quick_root(float sq) {
-#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH == 2
-  return sq > kTinySq ? sq * rsqrt_ftz(sq) : 0.0f;
-#elif defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
-  return sq > kTinySq ? sq * rsqrtf(sq) : 0.0f;
+#if defined(__CUDA_ARCH__) && VHR_SWEEP_FAST_MATH
+  return sq > kTinySq ? sq * quick_rsqrt(sq) : 0.0f;
 #else
   return root(sq);
 #endif
@@ -863,8 +866,8 @@ __host__ __device__ __forceinline__ float safe_norm3(V3 v) {
 __host__ __device__ __forceinline__ V3 safe_normalize3(V3 v, V3 fallback) {
   const float sq = dot(v, v);
   if (!(sq > kTinySq)) return fallback;
-#if VHR_CONTACT_FAST_MATH && defined(__CUDA_ARCH__)
-  const float inv = VHR_SWEEP_FAST_MATH == 2 ? rsqrt_ftz(sq) : rsqrtf(sq);
+#if VHR_CONTACT_FAST_MATH && VHR_SWEEP_FAST_MATH && defined(__CUDA_ARCH__)
+  const float inv = quick_rsqrt(sq);
   return {v.x * inv, v.y * inv, v.z * inv};
 #else
   const float len = std::sqrt(sq);
